@@ -1,0 +1,46 @@
+cmake_minimum_required(VERSION 3.22)
+project(stwam_serve VERSION 0.1.0 LANGUAGES CXX)
+
+# Parts of the product. `model/` needs only LibTorch; the server and clients add gRPC and friends.
+option(STWAM_BUILD_MODEL "Build the LibTorch model library and its tools" ON)
+option(STWAM_BUILD_SERVER "Build the gRPC policy server" ON)
+option(STWAM_BUILD_CLIENTS "Build the client library and clients" ON)
+option(STWAM_BUILD_TESTS "Build the GoogleTest suites" ON)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+find_program(CCACHE_PROGRAM ccache)
+if(CCACHE_PROGRAM)
+  # PCH-friendly ccache: the precompiled LibTorch header is keyed by content, not by timestamps.
+  set(CMAKE_CXX_COMPILER_LAUNCHER ${CMAKE_COMMAND} -E env
+      "CCACHE_SLOPPINESS=pch_defines,time_macros,include_file_mtime,include_file_ctime" ${CCACHE_PROGRAM})
+endif()
+
+include(cmake/warnings.cmake)
+
+list(APPEND CMAKE_PREFIX_PATH /usr/lib/x86_64-linux-gnu/cmake)
+find_package(Torch REQUIRED)
+find_package(nlohmann_json REQUIRED)
+find_package(PkgConfig REQUIRED)
+# libsentencepiece bundles its own protobuf-lite and exports it; loaded next to libtorch (which
+# links libprotobuf) it interposes protobuf symbols and crashes at start-up. The model therefore
+# has a native sentencepiece reader; the library is only used by a torch-free reference tool.
+pkg_check_modules(SENTENCEPIECE IMPORTED_TARGET sentencepiece)
+
+if(STWAM_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest REQUIRED)
+endif()
+
+if(STWAM_BUILD_MODEL)
+  add_subdirectory(model)
+endif()
+if(STWAM_BUILD_TESTS)
+  add_subdirectory(tests)
+endif()

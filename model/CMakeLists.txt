@@ -1,0 +1,24 @@
+# stwam_model: the ST-WAM action path in LibTorch. Knows nothing of gRPC, sessions or clients.
+file(GLOB STWAM_MODEL_SOURCES CONFIGURE_DEPENDS
+  ${CMAKE_CURRENT_SOURCE_DIR}/*.cc
+  ${CMAKE_CURRENT_SOURCE_DIR}/io/*.cc
+  ${CMAKE_CURRENT_SOURCE_DIR}/encoders/*.cc
+  ${CMAKE_CURRENT_SOURCE_DIR}/mot/*.cc)
+
+add_library(stwam_model ${STWAM_MODEL_SOURCES})
+target_include_directories(stwam_model PUBLIC ${PROJECT_SOURCE_DIR})
+target_include_directories(stwam_model SYSTEM PUBLIC ${TORCH_INCLUDE_DIRS})
+target_link_libraries(stwam_model PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
+target_compile_options(stwam_model PUBLIC ${TORCH_CXX_FLAGS})
+stwam_set_warnings(stwam_model)
+stwam_torch_pch(stwam_model)
+
+file(GLOB STWAM_MODEL_TOOLS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/tools/*.cc)
+foreach(tool_src ${STWAM_MODEL_TOOLS})
+  get_filename_component(tool_name ${tool_src} NAME_WE)
+  string(REPLACE "_" "-" tool_bin ${tool_name})
+  add_executable(${tool_bin} ${tool_src})
+  target_link_libraries(${tool_bin} PRIVATE stwam_model)
+  target_precompile_headers(${tool_bin} REUSE_FROM stwam_model)
+  stwam_set_warnings(${tool_bin})
+endforeach()

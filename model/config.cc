@@ -1,0 +1,249 @@
+#include "model/config.h"
+
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <sstream>
+#include <stdexcept>
+
+namespace stwam {
+
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(ExpertConfig, hidden_dim, ffn_dim, in_dim, out_dim, patch_size)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(MoTConfig, num_layers, num_heads, head_dim, freq_dim, text_dim, eps,
+                                                rope_theta, video, dino, action)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(DinoConfig, embed_dim, num_heads, num_layers, patch_size,
+                                                num_register_tokens, mlp_ratio, rope_theta, eps, weights)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VaeConfig, z_dim, base_dim, dim_mult, num_res_blocks,
+                                                temporal_downsample, weights)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(TextEncoderConfig, vocab_size, dim, dim_attn, ffn_dim, num_heads,
+                                                num_layers, num_buckets, max_distance, max_length, eps, prompt_template,
+                                                weights, tokenizer)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CairConfig, enabled, vlm_dim, resampler_dim, num_heads, num_layers,
+                                                num_output_tokens, eps)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CameraConfig, name, width, height, x, y, rotate_180)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(ModelConfig, name, version, preset, image_height, image_width, cameras,
+                                                action_dim, state_dim, action_horizon, normalization, control_hz,
+                                                replan_steps, history_offsets, num_inference_steps, sigma_shift,
+                                                num_train_timesteps, mot, dino, vae, text, cair, checkpoint,
+                                                dataset_stats)
+
+namespace {
+
+void Require(bool ok, const std::string& what) {
+  if (!ok) throw std::invalid_argument("invalid model config: " + what);
+}
+
+// Rejects keys in `given` that the schema (a default-constructed config) does not have.
+void CheckKnownKeys(const nlohmann::json& given, const nlohmann::json& schema, const std::string& path) {
+  if (!given.is_object() || !schema.is_object()) return;
+  for (auto it = given.begin(); it != given.end(); ++it) {
+    auto s = schema.find(it.key());
+    if (s == schema.end()) throw std::invalid_argument("unknown config field '" + path + it.key() + "'");
+    CheckKnownKeys(it.value(), *s, path + it.key() + ".");
+  }
+}
+
+// Side-by-side cameras of equal size, left to right.
+std::vector<CameraConfig> SideBySide(const std::vector<std::string>& names, int width, int height, bool rotate) {
+  std::vector<CameraConfig> cams;
+  for (size_t i = 0; i < names.size(); ++i) {
+    cams.push_back({names[i], width, height, static_cast<int>(i) * width, 0, rotate});
+  }
+  return cams;
+}
+
+ModelConfig PaperLibero() {
+  ModelConfig c;
+  c.name = "stwam-libero";
+  c.preset = "paper-libero";
+  c.image_height = 224;
+  c.image_width = 448;
+  c.cameras = SideBySide({"agentview", "wrist"}, 224, 224, /*rotate=*/true);
+  c.action_dim = 7;
+  c.state_dim = 8;
+  c.normalization = "min_max";
+  c.control_hz = 20.0;
+  c.replan_steps = 10;
+  c.mot.action.in_dim = c.mot.action.out_dim = 7;
+  return c;
+}
+
+ModelConfig PaperRobotwin() {
+  ModelConfig c = PaperLibero();
+  c.name = "stwam-robotwin";
+  c.preset = "paper-robotwin";
+  c.image_height = 384;
+  c.image_width = 320;
+  // Head camera on top, the two wrist cameras side by side below it.
+  c.cameras = {{"head", 320, 256, 0, 0, false}, {"left_wrist", 160, 128, 0, 256, false},
+               {"right_wrist", 160, 128, 160, 256, false}};
+  c.action_dim = c.state_dim = 14;
+  c.mot.action.in_dim = c.mot.action.out_dim = 14;
+  c.normalization = "z_score";
+  c.replan_steps = 24;
+  return c;
+}
+
+// Same structure as the paper model at the sizes of the parity fixtures.
+ModelConfig Tiny() {
+  ModelConfig c;
+  c.name = "stwam-tiny";
+  c.preset = "tiny";
+  c.image_height = 64;
+  c.image_width = 96;
+  c.cameras = SideBySide({"front", "wrist"}, 48, 64, false);
+  c.action_dim = 7;
+  c.state_dim = 8;
+  c.mot.num_layers = 2;
+  c.mot.num_heads = 2;
+  c.mot.head_dim = 32;
+  c.mot.freq_dim = 32;
+  c.mot.text_dim = 40;
+  c.mot.video = {96, 192, 48, 48, {1, 2, 2}};
+  c.mot.dino = {64, 128, 64, 64, {1, 1, 1}};
+  c.mot.action = {64, 128, 7, 7, {1, 1, 1}};
+  c.dino.embed_dim = 64;
+  c.dino.num_heads = 2;
+  c.dino.num_layers = 2;
+  c.vae.base_dim = 8;
+  c.text = TextEncoderConfig{};
+  c.text.vocab_size = 256;
+  c.text.dim = c.text.dim_attn = 40;
+  c.text.ffn_dim = 80;
+  c.text.num_heads = 4;
+  c.text.num_layers = 2;
+  c.text.max_length = 16;
+  c.cair.enabled = false;  // Until the tiny Qwen3-VL lands (tests feed VLM hidden states directly).
+  c.cair.vlm_dim = 48;
+  c.cair.resampler_dim = 64;
+  c.cair.num_heads = 4;
+  c.cair.num_layers = 2;
+  c.cair.num_output_tokens = 8;
+  return c;
+}
+
+// Small enough for a few queries per second on a 2-core CPU; trained by the project itself.
+ModelConfig Demo() {
+  ModelConfig c;
+  c.name = "stwam-demo";
+  c.preset = "demo";
+  c.image_height = 96;
+  c.image_width = 192;
+  c.cameras = SideBySide({"front", "wrist"}, 96, 96, false);
+  c.action_dim = 7;
+  c.state_dim = 8;
+  c.mot.num_layers = 4;
+  c.mot.num_heads = 4;
+  c.mot.head_dim = 32;
+  c.mot.freq_dim = 64;
+  c.mot.text_dim = 128;
+  c.mot.video = {128, 256, 48, 48, {1, 2, 2}};
+  c.mot.dino = {128, 256, 96, 96, {1, 1, 1}};
+  c.mot.action = {128, 256, 7, 7, {1, 1, 1}};
+  c.dino.embed_dim = 96;
+  c.dino.num_heads = 2;
+  c.dino.num_layers = 4;
+  c.vae.base_dim = 16;
+  c.text.vocab_size = 512;
+  c.text.dim = c.text.dim_attn = 128;
+  c.text.ffn_dim = 256;
+  c.text.num_heads = 4;
+  c.text.num_layers = 2;
+  c.text.max_length = 32;
+  c.cair.enabled = false;  // Until a small vision-language encoder is bundled.
+  c.cair.vlm_dim = 128;
+  c.cair.resampler_dim = 128;
+  c.cair.num_heads = 4;
+  c.cair.num_layers = 2;
+  c.cair.num_output_tokens = 8;
+  return c;
+}
+
+}  // namespace
+
+void ModelConfig::Validate() const {
+  Require(image_height > 0 && image_height % 16 == 0, "image_height must be a positive multiple of 16");
+  Require(image_width > 0 && image_width % 16 == 0, "image_width must be a positive multiple of 16");
+  Require(dino.patch_size == 16, "dino.patch_size must be 16 (the DINO grid must match the VAE latent grid)");
+  Require(VaeGridHeight() % mot.video.patch_size[1] == 0 && VaeGridWidth() % mot.video.patch_size[2] == 0,
+          "the VAE latent grid must be divisible by mot.video.patch_size");
+  Require(action_dim > 0 && state_dim > 0 && action_horizon > 0, "action_dim, state_dim and action_horizon must be > 0");
+  Require(mot.action.in_dim == action_dim && mot.action.out_dim == action_dim,
+          "mot.action.in_dim/out_dim must equal action_dim");
+  Require(mot.video.in_dim == vae.z_dim, "mot.video.in_dim must equal vae.z_dim");
+  Require(mot.dino.in_dim == dino.embed_dim, "mot.dino.in_dim must equal dino.embed_dim");
+  Require(mot.num_layers > 0 && mot.num_heads > 0 && mot.head_dim > 0, "mot layers/heads/head_dim must be > 0");
+  Require((mot.head_dim / 3) % 2 == 0 && mot.head_dim % 2 == 0, "mot.head_dim//3 must be even for 3D RoPE");
+  Require(mot.freq_dim % 2 == 0, "mot.freq_dim must be even");
+  Require(text.dim == mot.text_dim, "text.dim must equal mot.text_dim");
+  Require(text.dim_attn % text.num_heads == 0, "text.dim_attn must be divisible by text.num_heads");
+  Require(dino.embed_dim % dino.num_heads == 0 && (dino.embed_dim / dino.num_heads) % 4 == 0,
+          "dino head_dim must be a multiple of 4");
+  Require(cair.resampler_dim % cair.num_heads == 0, "cair.resampler_dim must be divisible by cair.num_heads");
+  Require(!history_offsets.empty(), "history_offsets must not be empty");
+  for (size_t i = 0; i < history_offsets.size(); ++i) {
+    Require(history_offsets[i] < 0, "history_offsets must be negative");
+    Require(i == 0 || history_offsets[i] > history_offsets[i - 1], "history_offsets must be increasing");
+  }
+  Require(normalization == "min_max" || normalization == "z_score", "normalization must be min_max or z_score");
+  Require(num_inference_steps > 0 && sigma_shift > 0, "num_inference_steps and sigma_shift must be > 0");
+  Require(control_hz > 0 && replan_steps > 0 && replan_steps <= action_horizon,
+          "control_hz > 0 and 0 < replan_steps <= action_horizon");
+  for (const auto& cam : cameras) {
+    Require(!cam.name.empty() && cam.width > 0 && cam.height > 0, "every camera needs a name and a size");
+    Require(cam.x >= 0 && cam.y >= 0 && cam.x + cam.width <= image_width && cam.y + cam.height <= image_height,
+            "camera '" + cam.name + "' does not fit inside the composite image");
+  }
+}
+
+std::vector<std::string> PresetNames() { return {"paper-libero", "paper-robotwin", "tiny", "demo"}; }
+
+ModelConfig PresetConfig(const std::string& name) {
+  if (name == "paper-libero") return PaperLibero();
+  if (name == "paper-robotwin") return PaperRobotwin();
+  if (name == "tiny") return Tiny();
+  if (name == "demo") return Demo();
+  std::string known;
+  for (const auto& n : PresetNames()) known += (known.empty() ? "" : ", ") + n;
+  throw std::invalid_argument("unknown preset '" + name + "' (known: " + known + ")");
+}
+
+std::string ConfigToJson(const ModelConfig& config) { return nlohmann::json(config).dump(2); }
+
+ModelConfig ConfigFromJson(const std::string& json_text) {
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(json_text);
+  } catch (const std::exception& e) {
+    throw std::invalid_argument(std::string("config is not valid JSON: ") + e.what());
+  }
+  CheckKnownKeys(j, nlohmann::json(ModelConfig{}), "");
+  ModelConfig config;
+  try {
+    config = j.get<ModelConfig>();
+  } catch (const std::exception& e) {
+    throw std::invalid_argument(std::string("config has a field of the wrong type: ") + e.what());
+  }
+  config.Validate();
+  return config;
+}
+
+ModelConfig LoadConfigFile(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) throw std::invalid_argument("cannot open model config " + path);
+  std::stringstream buffer;
+  buffer << in.rdbuf();
+  try {
+    return ConfigFromJson(buffer.str());
+  } catch (const std::invalid_argument& e) {
+    throw std::invalid_argument(path + ": " + e.what());
+  }
+}
+
+void SaveConfigFile(const ModelConfig& config, const std::string& path) {
+  std::ofstream out(path, std::ios::trunc);
+  if (!out) throw std::runtime_error("cannot write " + path);
+  out << ConfigToJson(config) << "\n";
+  if (!out) throw std::runtime_error("write failed: " + path);
+}
+
+}  // namespace stwam

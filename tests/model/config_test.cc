@@ -1,0 +1,44 @@
+#include "model/config.h"
+
+#include <gtest/gtest.h>
+
+namespace stwam {
+namespace {
+
+TEST(ModelConfig, EveryPresetValidatesAndRoundTrips) {
+  for (const auto& name : PresetNames()) {
+    ModelConfig c = PresetConfig(name);
+    EXPECT_NO_THROW(c.Validate()) << name;
+    ModelConfig back = ConfigFromJson(ConfigToJson(c));
+    EXPECT_EQ(ConfigToJson(back), ConfigToJson(c)) << name;
+  }
+}
+
+TEST(ModelConfig, PaperSizesAreTheReferenceOnes) {
+  ModelConfig libero = PresetConfig("paper-libero");
+  EXPECT_EQ(libero.VaeTokens(), 98);
+  EXPECT_EQ(libero.DinoTokens(), 392);
+  ModelConfig robotwin = PresetConfig("paper-robotwin");
+  EXPECT_EQ(robotwin.VaeTokens(), 120);
+  EXPECT_EQ(robotwin.action_dim, 14);
+  EXPECT_EQ(robotwin.normalization, "z_score");
+}
+
+TEST(ModelConfig, RejectsUnknownFieldsAndBadValues) {
+  EXPECT_THROW(ConfigFromJson(R"({"action_dimm": 7})"), std::invalid_argument);
+  EXPECT_THROW(ConfigFromJson(R"({"mot": {"num_layer": 2}})"), std::invalid_argument);
+  EXPECT_THROW(ConfigFromJson(R"({"image_height": 100})"), std::invalid_argument);
+  EXPECT_THROW(ConfigFromJson(R"({"normalization": "minmax"})"), std::invalid_argument);
+  EXPECT_THROW(ConfigFromJson("not json"), std::invalid_argument);
+  EXPECT_THROW(PresetConfig("huge"), std::invalid_argument);
+}
+
+TEST(ModelConfig, MissingFieldsKeepDefaults) {
+  ModelConfig c = ConfigFromJson(R"({"name": "x"})");
+  EXPECT_EQ(c.name, "x");
+  EXPECT_EQ(c.action_horizon, 32);
+  EXPECT_EQ(c.mot.num_layers, 30);
+}
+
+}  // namespace
+}  // namespace stwam

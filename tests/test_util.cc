@@ -1,0 +1,48 @@
+#include "test_util.h"
+
+#include <cstdlib>
+#include <filesystem>
+#include <random>
+#include <sstream>
+
+namespace stwam::testing {
+
+std::string ParityDir() {
+  const char* env = std::getenv("STWAM_PARITY_DIR");
+  std::string dir = env && *env ? env : STWAM_DEFAULT_PARITY_DIR;
+  std::error_code ec;
+  return std::filesystem::is_directory(dir, ec) ? dir : std::string();
+}
+
+SafetensorsFile LoadFixture(const std::string& file) { return ReadSafetensors(ParityDir() + "/" + file); }
+
+std::string MakeTempDir(const std::string& tag) {
+  std::random_device rd;
+  auto dir = std::filesystem::temp_directory_path() / ("stwam-" + tag + "-" + std::to_string(rd()));
+  std::filesystem::create_directories(dir);
+  return dir.string();
+}
+
+::testing::AssertionResult AllClose(const torch::Tensor& actual, const torch::Tensor& expected, double atol,
+                                    double rtol) {
+  if (actual.sizes() != expected.sizes()) {
+    std::ostringstream out;
+    out << "shape " << actual.sizes() << " != expected " << expected.sizes();
+    return ::testing::AssertionFailure() << out.str();
+  }
+  auto a = actual.detach().to(torch::kCPU, torch::kFloat64);
+  auto b = expected.detach().to(torch::kCPU, torch::kFloat64);
+  if (a.numel() == 0) return ::testing::AssertionSuccess();
+  auto diff = (a - b).abs();
+  auto ratio = diff / (atol + rtol * b.abs());
+  if (!torch::isfinite(a).all().item<bool>()) return ::testing::AssertionFailure() << "actual has non-finite values";
+  double worst = ratio.max().item<double>();
+  if (worst <= 1.0) return ::testing::AssertionSuccess();
+  int64_t idx = ratio.flatten().argmax().item<int64_t>();
+  std::ostringstream out;
+  out << "max abs diff " << diff.max().item<double>() << " (atol " << atol << ", rtol " << rtol << "); worst at flat index "
+      << idx << ": actual " << a.flatten()[idx].item<double>() << " expected " << b.flatten()[idx].item<double>();
+  return ::testing::AssertionFailure() << out.str();
+}
+
+}  // namespace stwam::testing

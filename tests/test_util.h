@@ -1,0 +1,34 @@
+// Helpers shared by the test suites: fixture lookup and tensor comparison.
+#pragma once
+
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+
+#include <string>
+
+#include "model/io/safetensors.h"
+
+namespace stwam::testing {
+
+// Directory of the official parity fixtures: $STWAM_PARITY_DIR, else ../shared/fixtures/parity
+// next to the repository. Empty when it does not exist.
+std::string ParityDir();
+
+// Reads `<ParityDir()>/<file>`; call only after STWAM_REQUIRE_PARITY().
+SafetensorsFile LoadFixture(const std::string& file);
+
+// Fresh empty directory under the system temp dir, removed by the caller if wanted.
+std::string MakeTempDir(const std::string& tag);
+
+// Max |a - b| / (atol + rtol * |b|) <= 1 elementwise, with a readable failure message.
+::testing::AssertionResult AllClose(const torch::Tensor& actual, const torch::Tensor& expected, double atol = 1e-4,
+                                    double rtol = 1e-4);
+
+}  // namespace stwam::testing
+
+// Skips the current test with a clear message when the fixtures are absent (a fresh clone).
+#define STWAM_REQUIRE_PARITY()                                                                          \
+  do {                                                                                                  \
+    if (::stwam::testing::ParityDir().empty())                                                          \
+      GTEST_SKIP() << "parity fixtures not found (set STWAM_PARITY_DIR or place ../shared/fixtures/parity)"; \
+  } while (0)
