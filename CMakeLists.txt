@@ -19,7 +19,8 @@ find_program(CCACHE_PROGRAM ccache)
 if(CCACHE_PROGRAM)
   # PCH-friendly ccache: the precompiled LibTorch header is keyed by content, not by timestamps.
   set(CMAKE_CXX_COMPILER_LAUNCHER ${CMAKE_COMMAND} -E env
-      "CCACHE_SLOPPINESS=pch_defines,time_macros,include_file_mtime,include_file_ctime" ${CCACHE_PROGRAM})
+      "CCACHE_SLOPPINESS=pch_defines,time_macros,include_file_mtime,include_file_ctime"
+      "CCACHE_BASEDIR=${CMAKE_SOURCE_DIR}" ${CCACHE_PROGRAM})
 endif()
 
 include(cmake/warnings.cmake)
@@ -33,6 +34,18 @@ find_package(PkgConfig REQUIRED)
 # has a native sentencepiece reader; the library is only used by a torch-free reference tool.
 pkg_check_modules(SENTENCEPIECE IMPORTED_TARGET sentencepiece)
 
+if(STWAM_BUILD_SERVER OR STWAM_BUILD_CLIENTS)
+  # Debian's gRPC config lacks the codegen helpers; proto/ calls protoc + grpc_cpp_plugin itself.
+  find_package(Protobuf REQUIRED)
+  find_package(gRPC CONFIG REQUIRED)
+  find_package(absl CONFIG REQUIRED)
+endif()
+if(STWAM_BUILD_SERVER)
+  find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
+  find_package(prometheus-cpp CONFIG REQUIRED)
+  find_package(spdlog CONFIG REQUIRED)
+endif()
+
 if(STWAM_BUILD_TESTS)
   enable_testing()
   find_package(GTest REQUIRED)
@@ -40,6 +53,12 @@ endif()
 
 if(STWAM_BUILD_MODEL)
   add_subdirectory(model)
+endif()
+if(STWAM_BUILD_SERVER OR STWAM_BUILD_CLIENTS)
+  add_subdirectory(proto)
+endif()
+if(STWAM_BUILD_SERVER)
+  add_subdirectory(server)
 endif()
 if(STWAM_BUILD_TESTS)
   add_subdirectory(tests)

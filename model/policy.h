@@ -61,14 +61,20 @@ class Policy {
   // (WeightError for weight files) with the path and the problem.
   static std::unique_ptr<Policy> Load(const std::string& model_dir, const PolicyOptions& options = {});
 
-  // A model with deterministic random weights (from `seed`) and identity normalization, for tests,
-  // benchmarks and serving before training. Throws std::invalid_argument for an unknown preset.
+  // A model with deterministic random weights (from `seed`), identity normalization and a
+  // character-level tokenizer, for tests, benchmarks and serving before training. Throws
+  // std::invalid_argument for an invalid config.
   static std::unique_ptr<Policy> FromConfig(const ModelConfig& config, uint64_t seed, const PolicyOptions& options = {});
+
+  // Writes a model directory that Load reads back: config.json, dataset stats, the checkpoint
+  // (official payload naming) and the frozen encoders' files. Throws std::runtime_error on I/O errors.
+  virtual void Save(const std::string& model_dir) const = 0;
 
   virtual const ModelConfig& config() const = 0;
   virtual const PolicyOptions& options() const = 0;
 
-  // Encodes the prompt template around `instruction` with the text encoder. Thread-safe.
+  // Encodes the prompt template around `instruction` with the text encoder. Thread-safe. Throws
+  // std::runtime_error if the model directory has no text encoder (contexts precomputed offline).
   virtual std::shared_ptr<const TextContext> EncodeInstruction(const std::string& instruction) = 0;
 
   // DINO latents of `images` ([N, 3, H, W] in [-1, 1]) -> [N, dino_dim, h, w] float32 on CPU, for the

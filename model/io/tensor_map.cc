@@ -43,24 +43,24 @@ TensorMap StateDict(const torch::nn::Module& module) {
 }
 
 void LoadStrict(torch::nn::Module& module, const TensorMap& tensors, const std::string& what,
-                const std::vector<std::string>& ignore_missing) {
+                const std::vector<std::string>& ignore_missing, const std::string& key_prefix) {
   TensorMap targets = StateDict(module);
   std::vector<std::string> missing, unexpected, mismatched;
   for (const auto& [name, target] : targets) {
     auto it = tensors.find(name);
     if (it == tensors.end()) {
       if (std::find(ignore_missing.begin(), ignore_missing.end(), name) == ignore_missing.end()) {
-        missing.push_back(name);
+        missing.push_back(key_prefix + name);
       }
       continue;
     }
     if (it->second.sizes() != target.sizes()) {
-      mismatched.push_back(name + ": file " + ShapeString(it->second.sizes()) + ", model " +
+      mismatched.push_back(key_prefix + name + ": file " + ShapeString(it->second.sizes()) + ", model " +
                            ShapeString(target.sizes()));
     }
   }
   for (const auto& [name, tensor] : tensors) {
-    if (!targets.count(name)) unexpected.push_back(name);
+    if (!targets.count(name)) unexpected.push_back(key_prefix + name);
   }
   if (!missing.empty() || !unexpected.empty() || !mismatched.empty()) {
     std::ostringstream out;

@@ -25,10 +25,11 @@ TensorMap SubMap(const TensorMap& tensors, const std::string& prefix);
 
 // Copies `tensors` into the parameters and buffers of `module` by name (converting dtype and
 // device to the module's). Strict: throws WeightError listing every missing, unexpected and
-// mis-shaped key, prefixed with `what` (e.g. the file name). `ignore_missing` names are allowed to
-// be absent (left as they are). Not thread-safe with respect to other users of `module`.
+// mis-shaped key, prefixed with `what` (e.g. the file name), each key written with `key_prefix` in
+// front (the name it has in the file when `tensors` came from SubMap). `ignore_missing` names are
+// allowed to be absent (left as they are). Not thread-safe with respect to other users of `module`.
 void LoadStrict(torch::nn::Module& module, const TensorMap& tensors, const std::string& what,
-                const std::vector<std::string>& ignore_missing = {});
+                const std::vector<std::string>& ignore_missing = {}, const std::string& key_prefix = "");
 
 // The parameters and persistent buffers of `module` as a TensorMap (tensors alias the module).
 TensorMap StateDict(const torch::nn::Module& module);

@@ -1,0 +1,84 @@
+#include "model/action_denoiser.h"
+
+#include "model/mot/attention_mask.h"
+
+namespace stwam {
+
+ActionDenoiser::ActionDenoiser(MixtureOfTransformers mot, int64_t horizon) : mot_(std::move(mot)), horizon_(horizon) {}
+
+ActionDenoiser::Prepared ActionDenoiser::Prepare(const ActionConditioning& c, bool static_cache) {
+  Prepared p;
+  const auto batch = c.vae_latents.size(0);
+  auto zeros = torch::zeros({batch}, c.vae_latents.options());
+  const auto device = c.vae_latents.device();
+
+  TokenGrid vae_grid, dino_grid;
+  auto& video = mot_->video();
+  p.video.tokens = video.EmbedLatents(c.vae_latents, &vae_grid);
+  p.video.rope = video.Rope(vae_grid).To(device);
+  // Current frame only: every token is frame 0, so t = 0 for all of them; one embedding per
+  // sample broadcasts exactly like the official per-token zeros.
+  video.EmbedTimesteps(zeros, &p.video);
+  video.EmbedContext(c.context_video_dino, c.context_mask, &p.video);
+
+  auto& dino = mot_->dino();
+  p.dino.tokens = dino.EmbedLatents(c.dino_latents, &dino_grid);
+  p.dino.rope = dino.Rope(dino_grid).To(device);
+  dino.EmbedTimesteps(zeros, &p.dino);
+  dino.EmbedContext(c.context_video_dino, c.context_mask, &p.dino);
+
+  auto& action = mot_->action();
+  p.action_context.rope = action.Rope(horizon_).To(device);
+  action.EmbedContext(c.context_action, c.context_action_mask, &p.action_context);
+
+  // At inference the current VAE and DINO tokens see each other but not the actions, and the
+  // actions see everything. So the prefix needs no mask among itself and the action rows need none
+  // either; only the uncached joint pass needs the mask (to keep the prefix blind to actions).
+  if (static_cache) {
+    p.cache = mot_->PrefillStatic(p.video, p.dino, /*mask=*/{});
+    p.cached = true;
+  } else {
+    MaskLayout layout;
+    layout.vae_tokens_per_frame = vae_grid.Tokens();
+    layout.dino_tokens_per_frame = dino_grid.Tokens();
+    layout.action_tokens = horizon_;
+    p.joint_mask = TriBranchAttentionMask(layout, device);
+  }
+  return p;
+}
+
+torch::Tensor ActionDenoiser::Velocity(const Prepared& p, const torch::Tensor& latents, const torch::Tensor& t) {
+  auto& action = mot_->action();
+  ExpertState state;
+  state.tokens = action.EmbedActions(latents);
+  state.rope = p.action_context.rope;
+  state.context = p.action_context.context;
+  action.EmbedTimesteps(t, &state);
+  torch::Tensor out;
+  if (p.cached) {
+    out = mot_->ForwardActionCached(p.cache, state, /*mask=*/{});
+  } else {
+    out = mot_->ForwardJoint(p.video, p.dino, state, p.joint_mask)[2];
+  }
+  return action.Head(out);
+}
+
+torch::Tensor ActionDenoiser::Denoise(const Prepared& p, const torch::Tensor& noise, const torch::Tensor& timesteps,
+                                      const torch::Tensor& deltas, DenoiseTrace* trace) {
+  auto x = noise;
+  const auto batch = noise.size(0);
+  for (int64_t i = 0; i < timesteps.size(0); ++i) {
+    auto t = timesteps[i].expand({batch});
+    auto v = Velocity(p, x, t);
+    auto next = x + v * deltas[i];
+    if (trace) {
+      trace->latents_in.push_back(x);
+      trace->velocity.push_back(v);
+      trace->latents_out.push_back(next);
+    }
+    x = next;
+  }
+  return x;
+}
+
+}  // namespace stwam

@@ -1,0 +1,59 @@
+// Flow-matching sampling of an action chunk with the Mixture-of-Transformers: the conditioning
+// (current-frame VAE/DINO tokens and the contexts) is prepared once, then N Euler steps integrate
+// the predicted velocity from noise (sigma = 1) to actions (sigma = 0).
+#pragma once
+
+#include <torch/torch.h>
+
+#include <vector>
+
+#include "model/mot/mixture_of_transformers.h"
+
+namespace stwam {
+
+// Everything a batch of queries conditions on, on the model's device and dtype.
+struct ActionConditioning {
+  torch::Tensor vae_latents;         // [B, z_dim, 1, h, w] normalised VAE latents of the current frame.
+  torch::Tensor dino_latents;        // [B, dino_dim, 1, h, w] DINO latents of the current frame.
+  torch::Tensor context_video_dino;  // [B, L, text_dim]: text tokens | proprio token.
+  torch::Tensor context_action;      // [B, L', text_dim]: text | proprio | CAIR intent tokens.
+  torch::Tensor context_mask;        // Optional bool [B, L] for the video/DINO context (true = visible).
+  torch::Tensor context_action_mask; // Optional bool [B, L'] for the action context.
+};
+
+// Per-step tensors, recorded only when asked for (parity tests, debugging).
+struct DenoiseTrace {
+  std::vector<torch::Tensor> latents_in, velocity, latents_out;
+};
+
+class ActionDenoiser {
+ public:
+  // `mot` is shared, not copied; it must outlive the denoiser. Not thread-safe.
+  ActionDenoiser(MixtureOfTransformers mot, int64_t horizon);
+
+  // The conditioning after the experts' embeddings and, with `static_cache`, the prefilled prefix.
+  struct Prepared {
+    ExpertState video, dino;   // Clean current-frame tokens (t = 0).
+    ExpertState action_context;  // Action context K/V per layer and RoPE; tokens filled per step.
+    StaticPrefixCache cache;   // Empty when the cache is off.
+    torch::Tensor joint_mask;  // Tri-branch mask over [video | dino | action] for the uncached path.
+    bool cached = false;
+  };
+
+  // Runs the token embeddings, the context projections and (if `static_cache`) the prefix prefill.
+  Prepared Prepare(const ActionConditioning& conditioning, bool static_cache);
+
+  // Predicted velocity (noise - x0) for noisy actions `latents` [B, H, A] at timesteps `t` [B].
+  torch::Tensor Velocity(const Prepared& prepared, const torch::Tensor& latents, const torch::Tensor& t);
+
+  // Integrates from `noise` [B, H, A] over `timesteps`/`deltas` ([N] tensors on the model device,
+  // model dtype): x <- x + v(x, t_i) * delta_i. No host synchronisation inside the loop.
+  torch::Tensor Denoise(const Prepared& prepared, const torch::Tensor& noise, const torch::Tensor& timesteps,
+                        const torch::Tensor& deltas, DenoiseTrace* trace = nullptr);
+
+ private:
+  MixtureOfTransformers mot_;
+  int64_t horizon_;
+};
+
+}  // namespace stwam

@@ -1,0 +1,120 @@
+#include "model/mot/layers.h"
+
+#include <torch/version.h>
+
+#include <cmath>
+
+namespace stwam {
+
+RmsNormImpl::RmsNormImpl(int64_t dim, double eps) : eps_(eps) {
+  weight_ = register_parameter("weight", torch::ones({dim}));
+}
+
+torch::Tensor RmsNormImpl::forward(const torch::Tensor& x) {
+  auto xf = x.to(torch::kFloat32);
+  auto normed = xf * torch::rsqrt(xf.pow(2).mean(-1, /*keepdim=*/true) + eps_);
+  return normed.to(x.scalar_type()) * weight_;
+}
+
+MlpImpl::MlpImpl(int64_t in_dim, int64_t hidden_dim, int64_t out_dim, Activation activation)
+    : activation_(activation) {
+  fc0_ = register_module("0", torch::nn::Linear(in_dim, hidden_dim));
+  fc2_ = register_module("2", torch::nn::Linear(hidden_dim, out_dim));
+}
+
+torch::Tensor MlpImpl::forward(const torch::Tensor& x) {
+  auto h = fc0_->forward(x);
+  h = activation_ == Activation::kGeluTanh ? torch::gelu(h, "tanh") : torch::silu(h);
+  return fc2_->forward(h);
+}
+
+TimeProjectionImpl::TimeProjectionImpl(int64_t hidden_dim, int64_t chunks) {
+  fc1_ = register_module("1", torch::nn::Linear(hidden_dim, hidden_dim * chunks));
+}
+
+torch::Tensor TimeProjectionImpl::forward(const torch::Tensor& t) { return fc1_->forward(torch::silu(t)); }
+
+AttentionProjectionsImpl::AttentionProjectionsImpl(int64_t hidden_dim, int64_t num_heads, int64_t head_dim,
+                                                   double eps) {
+  const int64_t attn_dim = num_heads * head_dim;
+  q = register_module("q", torch::nn::Linear(hidden_dim, attn_dim));
+  k = register_module("k", torch::nn::Linear(hidden_dim, attn_dim));
+  v = register_module("v", torch::nn::Linear(hidden_dim, attn_dim));
+  o = register_module("o", torch::nn::Linear(attn_dim, hidden_dim));
+  norm_q = register_module("norm_q", RmsNorm(attn_dim, eps));
+  norm_k = register_module("norm_k", RmsNorm(attn_dim, eps));
+}
+
+torch::Tensor Modulate(const torch::Tensor& x, const torch::Tensor& shift, const torch::Tensor& scale) {
+  return x * (1 + scale) + shift;
+}
+
+torch::Tensor PlainLayerNorm(const torch::Tensor& x, double eps) {
+  return torch::layer_norm(x, {x.size(-1)}, /*weight=*/{}, /*bias=*/{}, eps);
+}
+
+torch::Tensor SinusoidalEmbedding(int64_t dim, const torch::Tensor& positions) {
+  const int64_t half = dim / 2;
+  auto opts = torch::TensorOptions().dtype(torch::kFloat64).device(positions.device());
+  auto freqs = torch::pow(10000.0, -torch::arange(half, opts).div(static_cast<double>(half)));
+  auto sinusoid = torch::outer(positions.to(torch::kFloat64).reshape({-1}), freqs);
+  auto emb = torch::cat({torch::cos(sinusoid), torch::sin(sinusoid)}, 1);
+  return emb.to(positions.scalar_type());
+}
+
+namespace {
+
+// Angles pos * theta^(-2i/dim) for i < dim/2, float64 [length, dim/2].
+torch::Tensor RopeAngles(int64_t length, int64_t dim, double theta) {
+  auto f64 = torch::TensorOptions().dtype(torch::kFloat64);
+  auto exponent = torch::arange(0, dim, 2, f64).slice(0, 0, dim / 2) / static_cast<double>(dim);
+  auto inv_freq = 1.0 / torch::pow(theta, exponent);
+  return torch::outer(torch::arange(length, f64), inv_freq);
+}
+
+}  // namespace
+
+RopeTable Rope1D(int64_t length, int64_t head_dim, double theta) {
+  auto angles = RopeAngles(length, head_dim, theta);
+  return {torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32)};
+}
+
+RopeTable Rope3D(int64_t frames, int64_t height, int64_t width, int64_t head_dim, double theta) {
+  const int64_t hw_dim = head_dim / 3;
+  const int64_t f_dim = head_dim - 2 * hw_dim;
+  auto af = RopeAngles(frames, f_dim, theta).view({frames, 1, 1, -1}).expand({frames, height, width, -1});
+  auto ah = RopeAngles(height, hw_dim, theta).view({1, height, 1, -1}).expand({frames, height, width, -1});
+  auto aw = RopeAngles(width, hw_dim, theta).view({1, 1, width, -1}).expand({frames, height, width, -1});
+  auto angles = torch::cat({af, ah, aw}, -1).reshape({frames * height * width, head_dim / 2});
+  return {torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32)};
+}
+
+torch::Tensor ApplyRope(const torch::Tensor& x, const RopeTable& rope, int64_t num_heads) {
+  const auto b = x.size(0), s = x.size(1);
+  auto xf = x.to(torch::kFloat32).view({b, s, num_heads, -1, 2});
+  auto even = xf.select(-1, 0), odd = xf.select(-1, 1);
+  auto cos = rope.cos.view({1, s, 1, -1}), sin = rope.sin.view({1, s, 1, -1});
+  auto out = torch::stack({even * cos - odd * sin, even * sin + odd * cos}, -1);
+  return out.view({b, s, -1}).to(x.scalar_type());
+}
+
+torch::Tensor MultiHeadAttention(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v,
+                                 int64_t num_heads, const torch::Tensor& mask) {
+  const auto b = q.size(0), sq = q.size(1), sk = k.size(1);
+  const auto head_dim = q.size(2) / num_heads;
+  auto qh = q.view({b, sq, num_heads, head_dim}).transpose(1, 2);
+  auto kh = k.view({b, sk, num_heads, head_dim}).transpose(1, 2);
+  auto vh = v.view({b, sk, num_heads, head_dim}).transpose(1, 2);
+  torch::Tensor m;
+  if (mask.defined()) m = mask.dim() == 3 ? mask.unsqueeze(1) : mask;
+#if TORCH_VERSION_MAJOR >= 2
+  auto out = at::scaled_dot_product_attention(qh, kh, vh, m.defined() ? c10::optional<at::Tensor>(m) : c10::nullopt);
+#else
+  auto scores = torch::matmul(qh, kh.transpose(-2, -1)) * (1.0 / std::sqrt(static_cast<double>(head_dim)));
+  if (m.defined()) scores = scores.masked_fill(m.logical_not(), -std::numeric_limits<float>::infinity());
+  auto out = torch::matmul(torch::softmax(scores, -1), vh);
+#endif
+  return out.transpose(1, 2).reshape({b, sq, num_heads * head_dim});
+}
+
+}  // namespace stwam

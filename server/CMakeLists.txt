@@ -1,0 +1,38 @@
+# The policy server. `stwam_server_core` is torch-free (sessions, batching, decoding, metrics, the
+# gRPC service); `stwam_server_policy` is the one LibTorch translation unit that adapts
+# stwam::Policy to the ModelWorker interface.
+add_library(stwam_server_core STATIC
+  auth.cc
+  batch_policy.cc
+  dynamic_batcher.cc
+  frame_history.cc
+  image_decoder.cc
+  logging.cc
+  metrics.cc
+  model_worker.cc
+  observation.cc
+  policy_service.cc
+  session_store.cc)
+target_include_directories(stwam_server_core PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(stwam_server_core
+  PUBLIC stwam_proto gRPC::grpc++ absl::status absl::statusor prometheus-cpp::core spdlog::spdlog
+  PRIVATE opencv_core opencv_imgcodecs)
+stwam_set_warnings(stwam_server_core)
+
+# The model-backed worker and the server binary need stwam::Policy (STWAM_BUILD_MODEL).
+if(TARGET stwam_model)
+  add_library(stwam_server_policy STATIC policy_runner.cc)
+  target_link_libraries(stwam_server_policy PRIVATE stwam_model absl::statusor)
+  target_precompile_headers(stwam_server_policy REUSE_FROM stwam_model)
+  stwam_set_warnings(stwam_server_policy)
+
+  add_executable(stwam-server server_main.cc)
+  target_link_libraries(stwam-server PRIVATE stwam_server_core stwam_server_policy stwam_model gRPC::grpc++_reflection
+                        prometheus-cpp::pull absl::flags absl::flags_parse absl::flags_usage absl::strings)
+  stwam_set_warnings(stwam-server)
+endif()
+
+add_executable(stwam-loadgen tools/loadgen.cc)
+target_link_libraries(stwam-loadgen PRIVATE stwam_proto gRPC::grpc++ absl::flags absl::flags_parse absl::flags_usage
+                      nlohmann_json::nlohmann_json opencv_core opencv_imgcodecs)
+stwam_set_warnings(stwam-loadgen)

@@ -1,0 +1,70 @@
+// The model as the server sees it: plain buffers in and out, no torch types. One implementation
+// wraps stwam::Policy (policy_runner.cc, the only server file that includes LibTorch); unit tests
+// use small doubles.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "model/config.h"
+#include "server/frame_history.h"
+
+namespace stwam {
+struct TextContext;
+}
+
+namespace stwam::server {
+
+// Wall time per stage of one model call, in milliseconds.
+struct InferenceTimings {
+  double vae_ms = 0, dino_ms = 0, vlm_ms = 0, cair_ms = 0, prefill_ms = 0, denoise_ms = 0, total_ms = 0;
+};
+
+// One query of a batch. Pointers stay valid for the duration of the call.
+struct QueryInput {
+  const std::vector<float>* image = nullptr;  // [3, H, W] composite in [-1, 1], row-major.
+  const std::vector<float>* state = nullptr;  // [state_dim], raw.
+  // One latent per history offset, oldest first; nullptr = use the current frame for that slot.
+  std::vector<std::shared_ptr<const Latent>> history;
+  std::shared_ptr<const TextContext> text;
+  uint64_t noise_seed = 0;
+};
+
+struct QueryOutput {
+  std::vector<float> actions;             // [horizon, action_dim], row-major, un-normalized.
+  std::shared_ptr<const Latent> current;  // The current frame's DINO latent, kept as history.
+};
+
+struct BatchOutput {
+  std::vector<QueryOutput> outputs;  // One per query, in order.
+  InferenceTimings timings;
+};
+
+class ModelWorker {
+ public:
+  virtual ~ModelWorker() = default;
+
+  virtual const ModelConfig& config() const = 0;
+  // E.g. "cpu float32", for logs and PolicyInfo.
+  virtual std::string device() const = 0;
+  virtual std::string dtype() const = 0;
+
+  // Encodes an instruction. Thread-safe; INVALID_ARGUMENT for unusable text, INTERNAL otherwise.
+  virtual absl::StatusOr<std::shared_ptr<const TextContext>> EncodeInstruction(const std::string& instruction) = 0;
+
+  // DINO latents of history frames, one per image. Called from one worker thread at a time.
+  virtual absl::StatusOr<std::vector<std::shared_ptr<const Latent>>> EncodeFrames(
+      const std::vector<const std::vector<float>*>& images) = 0;
+
+  // Runs a batch of independent queries. Called from one worker thread at a time.
+  virtual absl::StatusOr<BatchOutput> Act(const std::vector<QueryInput>& batch) = 0;
+};
+
+// Runs dummy queries at batch sizes 1 and `max_batch_size` (and a history encode) so the first real
+// request does not pay for lazy initialization. Returns the first error.
+absl::Status WarmUp(ModelWorker& worker, int max_batch_size);
+
+}  // namespace stwam::server

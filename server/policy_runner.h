@@ -1,0 +1,27 @@
+// The ModelWorker backed by stwam::Policy. This header is torch-free; policy_runner.cc is the only
+// server translation unit that includes LibTorch.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "absl/status/statusor.h"
+#include "server/model_worker.h"
+
+namespace stwam::server {
+
+struct PolicyRunnerOptions {
+  std::string model_dir;  // Either a model directory (config.json, stats, weights) ...
+  std::string preset;     // ... or a preset name with random weights from `seed`.
+  uint64_t seed = 0;
+  std::string device = "cpu";     // "cpu", "cuda", "cuda:1".
+  std::string dtype = "float32";  // float32 | bfloat16 | float16 (also fp32, bf16, fp16).
+  int num_threads = 0;            // CPU intra-op threads; 0 = LibTorch default.
+};
+
+// Loads the policy. INVALID_ARGUMENT for bad options (unknown preset/device/dtype), NOT_FOUND or
+// INTERNAL when loading fails, with the loader's message.
+absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunnerOptions& options);
+
+}  // namespace stwam::server

@@ -1,0 +1,479 @@
+#include "server/policy_service.h"
+
+#include <spdlog/spdlog.h>
+
+#include <condition_variable>
+#include <deque>
+#include <future>
+#include <thread>
+#include <utility>
+
+namespace stwam::server {
+
+namespace {
+
+double MsSince(Clock::time_point t) { return std::chrono::duration<double, std::milli>(Clock::now() - t).count(); }
+
+// Session ids are bearer secrets: logs show a prefix only.
+std::string ShortId(const std::string& id) { return id.substr(0, 8); }
+
+std::optional<Clock::time_point> SteadyDeadline(const grpc::ServerContext* ctx) {
+  const auto d = ctx->deadline();
+  if (d == std::chrono::system_clock::time_point::max()) return std::nullopt;
+  const auto left = d - std::chrono::system_clock::now();
+  return Clock::now() + std::chrono::duration_cast<Clock::duration>(left);
+}
+
+void FillTimings(const QueryResult& r, double decode_ms, double server_ms, v1::Timings* t) {
+  t->set_queue_ms(r.queue_ms);
+  t->set_server_ms(server_ms);
+  t->set_decode_ms(decode_ms);
+  t->set_inference_ms(r.timings.total_ms);
+  t->set_vae_ms(r.timings.vae_ms);
+  t->set_dino_ms(r.timings.dino_ms);
+  t->set_vlm_ms(r.timings.vlm_ms);
+  t->set_cair_ms(r.timings.cair_ms);
+  t->set_prefill_ms(r.timings.prefill_ms);
+  t->set_denoise_ms(r.timings.denoise_ms);
+  t->set_batch_size(r.batch_size);
+}
+
+}  // namespace
+
+grpc::Status ToGrpcStatus(const absl::Status& status) {
+  if (status.ok()) return grpc::Status::OK;
+  return grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message()));
+}
+
+// One open StreamSession: the reading handler thread queues responses here; a writer thread
+// sends them, so a slow client never blocks a model worker.
+struct PolicyServiceImpl::StreamState {
+  std::mutex mu;
+  std::condition_variable cv;
+  std::deque<v1::StreamResponse> outbox;
+  int outstanding = 0;  // Acts queued but not answered yet.
+  bool reading_done = false;
+  bool draining = false;
+
+  void Push(v1::StreamResponse r) {
+    {
+      std::lock_guard<std::mutex> lock(mu);
+      outbox.push_back(std::move(r));
+    }
+    cv.notify_all();
+  }
+};
+
+PolicyServiceImpl::PolicyServiceImpl(ServiceOptions options, Metrics* metrics, const TokenAuthenticator* auth)
+    : options_(std::move(options)), metrics_(metrics), auth_(auth), seed_rng_(std::random_device{}()) {}
+
+PolicyServiceImpl::~PolicyServiceImpl() = default;
+
+void PolicyServiceImpl::Activate(ServiceBackend backend) {
+  backend_ = backend;
+  phase_.store(Phase::kReady, std::memory_order_release);
+}
+
+void PolicyServiceImpl::BeginDrain() {
+  phase_.store(Phase::kDraining, std::memory_order_release);
+  std::lock_guard<std::mutex> lock(streams_mu_);
+  for (StreamState* s : streams_) {
+    {
+      std::lock_guard<std::mutex> slock(s->mu);
+      s->draining = true;
+    }
+    s->cv.notify_all();
+  }
+}
+
+absl::Status PolicyServiceImpl::Admit(grpc::ServerContext* ctx) const {
+  if (auth_ && auth_->enabled()) {
+    std::optional<std::string_view> header;
+    const auto& md = ctx->client_metadata();
+    if (auto it = md.find("authorization"); it != md.end())
+      header = std::string_view(it->second.data(), it->second.size());
+    if (absl::Status st = auth_->Check(header); !st.ok()) return st;
+  }
+  switch (phase_.load(std::memory_order_acquire)) {
+    case Phase::kStarting:
+      return absl::UnavailableError("the model is still loading; retry when health is SERVING");
+    case Phase::kDraining:
+      return absl::UnavailableError("the server is shutting down");
+    case Phase::kReady:
+      return absl::OkStatus();
+  }
+  return absl::OkStatus();
+}
+
+void PolicyServiceImpl::Record(const std::string& rpc, const absl::Status& status, Clock::time_point start) {
+  const double seconds = std::chrono::duration<double>(Clock::now() - start).count();
+  if (metrics_) metrics_->ObserveRequest(rpc, status.code(), seconds);
+  if (status.ok()) {
+    SPDLOG_DEBUG("{} OK in {:.2f} ms", rpc, seconds * 1e3);
+  } else if (status.code() == absl::StatusCode::kInternal || status.code() == absl::StatusCode::kUnknown) {
+    spdlog::error("{} failed: {}", rpc, status.ToString());
+  } else {
+    spdlog::info("{} -> {}: {}", rpc, StatusCodeName(status.code()), std::string(status.message()));
+  }
+}
+
+void PolicyServiceImpl::UpdateSessionGauge() {
+  if (metrics_ && backend_.sessions) metrics_->SetSessionsActive(backend_.sessions->size());
+}
+
+uint64_t PolicyServiceImpl::RandomSeed() {
+  std::lock_guard<std::mutex> lock(seed_mu_);
+  return seed_rng_();
+}
+
+absl::StatusOr<Instruction> PolicyServiceImpl::MakeInstruction(const std::string& text) {
+  if (text.empty()) return absl::InvalidArgumentError("instruction is empty");
+  if (text.size() > options_.max_instruction_bytes) {
+    return absl::InvalidArgumentError("instruction has " + std::to_string(text.size()) + " bytes, the limit is " +
+                                      std::to_string(options_.max_instruction_bytes));
+  }
+  auto ctx = backend_.texts->Get(text);
+  if (!ctx.ok()) return ctx.status();
+  return Instruction{text, *ctx};
+}
+
+grpc::Status PolicyServiceImpl::GetPolicyInfo(grpc::ServerContext* ctx, const v1::GetPolicyInfoRequest*,
+                                              v1::PolicyInfo* resp) {
+  const auto start = Clock::now();
+  absl::Status st = Admit(ctx);
+  if (st.ok()) {
+    const ModelConfig& c = *backend_.config;
+    resp->set_api_version("stwam.v1");
+    resp->set_model_name(c.name);
+    resp->set_model_version(c.version);
+    resp->set_action_dim(c.action_dim);
+    resp->set_state_dim(c.state_dim);
+    resp->set_action_horizon(c.action_horizon);
+    for (const auto& cam : c.cameras) {
+      auto* ci = resp->add_cameras();
+      ci->set_name(cam.name);
+      ci->set_width(cam.width);
+      ci->set_height(cam.height);
+      ci->set_x(cam.x);
+      ci->set_y(cam.y);
+      ci->set_rotate_180(cam.rotate_180);
+    }
+    resp->set_control_hz(c.control_hz);
+    resp->set_replan_steps(c.replan_steps);
+    for (int o : c.history_offsets) resp->add_history_offsets(o);
+    for (auto e : {v1::RAW_RGB8, v1::JPEG, v1::PNG}) resp->add_encodings(e);
+    resp->set_composite_width(c.image_width);
+    resp->set_composite_height(c.image_height);
+    resp->set_max_batch_size(options_.max_batch_size);
+    resp->set_max_message_bytes(options_.max_message_bytes);
+    resp->set_device(options_.device);
+    resp->set_dtype(options_.dtype);
+    resp->set_max_sessions(static_cast<int32_t>(backend_.sessions->options().max_sessions));
+    resp->set_session_idle_timeout_s(std::chrono::duration<double>(backend_.sessions->options().idle_timeout).count());
+  }
+  Record("GetPolicyInfo", st, start);
+  return ToGrpcStatus(st);
+}
+
+grpc::Status PolicyServiceImpl::CreateSession(grpc::ServerContext* ctx, const v1::CreateSessionRequest* req,
+                                              v1::CreateSessionResponse* resp) {
+  const auto start = Clock::now();
+  absl::Status st = Admit(ctx);
+  if (st.ok() && req->client_name().size() > 256) {
+    st = absl::InvalidArgumentError("client_name has " + std::to_string(req->client_name().size()) +
+                                    " bytes, the limit is 256");
+  }
+  // Refuse at the limit before paying for the text encoder; Create checks again atomically.
+  if (st.ok() && backend_.sessions->size() >= backend_.sessions->options().max_sessions) {
+    st = absl::ResourceExhaustedError("session limit of " + std::to_string(backend_.sessions->options().max_sessions) +
+                                      " reached (--max_sessions); close idle sessions first");
+  }
+  if (st.ok()) {
+    auto instruction = MakeInstruction(req->instruction());
+    if (!instruction.ok()) {
+      st = instruction.status();
+    } else {
+      auto session = backend_.sessions->Create(std::move(*instruction), req->client_name());
+      if (!session.ok()) {
+        st = session.status();
+      } else {
+        resp->set_session_id((*session)->id());
+        resp->set_idle_timeout_s(std::chrono::duration<double>(backend_.sessions->options().idle_timeout).count());
+        spdlog::info("session {} created for client '{}' ({} open)", ShortId((*session)->id()), req->client_name(),
+                     backend_.sessions->size());
+      }
+    }
+  }
+  UpdateSessionGauge();
+  Record("CreateSession", st, start);
+  return ToGrpcStatus(st);
+}
+
+grpc::Status PolicyServiceImpl::ResetSession(grpc::ServerContext* ctx, const v1::ResetSessionRequest* req,
+                                             v1::ResetSessionResponse* resp) {
+  const auto start = Clock::now();
+  absl::Status st = Admit(ctx);
+  if (st.ok()) {
+    auto session = backend_.sessions->Get(req->session_id());
+    if (!session.ok()) {
+      st = session.status();
+    } else {
+      std::optional<Instruction> instruction;
+      if (req->has_instruction()) {
+        auto made = MakeInstruction(req->instruction());
+        if (!made.ok()) {
+          st = made.status();
+        } else {
+          instruction = std::move(*made);
+        }
+      }
+      if (st.ok()) resp->set_episode((*session)->Reset(std::move(instruction)));
+    }
+  }
+  Record("ResetSession", st, start);
+  return ToGrpcStatus(st);
+}
+
+grpc::Status PolicyServiceImpl::CloseSession(grpc::ServerContext* ctx, const v1::CloseSessionRequest* req,
+                                             v1::CloseSessionResponse*) {
+  const auto start = Clock::now();
+  absl::Status st = Admit(ctx);
+  if (st.ok()) st = backend_.sessions->Close(req->session_id());
+  if (st.ok()) spdlog::info("session {} closed ({} open)", ShortId(req->session_id()), backend_.sessions->size());
+  UpdateSessionGauge();
+  Record("CloseSession", st, start);
+  return ToGrpcStatus(st);
+}
+
+absl::Status PolicyServiceImpl::DoPushFrames(const v1::PushFramesRequest& req, const std::string& session_id,
+                                             v1::PushFramesResponse* resp) {
+  auto session = backend_.sessions->Get(session_id);
+  if (!session.ok()) return session.status();
+  std::vector<DecodedObservation> frames(static_cast<size_t>(req.frames_size()));
+  std::vector<int64_t> steps(frames.size());
+  for (int i = 0; i < req.frames_size(); ++i) {
+    absl::Status st = backend_.decoder->Decode(req.frames(i), /*require_state=*/false,
+                                               "frames[" + std::to_string(i) + "]", &frames[static_cast<size_t>(i)]);
+    if (!st.ok()) return st;
+    steps[static_cast<size_t>(i)] = frames[static_cast<size_t>(i)].step;
+  }
+  auto latest = (*session)->AddFrames(steps, [&](std::vector<std::shared_ptr<FrameSlot>> slots) {
+    std::vector<FrameRequest> work(slots.size());
+    for (size_t i = 0; i < slots.size(); ++i) {
+      work[i].image = std::move(frames[i].image);
+      work[i].slot = std::move(slots[i]);
+    }
+    return backend_.scheduler->EnqueueFrames(std::move(work));
+  });
+  if (!latest.ok()) return latest.status();
+  if (metrics_) metrics_->AddFrames(req.frames_size());
+  resp->set_accepted(req.frames_size());
+  resp->set_latest_step(*latest);
+  return absl::OkStatus();
+}
+
+grpc::Status PolicyServiceImpl::PushFrames(grpc::ServerContext* ctx, const v1::PushFramesRequest* req,
+                                           v1::PushFramesResponse* resp) {
+  const auto start = Clock::now();
+  absl::Status st = Admit(ctx);
+  if (st.ok()) st = DoPushFrames(*req, req->session_id(), resp);
+  Record("PushFrames", st, start);
+  return ToGrpcStatus(st);
+}
+
+absl::Status PolicyServiceImpl::StartAct(grpc::ServerContext* ctx, const v1::ActRequest& req,
+                                         const std::string& session_id, Clock::time_point start, ActDone done) {
+  auto session_or = backend_.sessions->Get(session_id);
+  if (!session_or.ok()) return session_or.status();
+  std::shared_ptr<Session> session = *session_or;
+  if (!req.has_observation()) return absl::InvalidArgumentError("observation is missing");
+  DecodedObservation obs;
+  if (absl::Status st = backend_.decoder->Decode(req.observation(), /*require_state=*/true, "observation", &obs);
+      !st.ok()) {
+    return st;
+  }
+  const double decode_ms = MsSince(start);
+  auto ticket = session->BeginAct(obs.step);
+  if (!ticket.ok()) return ticket.status();
+
+  auto q = std::make_unique<QueryRequest>();
+  q->step = obs.step;
+  q->image = std::move(obs.image);
+  q->state = std::move(obs.state);
+  q->history = ticket->history;
+  q->text = ticket->text;
+  q->noise_seed = obs.noise_seed ? *obs.noise_seed : RandomSeed();
+  q->current = ticket->current;
+  q->deadline = SteadyDeadline(ctx);
+  q->is_cancelled = [ctx] { return ctx->IsCancelled(); };
+  const uint64_t seed = q->noise_seed;
+  const int64_t step = ticket->step;
+  const uint64_t episode = ticket->episode;
+  const int horizon = backend_.config->action_horizon, action_dim = backend_.config->action_dim;
+  q->on_done = [session, seed, step, episode, horizon, action_dim, decode_ms, start,
+                done = std::move(done)](absl::StatusOr<QueryResult> result) {
+    session->EndAct();
+    if (!result.ok()) {
+      done(result.status());
+      return;
+    }
+    v1::ActionChunk chunk;
+    chunk.set_session_id(session->id());
+    chunk.set_step(step);
+    chunk.set_horizon(horizon);
+    chunk.set_action_dim(action_dim);
+    chunk.mutable_actions()->Add(result->actions.begin(), result->actions.end());
+    chunk.set_noise_seed(seed);
+    chunk.set_episode(episode);
+    chunk.mutable_history_steps()->Add(result->history_steps.begin(), result->history_steps.end());
+    FillTimings(*result, decode_ms, MsSince(start), chunk.mutable_timings());
+    done(std::move(chunk));
+  };
+  std::shared_ptr<FrameSlot> current = ticket->current;
+  if (absl::Status st = backend_.scheduler->Enqueue(std::move(q)); !st.ok()) {
+    current->SetFailed();
+    session->EndAct();
+    return st;
+  }
+  if (metrics_) metrics_->AddFrames(1);
+  return absl::OkStatus();
+}
+
+grpc::Status PolicyServiceImpl::Act(grpc::ServerContext* ctx, const v1::ActRequest* req, v1::ActionChunk* resp) {
+  const auto start = Clock::now();
+  absl::Status st = Admit(ctx);
+  if (st.ok()) {
+    // Owned by the callback so the worker thread never touches a dead promise.
+    auto promise = std::make_shared<std::promise<absl::StatusOr<v1::ActionChunk>>>();
+    auto future = promise->get_future();
+    st = StartAct(ctx, *req, req->session_id(), start,
+                  [promise](absl::StatusOr<v1::ActionChunk> r) { promise->set_value(std::move(r)); });
+    if (st.ok()) {
+      absl::StatusOr<v1::ActionChunk> chunk = future.get();
+      if (chunk.ok()) {
+        chunk->mutable_timings()->set_server_ms(MsSince(start));
+        *resp = std::move(*chunk);
+      } else {
+        st = chunk.status();
+      }
+    }
+  }
+  Record("Act", st, start);
+  return ToGrpcStatus(st);
+}
+
+grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
+                                              grpc::ServerReaderWriter<v1::StreamResponse, v1::StreamRequest>* stream) {
+  const auto stream_start = Clock::now();
+  absl::Status admit = Admit(ctx);
+  if (!admit.ok()) {
+    Record("StreamSession", admit, stream_start);
+    return ToGrpcStatus(admit);
+  }
+  StreamState state;
+  {
+    std::lock_guard<std::mutex> lock(streams_mu_);
+    state.draining = phase_.load() == Phase::kDraining;
+    streams_.insert(&state);
+  }
+  // Writer: sends queued responses; ends when reading is over (or the server drains) and every
+  // accepted query has been answered. While draining it cancels the call to unblock the reader.
+  std::thread writer([&] {
+    std::unique_lock<std::mutex> lock(state.mu);
+    for (;;) {
+      state.cv.wait(lock, [&] {
+        return !state.outbox.empty() || ((state.reading_done || state.draining) && state.outstanding == 0);
+      });
+      if (!state.outbox.empty()) {
+        v1::StreamResponse r = std::move(state.outbox.front());
+        state.outbox.pop_front();
+        lock.unlock();
+        stream->Write(r);
+        lock.lock();
+        continue;
+      }
+      if (state.draining && !state.reading_done) ctx->TryCancel();
+      return;
+    }
+  });
+
+  v1::StreamRequest req;
+  while (stream->Read(&req)) {
+    const auto start = Clock::now();
+    const uint64_t id = req.request_id();
+    auto error_response = [id](const absl::Status& st) {
+      v1::StreamResponse r;
+      r.set_request_id(id);
+      r.mutable_error()->set_code(static_cast<int32_t>(st.code()));
+      r.mutable_error()->set_message(std::string(st.message()));
+      return r;
+    };
+    absl::Status st =
+        phase_.load() == Phase::kDraining ? absl::UnavailableError("the server is shutting down") : absl::OkStatus();
+    if (req.kind_case() == v1::StreamRequest::kFrames) {
+      const std::string& sid = req.frames().session_id().empty() ? req.session_id() : req.frames().session_id();
+      v1::StreamResponse r;
+      r.set_request_id(id);
+      if (st.ok()) st = DoPushFrames(req.frames(), sid, r.mutable_frames());
+      state.Push(st.ok() ? std::move(r) : error_response(st));
+      Record("StreamSession/PushFrames", st, start);
+    } else if (req.kind_case() == v1::StreamRequest::kAct) {
+      const std::string& sid = req.act().session_id().empty() ? req.session_id() : req.act().session_id();
+      if (st.ok()) {
+        {
+          std::lock_guard<std::mutex> lock(state.mu);
+          ++state.outstanding;
+        }
+        st = StartAct(ctx, req.act(), sid, start, [this, &state, id, start](absl::StatusOr<v1::ActionChunk> chunk) {
+          v1::StreamResponse r;
+          r.set_request_id(id);
+          absl::Status result = chunk.status();
+          if (chunk.ok()) {
+            *r.mutable_chunk() = std::move(*chunk);
+          } else {
+            r.mutable_error()->set_code(static_cast<int32_t>(result.code()));
+            r.mutable_error()->set_message(std::string(result.message()));
+          }
+          Record("StreamSession/Act", result, start);
+          {
+            std::lock_guard<std::mutex> lock(state.mu);
+            state.outbox.push_back(std::move(r));
+            --state.outstanding;
+          }
+          state.cv.notify_all();
+        });
+        if (!st.ok()) {
+          std::lock_guard<std::mutex> lock(state.mu);
+          --state.outstanding;
+        }
+      }
+      if (!st.ok()) {
+        state.Push(error_response(st));
+        Record("StreamSession/Act", st, start);
+      }
+    } else {
+      st = absl::InvalidArgumentError("stream request " + std::to_string(id) + " has neither frames nor act");
+      state.Push(error_response(st));
+    }
+  }
+  {
+    std::lock_guard<std::mutex> lock(state.mu);
+    state.reading_done = true;
+  }
+  state.cv.notify_all();
+  writer.join();
+  {
+    // A query accepted just as the drain began may outlive the writer; its callback uses `state`.
+    std::unique_lock<std::mutex> lock(state.mu);
+    state.cv.wait(lock, [&] { return state.outstanding == 0; });
+  }
+  {
+    std::lock_guard<std::mutex> lock(streams_mu_);
+    streams_.erase(&state);
+  }
+  absl::Status end = ctx->IsCancelled() ? absl::CancelledError("stream cancelled") : absl::OkStatus();
+  Record("StreamSession", end, stream_start);
+  return ToGrpcStatus(end);
+}
+
+}  // namespace stwam::server

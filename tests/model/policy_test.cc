@@ -1,0 +1,197 @@
+#include "model/policy.h"
+
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include "model/io/safetensors.h"
+#include "model/normalizer.h"
+#include "test_util.h"
+
+namespace stwam {
+namespace {
+
+namespace fs = std::filesystem;
+
+// The parity fixtures' model: the tiny preset with a 16-step horizon, CAIR on, and contexts
+// supplied precomputed (no text encoder in the directory).
+std::string FixtureModelDir(const std::string& checkpoint_file) {
+  const std::string fixtures = testing::ParityDir();
+  ModelConfig c = PresetConfig("tiny");
+  c.action_horizon = 16;
+  c.replan_steps = 8;
+  c.cair.enabled = true;
+  c.text.weights = "";
+  c.checkpoint = fixtures + "/" + checkpoint_file;
+  c.dino.weights = fixtures + "/dino_encoder.timm.weights.safetensors";
+  c.vae.weights = fixtures + "/wan_vae_encoder.weights.safetensors";
+  auto dir = testing::MakeTempDir("fixture-model");
+  SaveConfigFile(c, dir + "/config.json");
+  std::ofstream(dir + "/dataset_stats.json") << ActionStateNormalizer::Identity(7, 8, "min_max").ToJson();
+  return dir;
+}
+
+PolicyQuery FixtureQuery(const TensorMap& io) {
+  PolicyQuery q;
+  q.image = io.at("input_image")[0];
+  q.state = io.at("proprio")[0];
+  q.history_dino = io.at("history_dino_latents")[0];
+  auto text = std::make_shared<TextContext>();
+  text->instruction = "pick up the black bowl";
+  text->context = io.at("context")[0];
+  q.text = text;
+  q.noise_seed = static_cast<uint64_t>(io.at("noise_seed").item<int64_t>());
+  q.vlm_hidden = io.at("qwen_hidden_states")[0];
+  q.vlm_mask = io.at("qwen_attention_mask")[0];
+  return q;
+}
+
+TEST(ParityPolicy, OfficialCheckpointGivesOfficialActions) {
+  STWAM_REQUIRE_PARITY();
+  auto io = testing::LoadFixture("stwam_action_path.io.safetensors").tensors;
+  ASSERT_LT(io.at("proprio").abs().max().item<float>(), 5.0f);  // The identity normaliser clamps at 5.
+  for (const char* file : {"stwam_action_path.ckpt.pt", "stwam_action_path.weights.safetensors"}) {
+    SCOPED_TRACE(file);
+    auto dir = FixtureModelDir(file);
+    for (bool cache : {true, false}) {
+      PolicyOptions options;
+      options.static_cache = cache;
+      auto policy = Policy::Load(dir, options);
+      auto out = policy->Act({FixtureQuery(io)});
+      ASSERT_EQ(out.actions.sizes(), (std::vector<int64_t>{1, 16, 7}));
+      EXPECT_TRUE(testing::AllClose(out.actions[0], io.at(cache ? "action" : "action_uncached"), 1e-4, 1e-4));
+      EXPECT_TRUE(testing::AllClose(out.current_dino.unsqueeze(2), io.at("first_frame_dino_latents"), 1e-4, 1e-4));
+    }
+    fs::remove_all(dir);
+  }
+}
+
+PolicyQuery RandomQuery(Policy& policy, const std::shared_ptr<const TextContext>& text, uint64_t seed) {
+  const auto& c = policy.config();
+  torch::manual_seed(seed);
+  PolicyQuery q;
+  q.image = torch::rand({3, c.image_height, c.image_width}) * 2 - 1;
+  q.state = torch::randn({c.state_dim});
+  q.history_dino = torch::randn({c.dino.embed_dim, c.HistoryFrames(), c.DinoGridHeight(), c.DinoGridWidth()});
+  q.text = text;
+  q.noise_seed = seed;
+  return q;
+}
+
+TEST(Policy, BatchedEqualsOneByOneAndSeedsAreDeterministic) {
+  auto policy = Policy::FromConfig(PresetConfig("tiny"), 42);
+  auto a = policy->EncodeInstruction("open the drawer");
+  auto b = policy->EncodeInstruction("push the cube to the green target");
+  std::vector<PolicyQuery> batch = {RandomQuery(*policy, a, 1), RandomQuery(*policy, b, 2),
+                                    RandomQuery(*policy, a, 3)};
+  auto batched = policy->Act(batch);
+  ASSERT_EQ(batched.actions.sizes(), (std::vector<int64_t>{3, 32, 7}));
+  for (size_t i = 0; i < batch.size(); ++i) {
+    auto single = policy->Act({batch[i]});
+    EXPECT_TRUE(testing::AllClose(batched.actions[i], single.actions[0], 1e-5, 1e-5)) << "query " << i;
+  }
+  EXPECT_GT((batched.actions[0] - batched.actions[2]).abs().max().item<float>(), 1e-4);
+  auto again = policy->Act({batch[0]});
+  EXPECT_TRUE(torch::equal(again.actions[0], policy->Act({batch[0]}).actions[0]));
+  auto other_seed = batch[0];
+  other_seed.noise_seed = 99;
+  EXPECT_GT((policy->Act({other_seed}).actions[0] - again.actions[0]).abs().max().item<float>(), 1e-4);
+}
+
+TEST(Policy, SavedDirectoryLoadsBackToTheSameModel) {
+  for (const char* checkpoint : {"model.safetensors", "model.pt"}) {
+    SCOPED_TRACE(checkpoint);
+    ModelConfig config = PresetConfig("tiny");
+    config.checkpoint = checkpoint;
+    auto policy = Policy::FromConfig(config, 7);
+    auto dir = testing::MakeTempDir("saved-model");
+    policy->Save(dir);
+    auto loaded = Policy::Load(dir);
+    auto text = policy->EncodeInstruction("stack the blocks");
+    auto text2 = loaded->EncodeInstruction("stack the blocks");
+    EXPECT_TRUE(torch::equal(text->context, text2->context));
+    auto q = RandomQuery(*policy, text, 5);
+    auto q2 = q;
+    q2.text = text2;
+    EXPECT_TRUE(testing::AllClose(loaded->Act({q2}).actions, policy->Act({q}).actions, 1e-6, 1e-6));
+    fs::remove_all(dir);
+  }
+}
+
+TEST(Policy, BadCheckpointsAreNamedErrors) {
+  auto policy = Policy::FromConfig(PresetConfig("tiny"), 1);
+  auto dir = testing::MakeTempDir("bad-model");
+  policy->Save(dir);
+  const std::string ckpt = dir + "/model.safetensors";
+  auto tensors = ReadSafetensors(ckpt).tensors;
+
+  auto missing = tensors;
+  missing.erase("mot.mixtures.action.head.weight");
+  WriteSafetensors(ckpt, missing);
+  try {
+    Policy::Load(dir);
+    FAIL() << "expected WeightError";
+  } catch (const WeightError& e) {
+    EXPECT_NE(std::string(e.what()).find("mixtures.action.head.weight"), std::string::npos) << e.what();
+  }
+
+  auto wrong = tensors;
+  wrong["proprio_encoder.weight"] = torch::zeros({40, 9});
+  WriteSafetensors(ckpt, wrong);
+  try {
+    Policy::Load(dir);
+    FAIL() << "expected WeightError";
+  } catch (const WeightError& e) {
+    EXPECT_NE(std::string(e.what()).find("proprio_encoder.weight: file [40,9], model [40,8]"), std::string::npos)
+        << e.what();
+  }
+
+  WriteSafetensors(ckpt, tensors);
+  std::string bytes;
+  {
+    std::ifstream in(ckpt, std::ios::binary);
+    bytes.assign(std::istreambuf_iterator<char>(in), {});
+  }
+  std::ofstream(ckpt, std::ios::binary | std::ios::trunc).write(bytes.data(), bytes.size() / 2);
+  EXPECT_THROW(Policy::Load(dir), WeightError);
+  fs::remove_all(dir);
+}
+
+TEST(Policy, MalformedQueriesNameTheQueryAndField) {
+  auto policy = Policy::FromConfig(PresetConfig("tiny"), 1);
+  auto text = policy->EncodeInstruction("lift the cube");
+  auto good = RandomQuery(*policy, text, 1);
+  auto bad_image = good;
+  bad_image.image = torch::zeros({3, 32, 32});
+  try {
+    policy->Act({good, bad_image});
+    FAIL() << "expected invalid_argument";
+  } catch (const std::invalid_argument& e) {
+    EXPECT_NE(std::string(e.what()).find("query 1: image"), std::string::npos) << e.what();
+  }
+  auto nan_state = good;
+  nan_state.state = good.state.clone();
+  nan_state.state[2] = std::numeric_limits<float>::quiet_NaN();
+  EXPECT_THROW(policy->Act({nan_state}), std::invalid_argument);
+  auto short_state = good;
+  short_state.state = torch::zeros({3});
+  EXPECT_THROW(policy->Act({short_state}), std::invalid_argument);
+  EXPECT_THROW(policy->Act({}), std::invalid_argument);
+  auto no_text = good;
+  no_text.text = nullptr;
+  EXPECT_THROW(policy->Act({no_text}), std::invalid_argument);
+}
+
+TEST(Policy, HistoryFramesMatchTheCurrentFrameEncoding) {
+  auto policy = Policy::FromConfig(PresetConfig("tiny"), 3);
+  auto text = policy->EncodeInstruction("pick");
+  auto q = RandomQuery(*policy, text, 4);
+  auto out = policy->Act({q});
+  auto history = policy->EncodeHistoryFrames(q.image.unsqueeze(0));
+  EXPECT_TRUE(testing::AllClose(history, out.current_dino, 1e-5, 1e-5));
+  EXPECT_THROW(policy->EncodeHistoryFrames(torch::zeros({1, 3, 8, 8})), std::invalid_argument);
+}
+
+}  // namespace
+}  // namespace stwam
