@@ -13,12 +13,12 @@ namespace stwam {
 
 // Everything a batch of queries conditions on, on the model's device and dtype.
 struct ActionConditioning {
-  torch::Tensor vae_latents;         // [B, z_dim, 1, h, w] normalised VAE latents of the current frame.
-  torch::Tensor dino_latents;        // [B, dino_dim, 1, h, w] DINO latents of the current frame.
-  torch::Tensor context_video_dino;  // [B, L, text_dim]: text tokens | proprio token.
-  torch::Tensor context_action;      // [B, L', text_dim]: text | proprio | CAIR intent tokens.
-  torch::Tensor context_mask;        // Optional bool [B, L] for the video/DINO context (true = visible).
-  torch::Tensor context_action_mask; // Optional bool [B, L'] for the action context.
+  torch::Tensor vae_latents;          // [B, z_dim, 1, h, w] normalised VAE latents of the current frame.
+  torch::Tensor dino_latents;         // [B, dino_dim, 1, h, w] DINO latents of the current frame.
+  torch::Tensor context_video_dino;   // [B, L, text_dim]: text tokens | proprio token.
+  torch::Tensor context_action;       // [B, L', text_dim]: text | proprio | CAIR intent tokens.
+  torch::Tensor context_mask;         // Optional bool [B, L] for the video/DINO context (true = visible).
+  torch::Tensor context_action_mask;  // Optional bool [B, L'] for the action context.
 };
 
 // Per-step tensors, recorded only when asked for (parity tests, debugging).
@@ -33,10 +33,10 @@ class ActionDenoiser {
 
   // The conditioning after the experts' embeddings and, with `static_cache`, the prefilled prefix.
   struct Prepared {
-    ExpertState video, dino;   // Clean current-frame tokens (t = 0).
+    ExpertState video, dino;     // Clean current-frame tokens (t = 0).
     ExpertState action_context;  // Action context K/V per layer and RoPE; tokens filled per step.
-    StaticPrefixCache cache;   // Empty when the cache is off.
-    torch::Tensor joint_mask;  // Tri-branch mask over [video | dino | action] for the uncached path.
+    StaticPrefixCache cache;     // Empty when the cache is off.
+    torch::Tensor joint_mask;    // Tri-branch mask over [video | dino | action] for the uncached path.
     bool cached = false;
   };
 

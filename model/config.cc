@@ -74,7 +74,8 @@ ModelConfig PaperRobotwin() {
   c.image_height = 384;
   c.image_width = 320;
   // Head camera on top, the two wrist cameras side by side below it.
-  c.cameras = {{"head", 320, 256, 0, 0, false}, {"left_wrist", 160, 128, 0, 256, false},
+  c.cameras = {{"head", 320, 256, 0, 0, false},
+               {"left_wrist", 160, 128, 0, 256, false},
                {"right_wrist", 160, 128, 160, 256, false}};
   c.action_dim = c.state_dim = 14;
   c.mot.action.in_dim = c.mot.action.out_dim = 14;
@@ -166,7 +167,8 @@ void ModelConfig::Validate() const {
   Require(dino.patch_size == 16, "dino.patch_size must be 16 (the DINO grid must match the VAE latent grid)");
   Require(VaeGridHeight() % mot.video.patch_size[1] == 0 && VaeGridWidth() % mot.video.patch_size[2] == 0,
           "the VAE latent grid must be divisible by mot.video.patch_size");
-  Require(action_dim > 0 && state_dim > 0 && action_horizon > 0, "action_dim, state_dim and action_horizon must be > 0");
+  Require(action_dim > 0 && state_dim > 0 && action_horizon > 0,
+          "action_dim, state_dim and action_horizon must be > 0");
   Require(mot.action.in_dim == action_dim && mot.action.out_dim == action_dim,
           "mot.action.in_dim/out_dim must equal action_dim");
   Require(mot.video.in_dim == vae.z_dim, "mot.video.in_dim must equal vae.z_dim");

@@ -13,17 +13,17 @@ namespace stwam {
 struct ExpertConfig {
   int hidden_dim = 1024;
   int ffn_dim = 4096;
-  int in_dim = 0;                           // Latent channels (video 48, DINO 384) or action dim.
-  int out_dim = 0;                          // Per-token output channels before unpatchify.
-  std::array<int, 3> patch_size{1, 1, 1};   // (t, h, w); video uses (1, 2, 2).
+  int in_dim = 0;                          // Latent channels (video 48, DINO 384) or action dim.
+  int out_dim = 0;                         // Per-token output channels before unpatchify.
+  std::array<int, 3> patch_size{1, 1, 1};  // (t, h, w); video uses (1, 2, 2).
 };
 
 struct MoTConfig {
   int num_layers = 30;
   int num_heads = 24;
   int head_dim = 128;
-  int freq_dim = 256;     // Sinusoidal timestep embedding width.
-  int text_dim = 4096;    // Context token width (umT5 output, proprio token, CAIR tokens).
+  int freq_dim = 256;   // Sinusoidal timestep embedding width.
+  int text_dim = 4096;  // Context token width (umT5 output, proprio token, CAIR tokens).
   double eps = 1e-6;
   double rope_theta = 10000.0;
   ExpertConfig video{3072, 14336, 48, 48, {1, 2, 2}};

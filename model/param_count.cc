@@ -14,13 +14,13 @@ int64_t ExpertParameterCount(const ExpertConfig& e, const MoTConfig& mot, bool m
   const int64_t h = e.hidden_dim, a = int64_t{mot.num_heads} * mot.head_dim, f = e.ffn_dim;
   const int64_t patch = int64_t{e.patch_size[0]} * e.patch_size[1] * e.patch_size[2];
   int64_t n = 0;
-  n += Linear(mot.text_dim, h) + Linear(h, h);  // text_embedding
-  n += Linear(mot.freq_dim, h) + Linear(h, h);  // time_embedding
-  n += Linear(h, 6 * h);                        // time_projection
+  n += Linear(mot.text_dim, h) + Linear(h, h);                        // text_embedding
+  n += Linear(mot.freq_dim, h) + Linear(h, h);                        // time_embedding
+  n += Linear(h, 6 * h);                                              // time_projection
   const int64_t attention = 3 * Linear(h, a) + Linear(a, h) + 2 * a;  // q, k, v, o, norm_q, norm_k
   const int64_t block = 2 * attention + 2 * h /*norm3*/ + Linear(h, f) + Linear(f, h) + 6 * h /*modulation*/;
   n += block * mot.num_layers;
-  n += Linear(e.in_dim * patch, h);  // patch embedding / input projection / action encoder
+  n += Linear(e.in_dim * patch, h);   // patch embedding / input projection / action encoder
   n += Linear(h, e.out_dim * patch);  // head
   if (modulated_head) n += 2 * h;
   return n;

@@ -146,7 +146,9 @@ class StwamPolicy final : public Policy {
     }
     LoadStrict(*mot_, SubMap(tensors, "mot."), checkpoint, {}, "mot.");
     LoadStrict(*proprio_encoder_, SubMap(tensors, "proprio_encoder."), checkpoint, {}, "proprio_encoder.");
-    if (cair_) LoadCairWeights(*cair_, SubMap(tensors, "semantic_history_encoder."), checkpoint + " (semantic_history_encoder.*)");
+    if (cair_)
+      LoadCairWeights(*cair_, SubMap(tensors, "semantic_history_encoder."),
+                      checkpoint + " (semantic_history_encoder.*)");
 
     const std::string dino_path = Resolve(dir, config_.dino.weights);
     LoadDinoWeights(*dino_, ReadSafetensors(dino_path).tensors, dino_path);
@@ -331,10 +333,10 @@ class StwamPolicy final : public Policy {
       const auto& h = q.history_dino;
       if (h.dim() != 4 || h.size(0) != config_.dino.embed_dim || h.size(1) != config_.HistoryFrames() ||
           h.size(2) != config_.DinoGridHeight() || h.size(3) != config_.DinoGridWidth()) {
-        throw std::invalid_argument(QueryError(
-            i, "history_dino must be [" + std::to_string(config_.dino.embed_dim) + ", " +
-                   std::to_string(config_.HistoryFrames()) + ", " + std::to_string(config_.DinoGridHeight()) + ", " +
-                   std::to_string(config_.DinoGridWidth()) + "], got " + Shape(h)));
+        throw std::invalid_argument(QueryError(i, "history_dino must be [" + std::to_string(config_.dino.embed_dim) +
+                                                      ", " + std::to_string(config_.HistoryFrames()) + ", " +
+                                                      std::to_string(config_.DinoGridHeight()) + ", " +
+                                                      std::to_string(config_.DinoGridWidth()) + "], got " + Shape(h)));
       }
     }
     if (q.vlm_hidden.defined() &&

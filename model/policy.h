@@ -29,10 +29,10 @@ struct TextContext {
 
 // One independent query. Tensors may live on any device; the policy moves them.
 struct PolicyQuery {
-  torch::Tensor image;         // [3, H, W] float in [-1, 1], the composite camera layout of the config.
-  torch::Tensor state;         // [state_dim] raw robot state (normalized inside with the dataset stats).
-  torch::Tensor history_dino;  // [dino_dim, history_frames, h, w] DINO latents at the history offsets
-                               // (oldest first); undefined = use the current frame for every slot.
+  torch::Tensor image;                      // [3, H, W] float in [-1, 1], the composite camera layout of the config.
+  torch::Tensor state;                      // [state_dim] raw robot state (normalized inside with the dataset stats).
+  torch::Tensor history_dino;               // [dino_dim, history_frames, h, w] DINO latents at the history offsets
+                                            // (oldest first); undefined = use the current frame for every slot.
   std::shared_ptr<const TextContext> text;  // From Policy::EncodeInstruction; required.
   std::optional<uint64_t> noise_seed;       // Same seed + inputs = same chunk, batched or not.
   // Vision-language hidden states for CAIR ([L, vlm_dim] and bool [L], true = real token). When
@@ -64,7 +64,8 @@ class Policy {
   // A model with deterministic random weights (from `seed`), identity normalization and a
   // character-level tokenizer, for tests, benchmarks and serving before training. Throws
   // std::invalid_argument for an invalid config.
-  static std::unique_ptr<Policy> FromConfig(const ModelConfig& config, uint64_t seed, const PolicyOptions& options = {});
+  static std::unique_ptr<Policy> FromConfig(const ModelConfig& config, uint64_t seed,
+                                            const PolicyOptions& options = {});
 
   // Writes a model directory that Load reads back: config.json, dataset stats, the checkpoint
   // (official payload naming) and the frozen encoders' files. Throws std::runtime_error on I/O errors.

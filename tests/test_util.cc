@@ -34,14 +34,14 @@ std::string MakeTempDir(const std::string& tag) {
   auto b = expected.detach().to(torch::kCPU, torch::kFloat64);
   if (a.numel() == 0) return ::testing::AssertionSuccess();
   auto diff = (a - b).abs();
-  auto ratio = diff / (atol + rtol * b.abs());
   if (!torch::isfinite(a).all().item<bool>()) return ::testing::AssertionFailure() << "actual has non-finite values";
-  double worst = ratio.max().item<double>();
-  if (worst <= 1.0) return ::testing::AssertionSuccess();
-  int64_t idx = ratio.flatten().argmax().item<int64_t>();
+  auto excess = diff - (atol + rtol * b.abs());  // > 0 where the tolerance is exceeded.
+  if (excess.max().item<double>() <= 0.0) return ::testing::AssertionSuccess();
+  int64_t idx = excess.flatten().argmax().item<int64_t>();
   std::ostringstream out;
-  out << "max abs diff " << diff.max().item<double>() << " (atol " << atol << ", rtol " << rtol << "); worst at flat index "
-      << idx << ": actual " << a.flatten()[idx].item<double>() << " expected " << b.flatten()[idx].item<double>();
+  out << "max abs diff " << diff.max().item<double>() << " (atol " << atol << ", rtol " << rtol
+      << "); worst at flat index " << idx << ": actual " << a.flatten()[idx].item<double>() << " expected "
+      << b.flatten()[idx].item<double>();
   return ::testing::AssertionFailure() << out.str();
 }
 

@@ -27,8 +27,8 @@ std::string MakeTempDir(const std::string& tag);
 }  // namespace stwam::testing
 
 // Skips the current test with a clear message when the fixtures are absent (a fresh clone).
-#define STWAM_REQUIRE_PARITY()                                                                          \
-  do {                                                                                                  \
-    if (::stwam::testing::ParityDir().empty())                                                          \
+#define STWAM_REQUIRE_PARITY()                                                                               \
+  do {                                                                                                       \
+    if (::stwam::testing::ParityDir().empty())                                                               \
       GTEST_SKIP() << "parity fixtures not found (set STWAM_PARITY_DIR or place ../shared/fixtures/parity)"; \
   } while (0)

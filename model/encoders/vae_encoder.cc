@@ -475,11 +475,7 @@ torch::Tensor VaeEncoderImpl::Mu2d(const torch::Tensor& images) const {
   CheckSpatial(images, "VaeEncoder::EncodeImages");
   torch::NoGradGuard no_grad;
   const auto& w = conv1_->weight;
-#ifdef STWAM_VAE_BENCH_CONTIGUOUS
-  torch::Tensor x = Patchify2x2(images.to(w.device(), w.scalar_type()));
-#else
   torch::Tensor x = PatchifyChannelsLast(images.to(w.device(), w.scalar_type()));
-#endif
   torch::Tensor y = encoder_->Forward2d(x);
   const int64_t z = config_.z_dim;
   torch::Tensor mu = vae_detail::Conv(y, w.narrow(0, 0, z).select(2, 0), conv1_->bias.narrow(0, 0, z), {1, 1}, {0, 0});
@@ -499,11 +495,7 @@ torch::Tensor VaeEncoderImpl::Mu3d(const torch::Tensor& video) const {
   }
   torch::NoGradGuard no_grad;
   const auto& w = conv1_->weight;
-#ifdef STWAM_VAE_BENCH_CL3D
-  torch::Tensor x = Patchify2x2(video.to(w.device(), w.scalar_type())).contiguous(at::MemoryFormat::ChannelsLast3d);
-#else
   torch::Tensor x = Patchify2x2(video.to(w.device(), w.scalar_type()));
-#endif
   vae_detail::FeatureCache cache;
   std::vector<torch::Tensor> outs;
   for (int64_t start = 0; start < frames; start += (start == 0 ? 1 : temporal_factor_)) {

@@ -21,9 +21,9 @@ struct DtypeInfo {
 };
 
 constexpr DtypeInfo kDtypes[] = {
-    {"F64", torch::kFloat64, 8}, {"F32", torch::kFloat32, 4}, {"F16", torch::kFloat16, 2},
-    {"BF16", torch::kBFloat16, 2}, {"I64", torch::kInt64, 8}, {"I32", torch::kInt32, 4},
-    {"I16", torch::kInt16, 2},   {"I8", torch::kInt8, 1},     {"U8", torch::kUInt8, 1},
+    {"F64", torch::kFloat64, 8},   {"F32", torch::kFloat32, 4}, {"F16", torch::kFloat16, 2},
+    {"BF16", torch::kBFloat16, 2}, {"I64", torch::kInt64, 8},   {"I32", torch::kInt32, 4},
+    {"I16", torch::kInt16, 2},     {"I8", torch::kInt8, 1},     {"U8", torch::kUInt8, 1},
     {"BOOL", torch::kBool, 1},
 };
 
@@ -142,12 +142,14 @@ SafetensorsFile ReadSafetensors(const std::string& path) {
   }
   close(fd);
   auto mapping = std::make_shared<Mapping>(data, size);
-  return Parse(mapping->bytes(), size, path, [&](const uint8_t* p, const std::vector<int64_t>& shape, torch::ScalarType t) {
-    // from_blob needs a mutable pointer; the mapping is read-only, so tensors must not be written.
-    // Everything that loads weights copies them into module parameters.
-    auto keep = mapping;
-    return torch::from_blob(const_cast<uint8_t*>(p), shape, [keep](void*) {}, torch::TensorOptions().dtype(t));
-  });
+  return Parse(mapping->bytes(), size, path,
+               [&](const uint8_t* p, const std::vector<int64_t>& shape, torch::ScalarType t) {
+                 // from_blob needs a mutable pointer; the mapping is read-only, so tensors must not be written.
+                 // Everything that loads weights copies them into module parameters.
+                 auto keep = mapping;
+                 return torch::from_blob(
+                     const_cast<uint8_t*>(p), shape, [keep](void*) {}, torch::TensorOptions().dtype(t));
+               });
 }
 
 SafetensorsFile ParseSafetensors(const std::string& bytes, const std::string& what) {
@@ -186,7 +188,8 @@ void WriteSafetensors(const std::string& path, const TensorMap& tensors,
     for (int i = 0; i < 8; ++i) len[i] = static_cast<char>((n >> (8 * i)) & 0xff);
     out.write(len, 8);
     out.write(header_text.data(), static_cast<std::streamsize>(n));
-    for (const auto& t : payload) out.write(static_cast<const char*>(t.data_ptr()), static_cast<std::streamsize>(t.nbytes()));
+    for (const auto& t : payload)
+      out.write(static_cast<const char*>(t.data_ptr()), static_cast<std::streamsize>(t.nbytes()));
     if (!out) throw WeightError(path + ": write failed");
   }
   if (std::rename(tmp.c_str(), path.c_str()) != 0) throw WeightError(path + ": rename failed: " + std::strerror(errno));

@@ -20,7 +20,7 @@ void ExpertImpl::EmbedTimesteps(const torch::Tensor& timesteps, ExpertState* sta
   const auto dtype = time_embedding_->parameters()[0].scalar_type();
   auto flat = timesteps.to(dtype).reshape({-1});
   auto t = time_embedding_->forward(SinusoidalEmbedding(mot_.freq_dim, flat));  // [N, hidden]
-  auto t_mod = time_projection_->forward(t);                                     // [N, 6*hidden]
+  auto t_mod = time_projection_->forward(t);                                    // [N, 6*hidden]
   const int64_t hidden = expert_.hidden_dim;
   if (timesteps.dim() == 2) {
     state->t_emb = t.view({timesteps.size(0), timesteps.size(1), hidden});

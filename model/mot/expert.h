@@ -14,10 +14,10 @@ namespace stwam {
 
 // Everything an expert contributes to one joint forward pass.
 struct ExpertState {
-  torch::Tensor tokens;  // [B, S, hidden]
-  torch::Tensor t_emb;   // Timestep embedding for the head: [B, hidden] or [B, S, hidden].
-  torch::Tensor t_mod;   // Layer modulation input: [B, 6, hidden] or [B, S, 6, hidden].
-  RopeTable rope;        // [S, head_dim/2] on the tokens' device.
+  torch::Tensor tokens;                        // [B, S, hidden]
+  torch::Tensor t_emb;                         // Timestep embedding for the head: [B, hidden] or [B, S, hidden].
+  torch::Tensor t_mod;                         // Layer modulation input: [B, 6, hidden] or [B, S, 6, hidden].
+  RopeTable rope;                              // [S, head_dim/2] on the tokens' device.
   std::vector<CrossAttentionContext> context;  // Per layer.
 };
 

@@ -16,8 +16,7 @@ torch::Tensor RmsNormImpl::forward(const torch::Tensor& x) {
   return normed.to(x.scalar_type()) * weight_;
 }
 
-MlpImpl::MlpImpl(int64_t in_dim, int64_t hidden_dim, int64_t out_dim, Activation activation)
-    : activation_(activation) {
+MlpImpl::MlpImpl(int64_t in_dim, int64_t hidden_dim, int64_t out_dim, Activation activation) : activation_(activation) {
   fc0_ = register_module("0", torch::nn::Linear(in_dim, hidden_dim));
   fc2_ = register_module("2", torch::nn::Linear(hidden_dim, out_dim));
 }

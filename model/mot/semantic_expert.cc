@@ -21,8 +21,7 @@ RopeTable SemanticExpertImpl::Rope(const TokenGrid& grid) const {
   return Rope3D(grid.frames, grid.height, grid.width, mot_.head_dim, mot_.rope_theta);
 }
 
-torch::Tensor SemanticExpertImpl::Head(const torch::Tensor& tokens, const torch::Tensor& t_emb,
-                                       const TokenGrid& grid) {
+torch::Tensor SemanticExpertImpl::Head(const torch::Tensor& tokens, const torch::Tensor& t_emb, const TokenGrid& grid) {
   auto x = head_->forward(tokens, t_emb);  // [B, T*h*w, dino_dim]
   return x.transpose(1, 2).reshape({x.size(0), x.size(2), grid.frames, grid.height, grid.width});
 }

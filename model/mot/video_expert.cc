@@ -12,8 +12,8 @@ VideoExpertImpl::VideoExpertImpl(const ExpertConfig& expert, const MoTConfig& mo
   const auto& p = expert.patch_size;
   patch_embedding_ = register_module(
       "patch_embedding",
-      torch::nn::Conv3d(torch::nn::Conv3dOptions(expert.in_dim, expert.hidden_dim, {p[0], p[1], p[2]})
-                            .stride({p[0], p[1], p[2]})));
+      torch::nn::Conv3d(
+          torch::nn::Conv3dOptions(expert.in_dim, expert.hidden_dim, {p[0], p[1], p[2]}).stride({p[0], p[1], p[2]})));
   head_ = register_module("head", ModulatedHead(expert.hidden_dim, expert.out_dim * p[0] * p[1] * p[2], mot.eps));
 }
 

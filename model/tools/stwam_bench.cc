@@ -61,18 +61,30 @@ Flags ParseFlags(int argc, char** argv) {
         Usage("--" + key + " needs an integer >= " + std::to_string(min) + ", got '" + value + "'");
       }
     };
-    if (key == "preset") f.preset = value;
-    else if (key == "model_dir") f.model_dir = value;
-    else if (key == "device") f.device = value;
-    else if (key == "dtype") f.dtype = value;
-    else if (key == "batch") f.batch = as_int(1);
-    else if (key == "iters") f.iters = as_int(1);
-    else if (key == "warmup") f.warmup = as_int(0);
-    else if (key == "threads") f.threads = as_int(0);
-    else if (key == "no_static_cache") f.no_static_cache = true;
-    else if (key == "json") f.json = true;
-    else if (key == "count_params") f.count_params = true;
-    else Usage("unknown flag --" + key);
+    if (key == "preset")
+      f.preset = value;
+    else if (key == "model_dir")
+      f.model_dir = value;
+    else if (key == "device")
+      f.device = value;
+    else if (key == "dtype")
+      f.dtype = value;
+    else if (key == "batch")
+      f.batch = as_int(1);
+    else if (key == "iters")
+      f.iters = as_int(1);
+    else if (key == "warmup")
+      f.warmup = as_int(0);
+    else if (key == "threads")
+      f.threads = as_int(0);
+    else if (key == "no_static_cache")
+      f.no_static_cache = true;
+    else if (key == "json")
+      f.json = true;
+    else if (key == "count_params")
+      f.count_params = true;
+    else
+      Usage("unknown flag --" + key);
   }
   return f;
 }
@@ -101,9 +113,12 @@ Summary Summarize(std::vector<double> v) {
 
 std::string Human(int64_t n) {
   char buf[32];
-  if (n >= 1000000000) std::snprintf(buf, sizeof(buf), "%.3fB", static_cast<double>(n) / 1e9);
-  else if (n >= 1000000) std::snprintf(buf, sizeof(buf), "%.2fM", static_cast<double>(n) / 1e6);
-  else std::snprintf(buf, sizeof(buf), "%.1fK", static_cast<double>(n) / 1e3);
+  if (n >= 1000000000)
+    std::snprintf(buf, sizeof(buf), "%.3fB", static_cast<double>(n) / 1e9);
+  else if (n >= 1000000)
+    std::snprintf(buf, sizeof(buf), "%.2fM", static_cast<double>(n) / 1e6);
+  else
+    std::snprintf(buf, sizeof(buf), "%.1fK", static_cast<double>(n) / 1e3);
   return buf;
 }
 
@@ -131,9 +146,8 @@ int CountParams(const stwam::ModelConfig& config, bool json) {
 int main(int argc, char** argv) {
   Flags flags = ParseFlags(argc, argv);
   try {
-    stwam::ModelConfig config =
-        flags.model_dir.empty() ? stwam::PresetConfig(flags.preset)
-                                : stwam::LoadConfigFile(flags.model_dir + "/config.json");
+    stwam::ModelConfig config = flags.model_dir.empty() ? stwam::PresetConfig(flags.preset)
+                                                        : stwam::LoadConfigFile(flags.model_dir + "/config.json");
     if (flags.count_params) return CountParams(config, flags.json);
 
     stwam::PolicyOptions options;
@@ -141,7 +155,9 @@ int main(int argc, char** argv) {
     options.dtype = ParseDtype(flags.dtype);
     options.static_cache = !flags.no_static_cache;
     options.num_threads = flags.threads;
-    if (!flags.json) std::fprintf(stderr, "loading %s on %s (%s)...\n", config.name.c_str(), flags.device.c_str(), flags.dtype.c_str());
+    if (!flags.json)
+      std::fprintf(stderr, "loading %s on %s (%s)...\n", config.name.c_str(), flags.device.c_str(),
+                   flags.dtype.c_str());
     auto policy = flags.model_dir.empty() ? stwam::Policy::FromConfig(config, /*seed=*/0, options)
                                           : stwam::Policy::Load(flags.model_dir, options);
 
@@ -160,8 +176,8 @@ int main(int argc, char** argv) {
       auto& q = batch[i];
       q.image = torch::rand({3, config.image_height, config.image_width}) * 2 - 1;
       q.state = torch::randn({config.state_dim}) * 0.1;
-      q.history_dino = torch::randn({config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(),
-                                     config.DinoGridWidth()});
+      q.history_dino = torch::randn(
+          {config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
       q.text = text;
       q.noise_seed = i;
       if (config.cair.enabled) {  // No Qwen3-VL yet: stand-in hidden states of a typical length.
@@ -183,7 +199,8 @@ int main(int argc, char** argv) {
       stages["prefill"].push_back(t.prefill);
       stages["denoise"].push_back(t.denoise);
       stages["total"].push_back(t.total);
-      if (!flags.json) std::fprintf(stderr, "\r  iteration %d/%d: %.1f ms", it - flags.warmup + 1, flags.iters, t.total);
+      if (!flags.json)
+        std::fprintf(stderr, "\r  iteration %d/%d: %.1f ms", it - flags.warmup + 1, flags.iters, t.total);
     }
     if (!flags.json) std::fprintf(stderr, "\n");
     stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());

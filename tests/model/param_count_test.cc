@@ -43,7 +43,8 @@ TEST(ParameterCount, PaperConfigurationMatchesTheReferenceSizes) {
   EXPECT_TRUE(near(counts["action expert"], 1.02e9)) << counts["action expert"];
   EXPECT_TRUE(near(counts["CAIR"], 36.6e6)) << counts["CAIR"];
   // DINOv3 ViT-S/16: about 21.6M parameters.
-  EXPECT_TRUE(std::abs(counts["DINOv3 encoder (frozen)"] - 21.6e6) / 21.6e6 < 0.02) << counts["DINOv3 encoder (frozen)"];
+  EXPECT_TRUE(std::abs(counts["DINOv3 encoder (frozen)"] - 21.6e6) / 21.6e6 < 0.02)
+      << counts["DINOv3 encoder (frozen)"];
 }
 
 }  // namespace

@@ -188,6 +188,21 @@ TEST(VaeEncoder, ClipEncodingIsCausalAndCarriesHistory) {
   EXPECT_GT(MaxAbsDiff(changed_early.select(2, 2), base.select(2, 2)), 1e-4);
 }
 
+// bf16 runs in the weights' dtype end to end (fp16 convolutions exist on CUDA only in LibTorch).
+TEST(VaeEncoder, Bfloat16ModelTracksFloat32) {
+  VaeEncoder vae(TinyConfig());
+  Randomize(*vae, 7);
+  auto images = torch::rand({2, 3, 32, 48}) * 2 - 1;
+  auto reference = vae->EncodeImages(images);
+  vae->to(torch::kBFloat16);
+  auto latents = vae->EncodeImages(images);
+  EXPECT_EQ(latents.scalar_type(), torch::kBFloat16);
+  EXPECT_TRUE(AllClose(latents, reference, 0.05, 0.05));
+  auto clip = vae->EncodeVideo(images.unsqueeze(2));
+  EXPECT_EQ(clip.scalar_type(), torch::kBFloat16);
+  EXPECT_TRUE(AllClose(clip.squeeze(2), reference, 0.05, 0.05));
+}
+
 TEST(VaeEncoder, NormalizeUsesPublishedConstants) {
   VaeEncoder vae(TinyConfig());
   auto mu = torch::randn({2, 48, 3, 4});
