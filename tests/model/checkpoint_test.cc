@@ -501,9 +501,10 @@ TEST(Checkpoint, CyclesAndDeepNestingAreRefused) {
       "shared.pt");
   EXPECT_EQ(ToJson(shared.root).dump(), "[[1],[1]]");
   // The writer refuses a cyclic value instead of recursing forever.
-  PickleValue cyclic = PickleValue::List();
-  cyclic.Append(cyclic);
-  EXPECT_THROW(SerializeTorchCheckpoint(cyclic, "cyclic"), WeightError);  // (The cycle itself leaks.)
+  PickleValue cyclic = PickleValue::Dict();
+  cyclic.Set("self", PickleValue::List({cyclic}));
+  EXPECT_THROW(SerializeTorchCheckpoint(cyclic, "cyclic"), WeightError);
+  cyclic.Set("self", PickleValue());  // Breaks the reference cycle.
 }
 
 TEST(Checkpoint, FlattenAndNonTensorEntries) {
