@@ -222,7 +222,8 @@ int Run() {
   // One model worker per device: `--device=cuda:0,cuda:1` loads the policy once per device and
   // the batcher feeds them from one queue.
   std::vector<std::unique_ptr<ModelWorker>> workers;
-  for (const std::string& device : absl::StrSplit(sopts.device, ',', absl::SkipWhitespace())) {
+  const std::vector<std::string> devices = absl::StrSplit(sopts.device, ',', absl::SkipWhitespace());
+  for (const std::string& device : devices) {
     ropts.device = device;
     auto worker_or = CreatePolicyWorker(ropts);
     if (!worker_or.ok()) {

@@ -79,8 +79,9 @@ class CausalConvImpl : public torch::nn::Module {
  public:
   CausalConvImpl(int64_t in, int64_t out, int64_t kt, int64_t ks, int64_t causal_pad, int64_t stride_t = 1)
       : kt_(kt), ks_(ks), causal_pad_(causal_pad), stride_t_(stride_t) {
-    weight = register_parameter("weight", UniformInit({out, in, kt, ks, ks}, in * kt * ks * ks));
-    bias = register_parameter("bias", UniformInit({out}, in * kt * ks * ks));
+    weight =
+        register_parameter("weight", UniformInit({out, in, kt, ks, ks}, in * kt * ks * ks), /*requires_grad=*/false);
+    bias = register_parameter("bias", UniformInit({out}, in * kt * ks * ks), /*requires_grad=*/false);
   }
 
   // One frame preceded by kt-1 zero frames: only the kernel's last time slice meets data, so the
@@ -114,8 +115,8 @@ class CausalConvImpl : public torch::nn::Module {
 class Conv2dImpl : public torch::nn::Module {
  public:
   Conv2dImpl(int64_t in, int64_t out, int64_t k) {
-    weight = register_parameter("weight", UniformInit({out, in, k, k}, in * k * k));
-    bias = register_parameter("bias", UniformInit({out}, in * k * k));
+    weight = register_parameter("weight", UniformInit({out, in, k, k}, in * k * k), /*requires_grad=*/false);
+    bias = register_parameter("bias", UniformInit({out}, in * k * k), /*requires_grad=*/false);
   }
   Tensor weight, bias;
 };
@@ -127,7 +128,7 @@ class ChannelRmsNormImpl : public torch::nn::Module {
   ChannelRmsNormImpl(int64_t dim, int64_t trailing_ones) : scale_(std::sqrt(static_cast<double>(dim))) {
     std::vector<int64_t> shape(1 + trailing_ones, 1);
     shape[0] = dim;
-    gamma = register_parameter("gamma", torch::ones(shape));
+    gamma = register_parameter("gamma", torch::ones(shape), /*requires_grad=*/false);
   }
 
   // Works for [N, C, H, W] and [B, C, T, H, W] alike. The arithmetic runs on a channels-last
@@ -264,8 +265,10 @@ class AttentionBlockImpl : public torch::nn::Module {
     Tensor qkv = Conv(norm_->Forward(x), to_qkv_->weight, to_qkv_->bias, {1, 1}, {0, 0});
     auto parts = qkv.permute({0, 2, 3, 1}).reshape({n, h * w, 3 * c}).chunk(3, -1);
     Tensor scores = torch::matmul(parts[0], parts[1].transpose(1, 2)).mul_(1.0 / std::sqrt(static_cast<double>(dim_)));
-    // Softmax in float32 so bf16/fp16 models keep a well-conditioned normaliser.
-    Tensor probs = torch::softmax(scores, -1, torch::kFloat32).to(scores.scalar_type());
+    // Softmax at least in float32 so bf16/fp16 models keep a well-conditioned normaliser.
+    const auto dtype = scores.scalar_type();
+    const bool reduced = dtype == torch::kBFloat16 || dtype == torch::kFloat16;
+    Tensor probs = torch::softmax(scores, -1, reduced ? torch::kFloat32 : dtype).to(dtype);
     Tensor out = torch::matmul(probs, parts[2]).view({n, h, w, c}).permute({0, 3, 1, 2});
     return x + Conv(out, proj_->weight, proj_->bias, {1, 1}, {0, 0});
   }

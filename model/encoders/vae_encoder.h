@@ -20,9 +20,9 @@ class CausalConvImpl;
 }  // namespace vae_detail
 
 // Parameters are named as in Wan2.2_VAE.safetensors (`encoder.*`, `conv1.*`; no decoder), so
-// LoadVaeWeights maps the official file directly. The Encode* methods only read the parameters:
-// concurrent calls are safe, but not concurrently with loading or moving the module. They run
-// under NoGradGuard and use the dtype and device of the weights (inputs are converted to them).
+// LoadVaeWeights maps the official file directly; they are frozen (requires_grad false). The Encode* methods only read
+// the parameters: concurrent calls are safe, but not concurrently with loading or moving the module. They run under
+// NoGradGuard and use the dtype and device of the weights (inputs are converted to them).
 class VaeEncoderImpl : public torch::nn::Module {
  public:
   // Throws std::invalid_argument naming the field if `config` is unusable (z_dim must be 48:

@@ -1265,7 +1265,7 @@ class Pickler {
 
     // Views of one storage share one record, like torch.save; the key is the storage's identity.
     std::string key;
-    const void* data = storage.data();
+    const void* data = storage.data();  // Read only; LibTorch 2.x returns const void* here.
     auto found = data ? storage_keys_.find(data) : storage_keys_.end();
     if (found != storage_keys_.end()) {
       if (found->second.dtype != t.scalar_type() || found->second.numel != numel)
@@ -1276,7 +1276,7 @@ class Pickler {
       if (data) storage_keys_.emplace(data, StorageKey{key, t.scalar_type(), numel});
       torch::Tensor flat = numel == 0 ? torch::empty({0}, torch::TensorOptions().dtype(t.scalar_type()))
                                       : torch::from_blob(
-                                            storage.data(), {numel}, [storage](void*) {},
+                                            const_cast<void*>(data), {numel}, [storage](void*) {},
                                             torch::TensorOptions().dtype(t.scalar_type()).device(t.device()));
       storages_.push_back({key, flat.cpu().contiguous()});
     }
