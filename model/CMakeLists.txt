@@ -3,7 +3,8 @@ file(GLOB STWAM_MODEL_SOURCES CONFIGURE_DEPENDS
   ${CMAKE_CURRENT_SOURCE_DIR}/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/io/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/encoders/*.cc
-  ${CMAKE_CURRENT_SOURCE_DIR}/mot/*.cc)
+  ${CMAKE_CURRENT_SOURCE_DIR}/mot/*.cc
+  ${CMAKE_CURRENT_SOURCE_DIR}/training/*.cc)
 
 add_library(stwam_model ${STWAM_MODEL_SOURCES})
 target_include_directories(stwam_model PUBLIC ${PROJECT_SOURCE_DIR})
@@ -22,3 +23,12 @@ foreach(tool_src ${STWAM_MODEL_TOOLS})
   target_precompile_headers(${tool_bin} REUSE_FROM stwam_model)
   stwam_set_warnings(${tool_bin})
 endforeach()
+
+# stwam-train draws its loss curve with OpenCV when it is available (it is on Debian; a model-only
+# CUDA build may lack it and then writes losses.csv only).
+find_package(OpenCV QUIET COMPONENTS core imgproc imgcodecs)
+if(OpenCV_FOUND)
+  target_link_libraries(stwam-train PRIVATE opencv_core opencv_imgproc opencv_imgcodecs)
+  target_include_directories(stwam-train SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
+  target_compile_definitions(stwam-train PRIVATE STWAM_HAVE_OPENCV)
+endif()

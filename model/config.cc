@@ -127,9 +127,12 @@ ModelConfig Demo() {
   ModelConfig c;
   c.name = "stwam-demo";
   c.preset = "demo";
-  c.image_height = 96;
-  c.image_width = 192;
-  c.cameras = SideBySide({"front", "wrist"}, 96, 96, false);
+  // Two 64x64 cameras: small enough that the MuJoCo client renders, the server answers and the
+  // trainer trains at interactive rates on a 2-core CPU.
+  c.image_height = 64;
+  c.image_width = 128;
+  c.cameras = SideBySide({"front", "wrist"}, 64, 64, false);
+  c.replan_steps = 8;
   c.action_dim = 7;
   c.state_dim = 8;
   c.mot.num_layers = 4;
@@ -149,7 +152,10 @@ ModelConfig Demo() {
   c.text.ffn_dim = 256;
   c.text.num_heads = 4;
   c.text.num_layers = 2;
-  c.text.max_length = 32;
+  // The bundled model reads the bare instruction, character by character (no umT5 vocabulary to
+  // ship): the official prompt template alone would fill the token budget.
+  c.text.max_length = 64;
+  c.text.prompt_template = "{task}";
   c.cair.enabled = false;  // Until a small vision-language encoder is bundled.
   c.cair.vlm_dim = 128;
   c.cair.resampler_dim = 128;

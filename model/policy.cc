@@ -5,80 +5,19 @@
 #include <torch/cuda.h>
 
 #include <chrono>
-#include <filesystem>
-#include <fstream>
 #include <sstream>
 #include <stdexcept>
 
 #include "model/action_denoiser.h"
-#include "model/cair.h"
-#include "model/encoders/character_vocabulary.h"
-#include "model/encoders/dino_encoder.h"
-#include "model/encoders/text_pipeline.h"
-#include "model/encoders/vae_encoder.h"
 #include "model/flow_scheduler.h"
-#include "model/io/checkpoint.h"
-#include "model/io/safetensors.h"
-#include "model/normalizer.h"
+#include "model/stwam_model.h"
 #include "model/vision_language.h"
 
 namespace stwam {
 
 namespace {
 
-namespace fs = std::filesystem;
 using Clock = std::chrono::steady_clock;
-
-std::string Resolve(const std::string& dir, const std::string& file) {
-  if (file.empty() || fs::path(file).is_absolute()) return file;
-  return (fs::path(dir) / file).string();
-}
-
-bool EndsWith(const std::string& s, const std::string& suffix) {
-  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
-}
-
-std::string ReadFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw std::runtime_error("cannot open " + path);
-  std::stringstream buffer;
-  buffer << in.rdbuf();
-  return buffer.str();
-}
-
-void WriteFile(const std::string& path, const std::string& bytes) {
-  std::ofstream out(path, std::ios::binary | std::ios::trunc);
-  out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
-  if (!out) throw std::runtime_error("cannot write " + path);
-}
-
-// The official checkpoint (torch.save zip, `.pt`/`.pth`/`.ckpt`) or its safetensors flattening.
-TensorMap ReadCheckpointTensors(const std::string& path) {
-  if (EndsWith(path, ".safetensors")) return ReadSafetensors(path).tensors;
-  return FlattenStateDicts(ReadTorchCheckpoint(path));
-}
-
-// Deterministic random initialisation for models that have not been trained: matrices get
-// N(0, 1/fan_in), norm scales 1, biases 0, and the remaining free parameters (tokens, modulation
-// tables, layer scales) small noise. Enough for well-conditioned activations at any size.
-void InitRandom(torch::nn::Module& module) {
-  torch::NoGradGuard no_grad;
-  for (auto& item : module.named_parameters(/*recurse=*/true)) {
-    const std::string& name = item.key();
-    auto& p = item.value();
-    const std::string leaf = name.substr(name.rfind('.') + 1);
-    if (leaf == "bias" || leaf == "in_proj_bias") {
-      p.zero_();
-    } else if ((leaf == "weight" || leaf == "in_proj_weight") && p.dim() >= 2) {
-      const double fan_in = static_cast<double>(p.numel() / p.size(0));
-      p.normal_(0.0, 1.0 / std::sqrt(fan_in));
-    } else if (leaf == "weight") {
-      p.fill_(1.0);
-    } else {
-      p.normal_(0.0, 0.1);
-    }
-  }
-}
 
 void SyncDevice(const torch::Device& device) {
   if (device.is_cuda()) torch::cuda::synchronize(device.index());
@@ -98,115 +37,36 @@ std::string Shape(const torch::Tensor& t) {
 
 class StwamPolicy final : public Policy {
  public:
-  StwamPolicy(const ModelConfig& config, const PolicyOptions& options)
-      : config_(config),
+  StwamPolicy(std::unique_ptr<StwamModel> model, const PolicyOptions& options)
+      : model_(std::move(model)),
+        config_(model_->config()),
         options_(options),
-        vae_(config.vae),
-        dino_(config.dino),
-        proprio_encoder_(config.state_dim, config.mot.text_dim),
-        mot_(config.mot),
-        scheduler_(config.num_train_timesteps, config.sigma_shift) {
-    config_.Validate();
-    if (config_.cair.enabled) {
-      cair_ = CairAdapter(config_.cair, config_.dino.embed_dim, config_.mot.text_dim, config_.HistoryFrames());
-    }
+        scheduler_(config_.num_train_timesteps, config_.sigma_shift) {
+    model_->To(options_.device, options_.dtype);
+    for (auto* m : model_->AllModules()) m->eval();
+    denoiser_ = std::make_unique<ActionDenoiser>(model_->mot, config_.action_horizon);
+    schedule_ = scheduler_.Inference(config_.num_inference_steps,
+                                     torch::TensorOptions().device(options_.device).dtype(options_.dtype));
+    if (options_.num_threads > 0) torch::set_num_threads(options_.num_threads);
   }
 
-  // Random weights, identity normalisation and a character-level tokenizer.
-  void InitRandomWeights(uint64_t seed) {
-    torch::manual_seed(seed);
-    for (auto* m : Modules()) InitRandom(*m);
-    spm_model_ = CharacterLevelSentencePieceModel(config_.text.vocab_size);
-    auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model_, "character vocabulary");
-    TextEncoder encoder(config_.text);
-    InitRandom(*encoder);
-    text_ = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), StateDict(*encoder), "random init",
-                                           options_.device, options_.dtype);
-    normalizer_ = std::make_unique<ActionStateNormalizer>(
-        ActionStateNormalizer::Identity(config_.action_dim, config_.state_dim, config_.normalization));
-    Finish();
-  }
-
-  void LoadWeights(const std::string& dir) {
-    const std::string checkpoint = Resolve(dir, config_.checkpoint);
-    TensorMap tensors = ReadCheckpointTensors(checkpoint);
-    std::vector<std::string> unknown;
-    for (const auto& [name, t] : tensors) {
-      const bool known = name.rfind("mot.", 0) == 0 || name.rfind("proprio_encoder.", 0) == 0 ||
-                         (cair_ && name.rfind("semantic_history_encoder.", 0) == 0);
-      if (!known) unknown.push_back(name);
-    }
-    if (!unknown.empty()) {
-      std::string msg = checkpoint + ": unexpected keys (" + std::to_string(unknown.size()) + "):";
-      for (size_t i = 0; i < unknown.size() && i < 20; ++i) msg += "\n    " + unknown[i];
-      if (!config_.cair.enabled && tensors.count("semantic_history_encoder.out.weight")) {
-        msg += "\n  (the checkpoint has a CAIR adapter but config.json sets cair.enabled = false)";
-      }
-      throw WeightError(msg);
-    }
-    LoadStrict(*mot_, SubMap(tensors, "mot."), checkpoint, {}, "mot.");
-    LoadStrict(*proprio_encoder_, SubMap(tensors, "proprio_encoder."), checkpoint, {}, "proprio_encoder.");
-    if (cair_)
-      LoadCairWeights(*cair_, SubMap(tensors, "semantic_history_encoder."),
-                      checkpoint + " (semantic_history_encoder.*)");
-
-    const std::string dino_path = Resolve(dir, config_.dino.weights);
-    LoadDinoWeights(*dino_, ReadSafetensors(dino_path).tensors, dino_path);
-    const std::string vae_path = Resolve(dir, config_.vae.weights);
-    LoadVaeWeights(*vae_, ReadSafetensors(vae_path).tensors, vae_path);
-    if (!config_.text.weights.empty()) {
-      const std::string spm_path = Resolve(dir, config_.text.tokenizer);
-      spm_model_ = ReadFile(spm_path);
-      auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model_, spm_path);
-      const std::string text_path = Resolve(dir, config_.text.weights);
-      text_ = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), ReadSafetensors(text_path).tensors,
-                                             text_path, options_.device, options_.dtype);
-    }
-    normalizer_ = std::make_unique<ActionStateNormalizer>(ActionStateNormalizer::FromJsonFile(
-        Resolve(dir, config_.dataset_stats), config_.normalization, config_.action_dim, config_.state_dim));
-    Finish();
-  }
-
-  void Save(const std::string& dir) const override {
-    fs::create_directories(dir);
-    SaveConfigFile(config_, (fs::path(dir) / "config.json").string());
-    WriteFile(Resolve(dir, config_.dataset_stats), normalizer_->ToJson());
-    TensorMap flat;
-    for (const auto& [k, t] : StateDict(*mot_)) flat["mot." + k] = t;
-    for (const auto& [k, t] : StateDict(*proprio_encoder_)) flat["proprio_encoder." + k] = t;
-    if (cair_) {
-      for (const auto& [k, t] : StateDict(*cair_)) flat["semantic_history_encoder." + k] = t;
-    }
-    const std::string checkpoint = Resolve(dir, config_.checkpoint);
-    if (EndsWith(checkpoint, ".safetensors")) {
-      WriteSafetensors(checkpoint, flat);
-    } else {
-      nlohmann::ordered_json extra = {{"step", nullptr}, {"torch_dtype", "torch.float32"}};
-      WriteTorchCheckpoint(checkpoint, flat, extra);
-    }
-    WriteSafetensors(Resolve(dir, config_.dino.weights), StateDict(*dino_));
-    WriteSafetensors(Resolve(dir, config_.vae.weights), StateDict(*vae_));
-    if (text_) {
-      WriteSafetensors(Resolve(dir, config_.text.weights), StateDict(*text_->encoder()));
-      WriteFile(Resolve(dir, config_.text.tokenizer), spm_model_);
-    }
-  }
+  void Save(const std::string& dir) const override { model_->Save(dir); }
 
   const ModelConfig& config() const override { return config_; }
   const PolicyOptions& options() const override { return options_; }
 
   std::shared_ptr<const TextContext> EncodeInstruction(const std::string& instruction) override {
-    if (!text_) throw std::runtime_error("this model has no text encoder (config.text.weights is empty)");
+    if (!model_->text) throw std::runtime_error("this model has no text encoder (config.text.weights is empty)");
     auto ctx = std::make_shared<TextContext>();
     ctx->instruction = instruction;
-    ctx->context = text_->Encode(instruction).to(options_.device, options_.dtype);
+    ctx->context = model_->text->Encode(instruction).to(options_.device, options_.dtype);
     return ctx;
   }
 
   torch::Tensor EncodeHistoryFrames(const torch::Tensor& images) override {
     torch::NoGradGuard no_grad;
     CheckImages(images, "images");
-    return dino_->EncodeFrames(images.to(options_.device, options_.dtype)).to(torch::kCPU, torch::kFloat32);
+    return model_->dino->EncodeFrames(images.to(options_.device, options_.dtype)).to(torch::kCPU, torch::kFloat32);
   }
 
   PolicyOutput Act(const std::vector<PolicyQuery>& batch) override {
@@ -229,26 +89,25 @@ class StwamPolicy final : public Policy {
 
     auto t0 = Clock::now();
     ActionConditioning c;
-    c.vae_latents = vae_->EncodeImages(image).unsqueeze(2);
+    c.vae_latents = model_->vae->EncodeImages(image).unsqueeze(2);
     SyncDevice(device);
     auto t1 = Clock::now();
-    auto dino = dino_->EncodeFrames(image);  // [B, D, h, w]
+    auto dino = model_->dino->EncodeFrames(image);  // [B, D, h, w]
     c.dino_latents = dino.unsqueeze(2);
     SyncDevice(device);
     auto t2 = Clock::now();
     out.timings.vae = Millis(t0, t1);
     out.timings.dino = Millis(t1, t2);
 
-    auto state = normalizer_->NormalizeState(torch::stack(states).to(device)).to(options_.dtype);
-    auto proprio = proprio_encoder_->forward(state).unsqueeze(1);  // Token after the text tokens.
-    c.context_video_dino = torch::cat({torch::stack(contexts), proprio}, 1);
+    auto state = model_->normalizer->NormalizeState(torch::stack(states).to(device)).to(options_.dtype);
+    c.context_video_dino = model_->VideoDinoContext(torch::stack(contexts), state);
     c.context_action = c.context_video_dino;
-    if (cair_) {
+    if (model_->cair) {
       auto t3 = Clock::now();
       auto [vlm_hidden, vlm_mask] = VisionLanguageStates(batch, image);
       SyncDevice(device);
       auto t4 = Clock::now();
-      auto intent = cair_->Forward(vlm_hidden, vlm_mask, HistoryLatents(batch, dino));
+      auto intent = model_->cair->Forward(vlm_hidden, vlm_mask, HistoryLatents(batch, dino));
       c.context_action = torch::cat({c.context_video_dino, intent.to(options_.dtype)}, 1);
       SyncDevice(device);
       out.timings.vlm = Millis(t3, t4);
@@ -261,7 +120,7 @@ class StwamPolicy final : public Policy {
     auto t6 = Clock::now();
     auto noise = torch::cat(noises).to(model);
     auto actions = denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas);
-    out.actions = normalizer_->UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
+    out.actions = model_->normalizer->UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
     out.current_dino = dino.to(torch::kCPU, torch::kFloat32).contiguous();
     auto end = Clock::now();
     out.timings.prefill = Millis(t5, t6);
@@ -271,25 +130,6 @@ class StwamPolicy final : public Policy {
   }
 
  private:
-  std::vector<torch::nn::Module*> Modules() {
-    std::vector<torch::nn::Module*> mods = {vae_.get(), dino_.get(), proprio_encoder_.get(), mot_.get()};
-    if (cair_) mods.push_back(cair_.get());
-    return mods;
-  }
-
-  // Moves everything to the target device/dtype and precomputes the sampling schedule.
-  void Finish() {
-    for (auto* m : Modules()) {
-      m->to(options_.device, options_.dtype);
-      m->eval();
-    }
-    *normalizer_ = normalizer_->To(options_.device);
-    denoiser_ = std::make_unique<ActionDenoiser>(mot_, config_.action_horizon);
-    schedule_ = scheduler_.Inference(config_.num_inference_steps,
-                                     torch::TensorOptions().device(options_.device).dtype(options_.dtype));
-    if (options_.num_threads > 0) torch::set_num_threads(options_.num_threads);
-  }
-
   torch::Tensor InitialNoise(const std::optional<uint64_t>& seed) const {
     // Same draw as the official torch.randn((1, H, A), generator=Generator("cpu").manual_seed(seed)).
     const std::vector<int64_t> shape = {1, config_.action_horizon, config_.action_dim};
@@ -396,17 +236,10 @@ class StwamPolicy final : public Policy {
     return {out.hidden, out.mask};
   }
 
-  ModelConfig config_;
+  std::unique_ptr<StwamModel> model_;
+  const ModelConfig& config_;
   PolicyOptions options_;
-  VaeEncoder vae_;
-  DinoEncoder dino_;
-  torch::nn::Linear proprio_encoder_;
-  MixtureOfTransformers mot_;
-  CairAdapter cair_{nullptr};
   std::unique_ptr<VisionLanguageEncoder> vlm_;
-  std::unique_ptr<TextPipeline> text_;
-  std::string spm_model_;
-  std::unique_ptr<ActionStateNormalizer> normalizer_;
   FlowMatchScheduler scheduler_;
   InferenceSchedule schedule_;
   std::unique_ptr<ActionDenoiser> denoiser_;
@@ -415,17 +248,16 @@ class StwamPolicy final : public Policy {
 }  // namespace
 
 std::unique_ptr<Policy> Policy::FromConfig(const ModelConfig& config, uint64_t seed, const PolicyOptions& options) {
-  auto policy = std::make_unique<StwamPolicy>(config, options);
-  policy->InitRandomWeights(seed);
-  return policy;
+  return std::make_unique<StwamPolicy>(StwamModel::Random(config, seed), options);
 }
 
 std::unique_ptr<Policy> Policy::Load(const std::string& model_dir, const PolicyOptions& options) {
-  const std::string config_path = (fs::path(model_dir) / "config.json").string();
-  if (!fs::exists(config_path)) throw std::runtime_error(model_dir + " is not a model directory: no config.json");
-  auto policy = std::make_unique<StwamPolicy>(LoadConfigFile(config_path), options);
-  policy->LoadWeights(model_dir);
-  return policy;
+  return std::make_unique<StwamPolicy>(StwamModel::Load(model_dir), options);
+}
+
+std::unique_ptr<Policy> Policy::FromModel(std::unique_ptr<StwamModel> model, const PolicyOptions& options) {
+  if (!model) throw std::invalid_argument("Policy::FromModel needs a model");
+  return std::make_unique<StwamPolicy>(std::move(model), options);
 }
 
 }  // namespace stwam

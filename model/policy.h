@@ -14,6 +14,8 @@
 
 namespace stwam {
 
+class StwamModel;
+
 struct PolicyOptions {
   torch::Device device = torch::kCPU;
   torch::ScalarType dtype = torch::kFloat32;  // kFloat32, kBFloat16 or kFloat16.
@@ -66,6 +68,10 @@ class Policy {
   // std::invalid_argument for an invalid config.
   static std::unique_ptr<Policy> FromConfig(const ModelConfig& config, uint64_t seed,
                                             const PolicyOptions& options = {});
+
+  // Serves an already built model (e.g. one the trainer just optimised); takes ownership and moves
+  // it to options.device/dtype. Throws std::invalid_argument for a null model.
+  static std::unique_ptr<Policy> FromModel(std::unique_ptr<StwamModel> model, const PolicyOptions& options = {});
 
   // Writes a model directory that Load reads back: config.json, dataset stats, the checkpoint
   // (official payload naming) and the frozen encoders' files. Throws std::runtime_error on I/O errors.

@@ -187,6 +187,11 @@ TextPipeline TextPipeline::Load(const TextEncoderConfig& config, const std::stri
   return TextPipeline(config, std::move(tokenizer), weights.tensors, weights_path, device, dtype);
 }
 
+void TextPipeline::To(const torch::Device& device, torch::ScalarType dtype) {
+  encoder_->to(device, dtype);
+  device_ = device;
+}
+
 std::string TextPipeline::Prompt(const std::string& instruction) const {
   static const std::string kField = "{task}";
   std::string prompt;

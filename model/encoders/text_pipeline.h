@@ -46,6 +46,9 @@ class TextPipeline {
   // Batched form: [B, max_length, dim], identical per row to Encode.
   torch::Tensor EncodeBatch(const std::vector<std::string>& instructions) const;
 
+  // Moves the encoder to `device`/`dtype`. Not thread-safe with respect to Encode.
+  void To(const torch::Device& device, torch::ScalarType dtype);
+
   const SentencePieceTokenizer& tokenizer() const { return tokenizer_; }
   const TextEncoder& encoder() const { return encoder_; }
 

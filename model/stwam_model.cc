@@ -1,0 +1,217 @@
+// Model directory I/O and module ownership for ST-WAM (shared by inference and training).
+#include "model/stwam_model.h"
+
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <stdexcept>
+
+#include "model/encoders/character_vocabulary.h"
+#include "model/io/checkpoint.h"
+#include "model/io/safetensors.h"
+
+namespace stwam {
+
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string Resolve(const std::string& dir, const std::string& file) {
+  if (file.empty() || fs::path(file).is_absolute()) return file;
+  return (fs::path(dir) / file).string();
+}
+
+bool EndsWith(const std::string& s, const std::string& suffix) {
+  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
+}
+
+std::string ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw std::runtime_error("cannot open " + path);
+  std::stringstream buffer;
+  buffer << in.rdbuf();
+  return buffer.str();
+}
+
+void WriteFile(const std::string& path, const std::string& bytes) {
+  std::ofstream out(path, std::ios::binary | std::ios::trunc);
+  out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+  if (!out) throw std::runtime_error("cannot write " + path);
+}
+
+// The official checkpoint (torch.save zip, `.pt`/`.pth`/`.ckpt`) or its safetensors flattening.
+TensorMap ReadCheckpointTensors(const std::string& path) {
+  if (EndsWith(path, ".safetensors")) return ReadSafetensors(path).tensors;
+  return FlattenStateDicts(ReadTorchCheckpoint(path));
+}
+
+// Deterministic random initialisation for models that have not been trained: matrices get
+// N(0, 1/fan_in), norm scales 1, biases 0, and the remaining free parameters (tokens, modulation
+// tables, layer scales) small noise. Enough for well-conditioned activations at any size.
+void InitRandomModule(torch::nn::Module& module) {
+  torch::NoGradGuard no_grad;
+  for (auto& item : module.named_parameters(/*recurse=*/true)) {
+    const std::string& name = item.key();
+    auto& p = item.value();
+    const std::string leaf = name.substr(name.rfind('.') + 1);
+    if (leaf == "bias" || leaf == "in_proj_bias") {
+      p.zero_();
+    } else if ((leaf == "weight" || leaf == "in_proj_weight") && p.dim() >= 2) {
+      const double fan_in = static_cast<double>(p.numel() / p.size(0));
+      p.normal_(0.0, 1.0 / std::sqrt(fan_in));
+    } else if (leaf == "weight") {
+      p.fill_(1.0);
+    } else {
+      p.normal_(0.0, 0.1);
+    }
+  }
+}
+
+// Frozen encoders are never trained here: their parameters do not ask for gradients.
+void Freeze(torch::nn::Module& module) {
+  for (auto& p : module.parameters(/*recurse=*/true)) p.set_requires_grad(false);
+}
+
+}  // namespace
+
+StwamModel::StwamModel(const ModelConfig& config)
+    : vae(config.vae),
+      dino(config.dino),
+      proprio_encoder(config.state_dim, config.mot.text_dim),
+      mot(config.mot),
+      config_(config) {
+  config_.Validate();
+  if (config_.cair.enabled) {
+    cair = CairAdapter(config_.cair, config_.dino.embed_dim, config_.mot.text_dim, config_.HistoryFrames());
+  }
+  Freeze(*vae);
+  Freeze(*dino);
+}
+
+std::unique_ptr<StwamModel> StwamModel::Random(const ModelConfig& config, uint64_t seed) {
+  std::unique_ptr<StwamModel> model(new StwamModel(config));
+  model->InitRandom(seed);
+  return model;
+}
+
+std::unique_ptr<StwamModel> StwamModel::Load(const std::string& model_dir) {
+  const std::string config_path = (fs::path(model_dir) / "config.json").string();
+  if (!fs::exists(config_path)) throw std::runtime_error(model_dir + " is not a model directory: no config.json");
+  std::unique_ptr<StwamModel> model(new StwamModel(LoadConfigFile(config_path)));
+  model->LoadWeights(model_dir);
+  return model;
+}
+
+void StwamModel::InitRandom(uint64_t seed) {
+  torch::manual_seed(seed);
+  for (auto* m : AllModules()) InitRandomModule(*m);
+  spm_model = CharacterLevelSentencePieceModel(config_.text.vocab_size);
+  auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model, "character vocabulary");
+  TextEncoder encoder(config_.text);
+  InitRandomModule(*encoder);
+  text = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), StateDict(*encoder), "random init");
+  normalizer = std::make_unique<ActionStateNormalizer>(
+      ActionStateNormalizer::Identity(config_.action_dim, config_.state_dim, config_.normalization));
+}
+
+void StwamModel::LoadWeights(const std::string& dir) {
+  const std::string checkpoint = Resolve(dir, config_.checkpoint);
+  TensorMap tensors = ReadCheckpointTensors(checkpoint);
+  std::vector<std::string> unknown;
+  for (const auto& [name, t] : tensors) {
+    const bool known = name.rfind("mot.", 0) == 0 || name.rfind("proprio_encoder.", 0) == 0 ||
+                       (cair && name.rfind("semantic_history_encoder.", 0) == 0);
+    if (!known) unknown.push_back(name);
+  }
+  if (!unknown.empty()) {
+    std::string msg = checkpoint + ": unexpected keys (" + std::to_string(unknown.size()) + "):";
+    for (size_t i = 0; i < unknown.size() && i < 20; ++i) msg += "\n    " + unknown[i];
+    if (!config_.cair.enabled && tensors.count("semantic_history_encoder.out.weight")) {
+      msg += "\n  (the checkpoint has a CAIR adapter but config.json sets cair.enabled = false)";
+    }
+    throw WeightError(msg);
+  }
+  LoadStrict(*mot, SubMap(tensors, "mot."), checkpoint, {}, "mot.");
+  LoadStrict(*proprio_encoder, SubMap(tensors, "proprio_encoder."), checkpoint, {}, "proprio_encoder.");
+  if (cair) {
+    LoadCairWeights(*cair, SubMap(tensors, "semantic_history_encoder."), checkpoint + " (semantic_history_encoder.*)");
+  }
+
+  const std::string dino_path = Resolve(dir, config_.dino.weights);
+  LoadDinoWeights(*dino, ReadSafetensors(dino_path).tensors, dino_path);
+  const std::string vae_path = Resolve(dir, config_.vae.weights);
+  LoadVaeWeights(*vae, ReadSafetensors(vae_path).tensors, vae_path);
+  Freeze(*vae);
+  Freeze(*dino);
+  if (!config_.text.weights.empty()) {
+    const std::string spm_path = Resolve(dir, config_.text.tokenizer);
+    spm_model = ReadFile(spm_path);
+    auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model, spm_path);
+    const std::string text_path = Resolve(dir, config_.text.weights);
+    text = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), ReadSafetensors(text_path).tensors,
+                                          text_path);
+  }
+  normalizer = std::make_unique<ActionStateNormalizer>(ActionStateNormalizer::FromJsonFile(
+      Resolve(dir, config_.dataset_stats), config_.normalization, config_.action_dim, config_.state_dim));
+}
+
+void StwamModel::Save(const std::string& dir) const {
+  fs::create_directories(dir);
+  SaveConfigFile(config_, (fs::path(dir) / "config.json").string());
+  WriteFile(Resolve(dir, config_.dataset_stats), normalizer->ToJson());
+  TensorMap flat;
+  // Saved in float32 on the CPU whatever the training device/dtype, like the official checkpoints.
+  auto add = [&flat](const std::string& prefix, const torch::nn::Module& m) {
+    for (const auto& [k, t] : StateDict(m)) flat[prefix + k] = t.detach().to(torch::kCPU, torch::kFloat32);
+  };
+  add("mot.", *mot);
+  add("proprio_encoder.", *proprio_encoder);
+  if (cair) add("semantic_history_encoder.", *cair);
+  const std::string checkpoint = Resolve(dir, config_.checkpoint);
+  if (EndsWith(checkpoint, ".safetensors")) {
+    WriteSafetensors(checkpoint, flat);
+  } else {
+    nlohmann::ordered_json extra = {{"step", nullptr}, {"torch_dtype", "torch.float32"}};
+    WriteTorchCheckpoint(checkpoint, flat, extra);
+  }
+  auto cpu_state = [](const torch::nn::Module& m) {
+    TensorMap out;
+    for (const auto& [k, t] : StateDict(m)) out[k] = t.detach().to(torch::kCPU, torch::kFloat32);
+    return out;
+  };
+  WriteSafetensors(Resolve(dir, config_.dino.weights), cpu_state(*dino));
+  WriteSafetensors(Resolve(dir, config_.vae.weights), cpu_state(*vae));
+  if (text) {
+    WriteSafetensors(Resolve(dir, config_.text.weights), cpu_state(*text->encoder()));
+    WriteFile(Resolve(dir, config_.text.tokenizer), spm_model);
+  }
+}
+
+void StwamModel::To(const torch::Device& device, torch::ScalarType dtype) {
+  for (auto* m : AllModules()) m->to(device, dtype);
+  if (text) text->To(device, dtype);
+  if (normalizer) *normalizer = normalizer->To(device);
+}
+
+std::vector<torch::nn::Module*> StwamModel::TrainableModules() {
+  std::vector<torch::nn::Module*> mods = {mot.get(), proprio_encoder.get()};
+  if (cair) mods.push_back(cair.get());
+  return mods;
+}
+
+std::vector<torch::nn::Module*> StwamModel::AllModules() {
+  std::vector<torch::nn::Module*> mods = {vae.get(), dino.get(), proprio_encoder.get(), mot.get()};
+  if (cair) mods.push_back(cair.get());
+  return mods;
+}
+
+torch::Tensor StwamModel::VideoDinoContext(const torch::Tensor& text_context, const torch::Tensor& normalized_state) {
+  auto proprio = proprio_encoder->forward(normalized_state.to(text_context.scalar_type())).unsqueeze(1);
+  return torch::cat({text_context, proprio}, 1);
+}
+
+void StwamModel::SetNormalizer(ActionStateNormalizer n, const torch::Device& device) {
+  normalizer = std::make_unique<ActionStateNormalizer>(n.To(device));
+}
+
+}  // namespace stwam

@@ -1,0 +1,254 @@
+#include "model/training/trainer.h"
+
+#include <ATen/CPUGeneratorImpl.h>
+
+#include <chrono>
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <nlohmann/json.hpp>
+#include <stdexcept>
+
+namespace stwam {
+
+namespace {
+
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+
+constexpr int64_t kEncodeBatch = 16;  // Frames (DINO) or clips (VAE) per frozen-encoder call.
+
+}  // namespace
+
+Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, TrainerOptions options)
+    : model_(std::move(model)),
+      data_(data),
+      options_(std::move(options)),
+      generator_(at::detail::createCPUGenerator(options_.seed)) {
+  const auto& config = model_->config();
+  if (model_->cair) {
+    throw std::invalid_argument(
+        "training with CAIR enabled needs the vision-language encoder's hidden states, which the trainer does not "
+        "compute yet; set cair.enabled = false in config.json");
+  }
+  if (data.state_dim() != config.state_dim || data.action_dim() != config.action_dim) {
+    throw std::invalid_argument("dataset has state_dim " + std::to_string(data.state_dim()) + " / action_dim " +
+                                std::to_string(data.action_dim()) + " but the model needs " +
+                                std::to_string(config.state_dim) + " / " + std::to_string(config.action_dim));
+  }
+  for (const auto& cam : config.cameras) {
+    bool found = false;
+    for (const auto& rec : data.cameras()) found = found || rec.name == cam.name;
+    if (!found) throw std::invalid_argument("dataset has no camera '" + cam.name + "' that the model needs");
+  }
+  if (options_.video_frames < 5 || (options_.video_frames - 1) % 4 != 0) {
+    throw std::invalid_argument("video_frames must be 1 + 4k with k >= 1, got " +
+                                std::to_string(options_.video_frames));
+  }
+  if (options_.batch_size < 1 || options_.steps < 1 || options_.video_stride < 1) {
+    throw std::invalid_argument("batch_size, steps and video_stride must be >= 1");
+  }
+  if (!model_->text) throw std::invalid_argument("the model has no text encoder to encode the instructions");
+  model_->To(options_.device, torch::kFloat32);
+  for (auto* m : model_->AllModules()) m->eval();  // No dropout anywhere; eval keeps the encoders frozen.
+  for (auto* m : model_->TrainableModules()) {
+    m->train();
+    for (auto& p : m->parameters()) {
+      p.set_requires_grad(true);
+      parameters_.push_back(p);
+    }
+  }
+  loss_ = std::make_unique<JointFlowLoss>(
+      model_->mot, FlowMatchScheduler(config.num_train_timesteps, config.sigma_shift), options_.loss_weights);
+  optimizer_ = std::make_unique<torch::optim::AdamW>(
+      parameters_, torch::optim::AdamWOptions(options_.lr).weight_decay(options_.weight_decay));
+}
+
+void Trainer::Prepare(bool keep_stats, const std::function<void(const std::string&, int64_t, int64_t)>& progress) {
+  torch::NoGradGuard no_grad;
+  const auto& config = model_->config();
+  const auto& episodes = data_.episodes();
+  if (!keep_stats) {
+    std::vector<torch::Tensor> actions, states;
+    for (const auto& ep : episodes) {
+      actions.push_back(ep.actions);
+      states.push_back(ep.states);
+    }
+    auto stats = ActionStateNormalizer::ComputeStats(actions, states, config.action_horizon);
+    model_->SetNormalizer(ActionStateNormalizer::FromStats(stats, config.normalization), options_.device);
+  }
+  std::map<std::string, int64_t> text_index;
+  encoded_.clear();
+  cumulative_steps_.clear();
+  int64_t total = 0;
+  for (size_t e = 0; e < episodes.size(); ++e) {
+    const auto& ep = episodes[e];
+    EncodedEpisode enc;
+    auto [it, inserted] = text_index.emplace(ep.instruction, static_cast<int64_t>(text_contexts_.size()));
+    if (inserted) text_contexts_.push_back(model_->text->Encode(ep.instruction).to(options_.device));
+    enc.text = it->second;
+    const int64_t steps = ep.steps();
+    std::vector<int64_t> all(steps);
+    for (int64_t t = 0; t < steps; ++t) all[t] = t;
+    auto images = ComposeModelImages(config, ep, all).to(options_.device);  // [T, 3, H, W]
+    std::vector<torch::Tensor> dino, vae;
+    for (int64_t s = 0; s < steps; s += kEncodeBatch) {
+      dino.push_back(model_->dino->EncodeFrames(images.slice(0, s, std::min(steps, s + kEncodeBatch))));
+    }
+    enc.dino = torch::cat(dino);
+    // Every step's clip: frames t, t + stride, ... clamped to the last frame (padding is masked in the loss).
+    for (int64_t s = 0; s < steps; s += kEncodeBatch) {
+      std::vector<torch::Tensor> clips;
+      for (int64_t t = s; t < std::min(steps, s + kEncodeBatch); ++t) {
+        std::vector<int64_t> idx;
+        for (int64_t k = 0; k < options_.video_frames; ++k)
+          idx.push_back(std::min(steps - 1, t + k * options_.video_stride));
+        clips.push_back(images.index_select(0, torch::tensor(idx, torch::kLong).to(options_.device)).transpose(0, 1));
+      }
+      vae.push_back(model_->vae->EncodeVideo(torch::stack(clips)));
+    }
+    enc.vae_clips = torch::cat(vae);
+    enc.actions = model_->normalizer->NormalizeAction(ep.actions.to(options_.device));
+    enc.states = model_->normalizer->NormalizeState(ep.states.to(options_.device));
+    encoded_.push_back(std::move(enc));
+    total += steps;
+    cumulative_steps_.push_back(total);
+    if (progress) progress("encode", static_cast<int64_t>(e + 1), static_cast<int64_t>(episodes.size()));
+  }
+}
+
+TrainingBatch Trainer::SampleBatch() {
+  if (encoded_.empty()) throw std::logic_error("Trainer::Prepare must run before sampling");
+  const auto& config = model_->config();
+  const int64_t horizon = config.action_horizon, frames = options_.video_frames;
+  std::vector<torch::Tensor> vae, dino, actions, action_pad, image_pad, states, texts;
+  auto picks = torch::randint(cumulative_steps_.back(), {options_.batch_size}, generator_, torch::kLong);
+  for (int64_t i = 0; i < options_.batch_size; ++i) {
+    const int64_t flat = picks[i].item<int64_t>();
+    const size_t e = static_cast<size_t>(std::upper_bound(cumulative_steps_.begin(), cumulative_steps_.end(), flat) -
+                                         cumulative_steps_.begin());
+    const int64_t t = flat - (e == 0 ? 0 : cumulative_steps_[e - 1]);
+    const auto& enc = encoded_[e];
+    const int64_t steps = enc.states.size(0);
+    std::vector<int64_t> frame_idx, action_idx;
+    std::vector<uint8_t> frame_is_pad, step_is_pad;
+    for (int64_t k = 0; k < frames; ++k) {
+      const int64_t s = t + k * options_.video_stride;
+      frame_idx.push_back(std::min(s, steps - 1));
+      frame_is_pad.push_back(s > steps - 1);
+    }
+    for (int64_t k = 0; k < horizon; ++k) {
+      action_idx.push_back(std::min(t + k, steps - 1));
+      step_is_pad.push_back(t + k > steps - 1);
+    }
+    const auto device = options_.device;
+    vae.push_back(enc.vae_clips[t]);
+    dino.push_back(enc.dino.index_select(0, torch::tensor(frame_idx, torch::kLong).to(device)).transpose(0, 1));
+    actions.push_back(enc.actions.index_select(0, torch::tensor(action_idx, torch::kLong).to(device)));
+    image_pad.push_back(torch::tensor(std::vector<int64_t>(frame_is_pad.begin(), frame_is_pad.end())).to(torch::kBool));
+    action_pad.push_back(torch::tensor(std::vector<int64_t>(step_is_pad.begin(), step_is_pad.end())).to(torch::kBool));
+    states.push_back(enc.states[t]);
+    texts.push_back(text_contexts_[static_cast<size_t>(enc.text)]);
+  }
+  TrainingBatch b;
+  b.vae_latents = torch::stack(vae);
+  b.dino_latents = torch::stack(dino);
+  b.actions = torch::stack(actions);
+  b.image_is_pad = torch::stack(image_pad).to(options_.device);
+  b.action_is_pad = torch::stack(action_pad).to(options_.device);
+  // The proprio token is trainable: the context is rebuilt with autograd on every step.
+  b.context_video_dino = model_->VideoDinoContext(torch::stack(texts), torch::stack(states));
+  b.context_action = b.context_video_dino;
+  return b;
+}
+
+double Trainer::LearningRate(int64_t step) const {
+  const double base = options_.lr;
+  if (options_.warmup_steps > 0 && step < options_.warmup_steps) {
+    return base * static_cast<double>(step + 1) / static_cast<double>(options_.warmup_steps);
+  }
+  const double span = std::max<int64_t>(1, options_.steps - options_.warmup_steps);
+  const double progress = std::min(1.0, static_cast<double>(step - options_.warmup_steps) / span);
+  const double cosine = 0.5 * (1.0 + std::cos(M_PI * progress));
+  return base * (options_.final_lr_ratio + (1.0 - options_.final_lr_ratio) * cosine);
+}
+
+TrainStepLog Trainer::Step() {
+  const auto start = Clock::now();
+  const double lr = LearningRate(step_);
+  for (auto& group : optimizer_->param_groups()) static_cast<torch::optim::AdamWOptions&>(group.options()).lr(lr);
+  auto batch = SampleBatch();
+  auto loss = loss_->Compute(batch, {}, generator_);
+  optimizer_->zero_grad();
+  loss.total.backward();
+  const double grad_norm = torch::nn::utils::clip_grad_norm_(parameters_, options_.grad_clip);
+  optimizer_->step();
+  ++step_;
+  TrainStepLog log;
+  log.step = step_;
+  log.total = loss.total.item<double>();
+  log.video = options_.loss_weights.video * loss.video.item<double>();
+  log.dino = options_.loss_weights.dino * loss.dino.item<double>();
+  log.action = options_.loss_weights.action * loss.action.item<double>();
+  log.lr = lr;
+  log.grad_norm = grad_norm;
+  log.seconds = std::chrono::duration<double>(Clock::now() - start).count();
+  return log;
+}
+
+std::vector<TrainStepLog> Trainer::Train(const std::function<void(const TrainStepLog&)>& on_step) {
+  std::vector<TrainStepLog> logs;
+  while (step_ < options_.steps) {
+    logs.push_back(Step());
+    if (on_step) on_step(logs.back());
+    const bool last = step_ == options_.steps;
+    if (!options_.out_dir.empty() &&
+        (last || (options_.checkpoint_every > 0 && step_ % options_.checkpoint_every == 0))) {
+      SaveCheckpoint(options_.out_dir);
+    }
+  }
+  return logs;
+}
+
+void Trainer::SaveCheckpoint(const std::string& dir) const {
+  // Write into a sibling directory first, then swap, so an interrupted save never leaves a
+  // half-written model behind.
+  const fs::path target(dir);
+  const fs::path staging = target.string() + ".saving";
+  fs::remove_all(staging);
+  model_->Save(staging.string());
+  torch::save(*optimizer_, (staging / "optimizer.pt").string());
+  nlohmann::ordered_json state = {{"step", step_},
+                                  {"steps", options_.steps},
+                                  {"batch_size", options_.batch_size},
+                                  {"lr", options_.lr},
+                                  {"weight_decay", options_.weight_decay},
+                                  {"grad_clip", options_.grad_clip},
+                                  {"seed", options_.seed}};
+  std::ofstream(staging / "trainer_state.json") << state.dump(2) << "\n";
+  // Keep anything else the user put into the directory (loss curves, logs).
+  if (fs::exists(target)) {
+    for (const auto& entry : fs::directory_iterator(staging)) {
+      fs::rename(entry.path(), target / entry.path().filename());
+    }
+    fs::remove_all(staging);
+  } else {
+    fs::rename(staging, target);
+  }
+}
+
+void Trainer::RestoreOptimizer(const std::string& dir) {
+  const fs::path root(dir);
+  const auto state_path = root / "trainer_state.json";
+  const auto optimizer_path = root / "optimizer.pt";
+  if (!fs::exists(state_path) || !fs::exists(optimizer_path)) {
+    throw std::runtime_error(dir + " has no trainer_state.json / optimizer.pt to resume from");
+  }
+  std::ifstream in(state_path);
+  const auto state = nlohmann::json::parse(in);
+  torch::load(*optimizer_, optimizer_path.string());
+  step_ = state.at("step").get<int64_t>();
+}
+
+}  // namespace stwam

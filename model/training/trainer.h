@@ -1,0 +1,97 @@
+// Trains an ST-WAM model on recorded episodes with the joint flow-matching objective: AdamW,
+// cosine learning-rate decay, gradient clipping, periodic checkpoints in the official payload
+// layout, and resumption. The frozen encoders (VAE, DINO, text) run once over the dataset; their
+// latents are cached in memory.
+#pragma once
+
+#include <torch/torch.h>
+
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "model/stwam_model.h"
+#include "model/training/episode_dataset.h"
+#include "model/training/joint_flow_loss.h"
+
+namespace stwam {
+
+struct TrainerOptions {
+  int64_t steps = 2000;
+  int64_t batch_size = 8;
+  double lr = 1e-4;
+  double weight_decay = 0.01;
+  double grad_clip = 1.0;
+  int64_t warmup_steps = 0;     // Linear warm-up before the cosine decay.
+  double final_lr_ratio = 0.0;  // The cosine ends at lr * final_lr_ratio.
+  JointLossWeights loss_weights;
+  int64_t video_frames = 9;  // Clip frames per sample (1 + 4k): the current frame and its futures.
+  int64_t video_stride = 4;  // Control steps between clip frames (the official action_video_freq_ratio).
+  uint64_t seed = 0;
+  int64_t checkpoint_every = 0;  // Steps between checkpoints into out_dir (0 = only at the end).
+  std::string out_dir;           // Model directory written by SaveCheckpoint.
+  torch::Device device = torch::kCPU;
+};
+
+struct TrainStepLog {
+  int64_t step = 0;                                   // 1-based.
+  double total = 0, video = 0, dino = 0, action = 0;  // Weighted terms (as the official log dict).
+  double lr = 0, grad_norm = 0, seconds = 0;
+};
+
+// Single-threaded; the callbacks run on the calling thread.
+class Trainer {
+ public:
+  // Takes the model to train (fresh from StwamModel::Random or loaded for fine-tuning). Throws
+  // std::invalid_argument if the dataset does not fit the model (state/action dims, cameras) or the
+  // model has CAIR enabled (its vision-language encoder is not available for training yet).
+  Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, TrainerOptions options);
+
+  // Computes the dataset statistics into the model's normaliser (official layout) unless `keep_stats`,
+  // then encodes every episode with the frozen encoders. `progress(stage, done, total)` is called as
+  // work completes.
+  void Prepare(bool keep_stats, const std::function<void(const std::string&, int64_t, int64_t)>& progress);
+
+  // Runs from the current step to options.steps; `on_step` sees every step's log. Checkpoints every
+  // options.checkpoint_every steps and at the end. Returns the logs of this call.
+  std::vector<TrainStepLog> Train(const std::function<void(const TrainStepLog&)>& on_step);
+
+  // One optimisation step on a random batch; returns its log. Prepare must have run.
+  TrainStepLog Step();
+
+  // Writes the model directory (weights, stats, config) plus optimizer.pt and trainer_state.json.
+  void SaveCheckpoint(const std::string& dir) const;
+  // Restores the optimizer moments and the step counter written by SaveCheckpoint (the model itself
+  // is loaded by the caller with StwamModel::Load). Throws std::runtime_error if the files are missing.
+  void RestoreOptimizer(const std::string& dir);
+
+  int64_t step() const { return step_; }
+  double LearningRate(int64_t step) const;
+  StwamModel& model() { return *model_; }
+  // Draws a batch (exposed for tests).
+  TrainingBatch SampleBatch();
+
+ private:
+  struct EncodedEpisode {
+    torch::Tensor dino;       // [T, D, h, w] on the device.
+    torch::Tensor vae_clips;  // [T, z, F, h, w]: the VAE latents of the clip starting at each step.
+    torch::Tensor actions;    // [T, A] normalised.
+    torch::Tensor states;     // [T, S] normalised.
+    int64_t text = 0;         // Index into text_contexts_.
+  };
+
+  std::unique_ptr<StwamModel> model_;
+  const EpisodeDataset& data_;
+  TrainerOptions options_;
+  std::unique_ptr<JointFlowLoss> loss_;
+  std::unique_ptr<torch::optim::AdamW> optimizer_;
+  std::vector<torch::Tensor> parameters_;
+  std::vector<EncodedEpisode> encoded_;
+  std::vector<torch::Tensor> text_contexts_;  // [L, text_dim] per distinct instruction.
+  std::vector<int64_t> cumulative_steps_;     // For uniform sampling over all steps.
+  at::Generator generator_;
+  int64_t step_ = 0;
+};
+
+}  // namespace stwam

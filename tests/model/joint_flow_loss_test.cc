@@ -1,0 +1,171 @@
+#include "model/training/joint_flow_loss.h"
+
+#include <gtest/gtest.h>
+
+#include "model/config.h"
+#include "model/io/safetensors.h"
+#include "model/mot/attention_mask.h"
+#include "test_util.h"
+
+namespace stwam {
+namespace {
+
+MixtureOfTransformers TinyMoT() {
+  MixtureOfTransformers mot(PresetConfig("tiny").mot);
+  return mot;
+}
+
+// The fixture batch; the context masks get a visible column per appended proprio/intent token, as
+// the official _append_*_to_context do.
+TrainingBatch FixtureBatch(const TensorMap& io) {
+  TrainingBatch b;
+  b.vae_latents = io.at("vae_latents");
+  b.dino_latents = io.at("dino_latents");
+  b.actions = io.at("action");
+  b.action_is_pad = io.at("action_is_pad");
+  b.image_is_pad = io.at("image_is_pad");
+  b.context_video_dino = io.at("context_video_dino");
+  b.context_action = io.at("context_action");
+  const auto& mask = io.at("context_mask");
+  const int64_t batch = mask.size(0);
+  b.context_mask = torch::cat({mask, torch::ones({batch, 1}, torch::kBool)}, 1);
+  b.context_action_mask = torch::cat(
+      {b.context_mask, torch::ones({batch, b.context_action.size(1) - b.context_mask.size(1)}, torch::kBool)}, 1);
+  return b;
+}
+
+FlowDraws FixtureDraws(const TensorMap& io) {
+  FlowDraws d;
+  d.timestep_video = io.at("timestep_video");
+  d.timestep_action = io.at("timestep_action");
+  d.noise_vae = io.at("noise_vae");
+  d.noise_dino = io.at("noise_dino");
+  d.noise_action = io.at("noise_action");
+  return d;
+}
+
+TEST(ParityTrainingLoss, MatchesOfficialTrainingLoss) {
+  STWAM_REQUIRE_PARITY();
+  auto weights = testing::LoadFixture("stwam_action_path.weights.safetensors");
+  auto io = testing::LoadFixture("training_loss.io.safetensors").tensors;
+  auto mot = TinyMoT();
+  LoadStrict(*mot, SubMap(weights.tensors, "mot."), "stwam_action_path.weights.safetensors");
+  JointFlowLoss loss_fn(mot, FlowMatchScheduler(1000, 5.0));
+  auto loss = loss_fn.Compute(FixtureBatch(io), FixtureDraws(io));
+
+  EXPECT_TRUE(testing::AllClose(loss.pred_vae, io.at("pred_vae"), 1e-5, 1e-5));
+  EXPECT_TRUE(testing::AllClose(loss.pred_dino, io.at("pred_dino"), 1e-5, 1e-5));
+  EXPECT_TRUE(testing::AllClose(loss.pred_action, io.at("pred_action"), 1e-5, 1e-5));
+  EXPECT_TRUE(testing::AllClose(loss.weight_video, io.at("training_weight_video"), 1e-6, 1e-6));
+  EXPECT_TRUE(testing::AllClose(loss.weight_action, io.at("training_weight_action"), 1e-6, 1e-6));
+  EXPECT_TRUE(testing::AllClose(loss.video.reshape({1}), io.at("loss_video"), 1e-5, 1e-5));
+  EXPECT_TRUE(testing::AllClose(loss.dino.reshape({1}), io.at("loss_dino"), 1e-5, 1e-5));
+  EXPECT_TRUE(testing::AllClose(loss.action.reshape({1}), io.at("loss_action"), 1e-5, 1e-5));
+  EXPECT_TRUE(testing::AllClose((0.02 * loss.dino).reshape({1}), io.at("loss_dino_scaled"), 1e-6, 1e-5));
+  EXPECT_TRUE(testing::AllClose(loss.total.reshape({1}), io.at("loss_total"), 1e-5, 1e-5));
+  EXPECT_NEAR(loss.total.item<double>(), 5.553475, 1e-5);
+}
+
+TEST(ParityTrainingLoss, TrainingMaskMatchesOfficial) {
+  STWAM_REQUIRE_PARITY();
+  auto io = testing::LoadFixture("training_loss.io.safetensors").tensors;
+  MaskLayout layout;
+  layout.vae_frames = 3;
+  layout.vae_tokens_per_frame = 6;
+  layout.dino_frames = 9;
+  layout.dino_tokens_per_frame = 24;
+  layout.action_tokens = 16;
+  EXPECT_TRUE(TriBranchAttentionMask(layout).equal(io.at("attention_mask")));
+}
+
+TEST(ParityTrainingLoss, ProprioTokenAppendedAfterText) {
+  STWAM_REQUIRE_PARITY();
+  auto weights = testing::LoadFixture("stwam_action_path.weights.safetensors");
+  auto io = testing::LoadFixture("training_loss.io.safetensors").tensors;
+  torch::nn::Linear proprio(8, 40);
+  LoadStrict(*proprio, SubMap(weights.tensors, "proprio_encoder."), "proprio_encoder");
+  torch::NoGradGuard no_grad;
+  auto expected = torch::cat({io.at("context"), proprio->forward(io.at("proprio").select(1, 0)).unsqueeze(1)}, 1);
+  EXPECT_TRUE(testing::AllClose(expected, io.at("context_video_dino"), 1e-6, 1e-6));
+}
+
+TrainingBatch RandomBatch(int64_t batch, uint64_t seed) {
+  torch::manual_seed(seed);
+  TrainingBatch b;
+  b.vae_latents = torch::randn({batch, 48, 3, 4, 6});
+  b.dino_latents = torch::randn({batch, 64, 9, 4, 6});
+  b.actions = torch::randn({batch, 16, 7});
+  b.context_video_dino = torch::randn({batch, 17, 40});
+  b.context_action = b.context_video_dino;
+  return b;
+}
+
+TEST(JointFlowLoss, GradientsReachEveryExpert) {
+  torch::manual_seed(3);
+  auto mot = TinyMoT();
+  JointFlowLoss loss_fn(mot, FlowMatchScheduler(1000, 5.0));
+  auto gen = at::detail::createCPUGenerator(5);
+  auto loss = loss_fn.Compute(RandomBatch(2, 1), {}, gen);
+  ASSERT_TRUE(loss.total.requires_grad());
+  loss.total.backward();
+  for (const char* expert : {"mixtures.video.", "mixtures.dino.", "mixtures.action."}) {
+    double norm = 0;
+    for (const auto& p : mot->named_parameters()) {
+      if (p.key().rfind(expert, 0) == 0 && p.value().grad().defined()) norm += p.value().grad().norm().item<double>();
+    }
+    EXPECT_GT(norm, 0.0) << expert;
+  }
+}
+
+TEST(JointFlowLoss, PaddedFramesAndStepsDoNotCount) {
+  torch::NoGradGuard no_grad;
+  torch::manual_seed(3);
+  auto mot = TinyMoT();
+  JointFlowLoss loss_fn(mot, FlowMatchScheduler(1000, 5.0));
+  auto batch = RandomBatch(1, 2);
+  FlowDraws draws;
+  draws.timestep_video = torch::tensor({500.0f});
+  draws.timestep_action = torch::tensor({400.0f});
+  draws.noise_vae = torch::randn_like(batch.vae_latents);
+  draws.noise_dino = torch::randn_like(batch.dino_latents);
+  draws.noise_action = torch::randn_like(batch.actions);
+  auto unpadded = loss_fn.Compute(batch, draws);
+  // Clip frames 5..8 (all of latent frame 2) and action steps 10.. are padding: the terms become
+  // means over the remaining frames/steps, so they change but stay positive.
+  batch.image_is_pad = torch::zeros({1, 9}, torch::kBool);
+  batch.image_is_pad.slice(1, 5).fill_(true);
+  batch.action_is_pad = torch::zeros({1, 16}, torch::kBool);
+  batch.action_is_pad.slice(1, 10).fill_(true);
+  auto padded = loss_fn.Compute(batch, draws);
+  EXPECT_GT(padded.video.item<double>(), 0.0);
+  EXPECT_NE(padded.video.item<double>(), unpadded.video.item<double>());
+  EXPECT_NE(padded.dino.item<double>(), unpadded.dino.item<double>());
+  EXPECT_NE(padded.action.item<double>(), unpadded.action.item<double>());
+  // Latent frame 2 alone padded (clip frames 5..8) equals scoring latent frame 1 only.
+  auto per_frame =
+      (padded.pred_vae.slice(2, 1, 2) - (draws.noise_vae - batch.vae_latents).slice(2, 1, 2)).pow(2).mean();
+  EXPECT_NEAR(padded.video.item<double>(), (per_frame * padded.weight_video).item<double>(), 1e-5);
+  // Everything padded: nothing is scored.
+  batch.image_is_pad.fill_(true);
+  batch.action_is_pad.fill_(true);
+  auto c = loss_fn.Compute(batch, draws);
+  EXPECT_EQ(c.video.item<double>(), 0.0);
+  EXPECT_EQ(c.dino.item<double>(), 0.0);
+  EXPECT_EQ(c.action.item<double>(), 0.0);
+}
+
+TEST(JointFlowLoss, RejectsMismatchedClipLengths) {
+  auto mot = TinyMoT();
+  JointFlowLoss loss_fn(mot, FlowMatchScheduler(1000, 5.0));
+  auto batch = RandomBatch(1, 4);
+  batch.dino_latents = torch::randn({1, 64, 8, 4, 6});
+  try {
+    loss_fn.Compute(batch);
+    FAIL() << "expected std::invalid_argument";
+  } catch (const std::invalid_argument& e) {
+    EXPECT_NE(std::string(e.what()).find("1 + 4 * (F - 1) = 9"), std::string::npos) << e.what();
+  }
+}
+
+}  // namespace
+}  // namespace stwam

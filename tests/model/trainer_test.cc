@@ -1,0 +1,188 @@
+#include "model/training/trainer.h"
+
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+
+#include "model/config.h"
+#include "model/policy.h"
+#include "model/stwam_model.h"
+#include "test_util.h"
+
+namespace stwam {
+namespace {
+
+namespace fs = std::filesystem;
+
+void WriteRaw(const fs::path& path, const torch::Tensor& t) {
+  auto c = t.contiguous();
+  std::ofstream out(path, std::ios::binary);
+  out.write(static_cast<const char*>(c.data_ptr()), static_cast<std::streamsize>(c.numel() * c.element_size()));
+}
+
+// A small recorded dataset in the stwam-episodes-v1 layout: a bright square moves across the front
+// camera; the action points at it, so the actions are predictable from image and state.
+std::string WriteDataset(const std::string& tag, int episodes, int64_t steps, int cam_h, int cam_w) {
+  const fs::path root = testing::MakeTempDir(tag);
+  nlohmann::json meta = {{"format", "stwam-episodes-v1"},
+                         {"control_hz", 20},
+                         {"action_mode", "eef_delta"},
+                         {"state_dim", 8},
+                         {"action_dim", 7},
+                         {"episodes", episodes}};
+  meta["cameras"] = {{{"name", "front"}, {"height", cam_h}, {"width", cam_w}},
+                     {{"name", "wrist"}, {"height", cam_h}, {"width", cam_w}}};
+  std::ofstream(root / "dataset.json") << meta.dump(2);
+  torch::manual_seed(99);
+  for (int e = 0; e < episodes; ++e) {
+    char name[32];
+    std::snprintf(name, sizeof(name), "episode_%06d", e);
+    const fs::path dir = root / name;
+    fs::create_directories(dir);
+    auto states = torch::zeros({steps, 8});
+    auto actions = torch::zeros({steps, 7});
+    auto front = torch::zeros({steps, cam_h, cam_w, 3}, torch::kUInt8);
+    auto wrist = torch::full({steps, cam_h, cam_w, 3}, 40, torch::kUInt8);
+    const double target = (e % 2 == 0) ? 0.3 : -0.3;
+    for (int64_t t = 0; t < steps; ++t) {
+      const double x = target * static_cast<double>(t) / static_cast<double>(steps);
+      states[t][0] = x;
+      actions[t][0] = target - x;
+      actions[t][6] = e % 2 == 0 ? 1.0 : -1.0;
+      const int col = static_cast<int>((0.5 + x) * (cam_w - 8));
+      front[t].slice(0, cam_h / 2 - 4, cam_h / 2 + 4).slice(1, col, col + 8).fill_(230);
+    }
+    WriteRaw(dir / "states.f32", states);
+    WriteRaw(dir / "actions.f32", actions);
+    WriteRaw(dir / "front.rgb", front);
+    WriteRaw(dir / "wrist.rgb", wrist);
+    nlohmann::json ep = {{"task", "reach"},    {"instruction", e % 2 == 0 ? "go right" : "go left"},
+                         {"seed", e},          {"success", true},
+                         {"num_steps", steps}, {"shift", "none"}};
+    std::ofstream(dir / "meta.json") << ep.dump(2);
+  }
+  return root.string();
+}
+
+TrainerOptions SmallRun(int64_t steps) {
+  TrainerOptions o;
+  o.steps = steps;
+  o.batch_size = 4;
+  o.lr = 1e-3;
+  o.seed = 1;
+  return o;
+}
+
+TEST(EpisodeDataset, LoadsAndComposesTheCameraLayout) {
+  const auto dir = WriteDataset("episodes_load", 2, 12, 32, 24);  // Recorded at half the tiny size.
+  const auto data = EpisodeDataset::Load(dir);
+  ASSERT_EQ(data.episodes().size(), 2u);
+  EXPECT_EQ(data.total_steps(), 24);
+  EXPECT_EQ(data.episodes()[1].instruction, "go left");
+  const auto config = PresetConfig("tiny");
+  auto images = ComposeModelImages(config, data.episodes()[0], {0, 5});
+  ASSERT_EQ(images.sizes(), (std::vector<int64_t>{2, 3, config.image_height, config.image_width}));
+  // The wrist camera (uniform 40) is resized into the right half: 40 / 127.5 - 1.
+  const auto& wrist = config.cameras[1];
+  auto right = images.select(0, 0).slice(2, wrist.x, wrist.x + wrist.width);
+  EXPECT_NEAR(right.mean().item<double>(), 40 / 127.5 - 1, 1e-5);
+  EXPECT_LE(images.max().item<double>(), 1.0);
+  EXPECT_GE(images.min().item<double>(), -1.0);
+}
+
+TEST(EpisodeDataset, TruncatedFileIsNamed) {
+  const auto dir = WriteDataset("episodes_truncated", 1, 6, 64, 48);
+  fs::resize_file(fs::path(dir) / "episode_000000" / "actions.f32", 10);
+  try {
+    EpisodeDataset::Load(dir);
+    FAIL() << "expected std::runtime_error";
+  } catch (const std::runtime_error& e) {
+    const std::string msg = e.what();
+    EXPECT_NE(msg.find("actions.f32: 10 bytes, expected 168"), std::string::npos) << msg;
+  }
+}
+
+TEST(Trainer, LossFallsOnATinyDataset) {
+  const auto dir = WriteDataset("episodes_train", 2, 24, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  Trainer trainer(StwamModel::Random(PresetConfig("tiny"), 3), data, SmallRun(40));
+  trainer.Prepare(false, nullptr);
+  // A fixed batch and fixed draws before and after training.
+  auto batch = trainer.SampleBatch();
+  batch.context_video_dino = batch.context_video_dino.detach();
+  batch.context_action = batch.context_video_dino;
+  JointFlowLoss probe(trainer.model().mot, FlowMatchScheduler(1000, 5.0));
+  auto eval = [&] {
+    torch::NoGradGuard no_grad;
+    auto gen = at::detail::createCPUGenerator(17);
+    double sum = 0;
+    for (int i = 0; i < 4; ++i) sum += probe.Compute(batch, {}, gen).total.item<double>();
+    return sum / 4;
+  };
+  const double before = eval();
+  auto logs = trainer.Train(nullptr);
+  ASSERT_EQ(logs.size(), 40u);
+  EXPECT_EQ(trainer.step(), 40);
+  for (const auto& l : logs) {
+    EXPECT_TRUE(std::isfinite(l.total));
+    EXPECT_LE(l.lr, 1e-3 + 1e-12);
+  }
+  const double after = eval();
+  std::cout << "[Trainer] fixed-batch loss " << before << " -> " << after << "\n";
+  EXPECT_LT(after, 0.8 * before);
+}
+
+TEST(Trainer, CheckpointLoadsAsAModelAndResumes) {
+  const auto dir = WriteDataset("episodes_ckpt", 2, 16, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  const auto out = testing::MakeTempDir("trained_model");
+  auto options = SmallRun(3);
+  options.out_dir = out;
+  Trainer trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options);
+  trainer.Prepare(false, nullptr);
+  trainer.Train(nullptr);
+  ASSERT_TRUE(fs::exists(fs::path(out) / "config.json"));
+  ASSERT_TRUE(fs::exists(fs::path(out) / "optimizer.pt"));
+
+  // The saved directory is a servable model with the trained weights and the computed statistics.
+  auto loaded = StwamModel::Load(out);
+  auto trained = StateDict(*trainer.model().mot);
+  auto reloaded = StateDict(*loaded->mot);
+  for (const auto& [name, t] : trained) EXPECT_TRUE(t.equal(reloaded.at(name))) << name;
+  const auto& stats = loaded->normalizer->stats();
+  EXPECT_NEAR(stats.action.max.defined() ? stats.action.max[6].item<double>() : 0.0, 1.0, 1e-6);
+  auto policy = Policy::FromModel(std::move(loaded));
+  PolicyQuery q;
+  q.image = torch::zeros({3, 64, 96});
+  q.state = torch::zeros({8});
+  q.text = policy->EncodeInstruction("go right");
+  auto actions = policy->Act({q}).actions;
+  EXPECT_TRUE(torch::isfinite(actions).all().item<bool>());
+
+  // Resume: a new trainer over the saved model continues at step 3 to step 5.
+  auto resume_options = options;
+  resume_options.steps = 5;
+  Trainer resumed(StwamModel::Load(out), data, resume_options);
+  resumed.RestoreOptimizer(out);
+  EXPECT_EQ(resumed.step(), 3);
+  resumed.Prepare(true, nullptr);
+  EXPECT_EQ(resumed.Train(nullptr).size(), 2u);
+}
+
+TEST(Trainer, RejectsADatasetThatDoesNotFit) {
+  const auto dir = WriteDataset("episodes_misfit", 1, 8, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  auto config = PresetConfig("tiny");
+  config.cameras[1].name = "head";
+  try {
+    Trainer trainer(StwamModel::Random(config, 1), data, SmallRun(1));
+    FAIL() << "expected std::invalid_argument";
+  } catch (const std::invalid_argument& e) {
+    EXPECT_NE(std::string(e.what()).find("no camera 'head'"), std::string::npos) << e.what();
+  }
+}
+
+}  // namespace
+}  // namespace stwam
