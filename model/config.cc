@@ -19,11 +19,16 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(TextEncoderConfig, vocab_size, d
                                                 weights, tokenizer)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CairConfig, enabled, vlm_dim, resampler_dim, num_heads, num_layers,
                                                 num_output_tokens, eps)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VlmConfig, vocab_size, hidden_dim, ffn_dim, num_layers, num_heads,
+                                                num_kv_heads, head_dim, rope_theta, mrope_section, eps, vision_layers,
+                                                vision_dim, vision_ffn_dim, vision_heads, patch_size,
+                                                temporal_patch_size, spatial_merge_size, num_position_embeddings,
+                                                deepstack_layers, min_pixels, max_pixels, weights, tokenizer)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CameraConfig, name, width, height, x, y, rotate_180)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(ModelConfig, name, version, preset, image_height, image_width, cameras,
                                                 action_dim, state_dim, action_horizon, normalization, control_hz,
                                                 replan_steps, history_offsets, num_inference_steps, sigma_shift,
-                                                num_train_timesteps, mot, dino, vae, text, cair, checkpoint,
+                                                num_train_timesteps, mot, dino, vae, text, cair, vlm, checkpoint,
                                                 dataset_stats)
 
 namespace {
@@ -84,6 +89,33 @@ ModelConfig PaperRobotwin() {
   return c;
 }
 
+// A random Qwen3-VL small enough for unit tests, with every structural feature of the real one
+// (GQA, q/k norms, interleaved M-RoPE, 2x2 merging, DeepStack) and the byte-level tokenizer that
+// StwamModel::Random writes (vocabulary: 256 bytes + the chat/vision special tokens).
+VlmConfig TinyVlm(int hidden_dim) {
+  VlmConfig v;
+  v.vocab_size = 272;
+  v.hidden_dim = hidden_dim;
+  v.ffn_dim = 2 * hidden_dim;
+  v.num_layers = 2;
+  v.num_heads = 4;
+  v.num_kv_heads = 2;
+  v.head_dim = 16;
+  v.mrope_section = {4, 2, 2};
+  v.vision_layers = 4;
+  v.vision_dim = 32;
+  v.vision_ffn_dim = 64;
+  v.vision_heads = 2;
+  v.patch_size = 8;
+  v.num_position_embeddings = 64;
+  v.deepstack_layers = {1, 3};
+  v.min_pixels = 1024;
+  v.max_pixels = 8192;
+  v.weights = "vlm.safetensors";
+  v.tokenizer = "vlm_tokenizer.json";
+  return v;
+}
+
 // Same structure as the paper model at the sizes of the parity fixtures.
 ModelConfig Tiny() {
   ModelConfig c;
@@ -113,12 +145,15 @@ ModelConfig Tiny() {
   c.text.num_heads = 4;
   c.text.num_layers = 2;
   c.text.max_length = 16;
-  c.cair.enabled = false;  // Until the tiny Qwen3-VL lands (tests feed VLM hidden states directly).
+  // CAIR stays off here: the trainer (used with this preset by its tests) cannot compute VLM states yet.
+  // Set cair.enabled = true for full ST-WAM with the tiny Qwen3-VL below.
+  c.cair.enabled = false;
   c.cair.vlm_dim = 48;
   c.cair.resampler_dim = 64;
   c.cair.num_heads = 4;
   c.cair.num_layers = 2;
   c.cair.num_output_tokens = 8;
+  c.vlm = TinyVlm(c.cair.vlm_dim);
   return c;
 }
 
@@ -146,7 +181,7 @@ ModelConfig Demo() {
   c.dino.embed_dim = 96;
   c.dino.num_heads = 2;
   c.dino.num_layers = 4;
-  c.vae.base_dim = 16;
+  c.vae.base_dim = 8;  // The encoder runs over every training clip: its cost bounds the trainer.
   c.text.vocab_size = 512;
   c.text.dim = c.text.dim_attn = 128;
   c.text.ffn_dim = 256;
@@ -156,13 +191,62 @@ ModelConfig Demo() {
   // ship): the official prompt template alone would fill the token budget.
   c.text.max_length = 64;
   c.text.prompt_template = "{task}";
-  c.cair.enabled = false;  // Until a small vision-language encoder is bundled.
+  c.cair.enabled = false;  // The bundled demo model was trained without CAIR; `vlm` is ready when it is on.
   c.cair.vlm_dim = 128;
   c.cair.resampler_dim = 128;
   c.cair.num_heads = 4;
   c.cair.num_layers = 2;
   c.cair.num_output_tokens = 8;
+  c.vlm = TinyVlm(c.cair.vlm_dim);
+  c.vlm.head_dim = 32;
+  c.vlm.mrope_section = {8, 4, 4};
+  c.vlm.vision_dim = 64;
+  c.vlm.vision_ffn_dim = 128;
+  c.vlm.patch_size = 16;
+  c.vlm.min_pixels = 4096;
+  c.vlm.max_pixels = 16384;
   return c;
+}
+
+// Qwen3-VL checks; `cair_vlm_dim` is the width CAIR expects when it is enabled (0 = not enabled).
+void ValidateVlm(const VlmConfig& v, int cair_vlm_dim) {
+  Require(v.vocab_size > 0 && v.hidden_dim > 0 && v.ffn_dim > 0 && v.num_layers > 0,
+          "vlm.vocab_size, hidden_dim, ffn_dim and num_layers must be > 0");
+  Require(v.num_heads > 0 && v.num_kv_heads > 0 && v.num_heads % v.num_kv_heads == 0,
+          "vlm.num_heads must be a positive multiple of vlm.num_kv_heads");
+  Require(v.head_dim > 0 && v.head_dim % 2 == 0, "vlm.head_dim must be positive and even");
+  Require(v.mrope_section.size() == 3, "vlm.mrope_section must have 3 entries (t, h, w)");
+  const int half = v.head_dim / 2;
+  Require(v.mrope_section[0] >= 0 && v.mrope_section[1] >= 0 && v.mrope_section[2] >= 0 &&
+              v.mrope_section[0] + v.mrope_section[1] + v.mrope_section[2] == half,
+          "vlm.mrope_section must be non-negative and sum to vlm.head_dim / 2");
+  Require(3 * v.mrope_section[1] <= half + 1 && 3 * v.mrope_section[2] <= half,
+          "vlm.mrope_section h/w entries are too large for the interleaved layout (3 * section <= head_dim / 2)");
+  Require(v.rope_theta > 0 && v.eps > 0, "vlm.rope_theta and vlm.eps must be > 0");
+  Require(v.vision_layers > 0 && v.vision_dim > 0 && v.vision_ffn_dim > 0 && v.vision_heads > 0,
+          "vlm.vision_layers, vision_dim, vision_ffn_dim and vision_heads must be > 0");
+  Require(v.vision_dim % v.vision_heads == 0 && (v.vision_dim / v.vision_heads) % 4 == 0,
+          "vlm.vision_dim / vlm.vision_heads must be a multiple of 4 (2D rotary embedding)");
+  Require(v.patch_size > 0 && v.temporal_patch_size > 0 && v.spatial_merge_size > 0,
+          "vlm.patch_size, temporal_patch_size and spatial_merge_size must be > 0");
+  int side = 1;
+  while (side * side < v.num_position_embeddings) ++side;
+  Require(v.num_position_embeddings > 0 && side * side == v.num_position_embeddings,
+          "vlm.num_position_embeddings must be a positive square number");
+  Require(static_cast<int>(v.deepstack_layers.size()) <= v.num_layers,
+          "vlm.deepstack_layers cannot have more entries than vlm.num_layers");
+  for (size_t i = 0; i < v.deepstack_layers.size(); ++i) {
+    Require(v.deepstack_layers[i] >= 0 && v.deepstack_layers[i] < v.vision_layers,
+            "vlm.deepstack_layers entries must be in [0, vlm.vision_layers)");
+    Require(i == 0 || v.deepstack_layers[i] > v.deepstack_layers[i - 1], "vlm.deepstack_layers must be increasing");
+  }
+  const int factor = v.patch_size * v.spatial_merge_size;
+  Require(v.min_pixels > 0 && v.min_pixels <= v.max_pixels && v.max_pixels >= factor * factor,
+          "vlm.min_pixels must be in (0, vlm.max_pixels] and vlm.max_pixels >= (patch_size * spatial_merge_size)^2");
+  if (cair_vlm_dim > 0) {
+    Require(v.hidden_dim == cair_vlm_dim, "vlm.hidden_dim must equal cair.vlm_dim when cair.enabled");
+    Require(!v.weights.empty() && !v.tokenizer.empty(), "vlm.weights and vlm.tokenizer must be set when cair.enabled");
+  }
 }
 
 }  // namespace
@@ -187,6 +271,7 @@ void ModelConfig::Validate() const {
   Require(dino.embed_dim % dino.num_heads == 0 && (dino.embed_dim / dino.num_heads) % 4 == 0,
           "dino head_dim must be a multiple of 4");
   Require(cair.resampler_dim % cair.num_heads == 0, "cair.resampler_dim must be divisible by cair.num_heads");
+  ValidateVlm(vlm, cair.enabled ? cair.vlm_dim : 0);
   Require(!history_offsets.empty(), "history_offsets must not be empty");
   for (size_t i = 0; i < history_offsets.size(); ++i) {
     Require(history_offsets[i] < 0, "history_offsets must be negative");

@@ -30,9 +30,16 @@ if(TARGET stwam_model)
   target_link_libraries(stwam-server PRIVATE stwam_server_core stwam_server_policy stwam_model gRPC::grpc++_reflection
                         prometheus-cpp::pull absl::flags absl::flags_parse absl::flags_usage absl::strings)
   stwam_set_warnings(stwam-server)
+  # Served when neither --model_dir nor --preset is given (STWAM_MODEL_DIR overrides it).
+  target_compile_definitions(stwam-server PRIVATE STWAM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/default")
 endif()
 
 add_executable(stwam-loadgen tools/loadgen.cc)
 target_link_libraries(stwam-loadgen PRIVATE stwam_proto gRPC::grpc++ absl::flags absl::flags_parse absl::flags_usage
                       nlohmann_json::nlohmann_json opencv_core opencv_imgcodecs)
 stwam_set_warnings(stwam-loadgen)
+
+# grpc.health.v1 probe for container health checks (issue 8): gRPC + the health stub only.
+add_executable(stwam-health tools/health_probe.cc)
+target_link_libraries(stwam-health PRIVATE stwam_health_proto gRPC::grpc++)
+stwam_set_warnings(stwam-health)

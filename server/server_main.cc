@@ -15,6 +15,8 @@
 #include <chrono>
 #include <condition_variable>
 #include <cstdio>
+#include <cstdlib>
+#include <filesystem>
 #include <fstream>
 #include <memory>
 #include <mutex>
@@ -36,7 +38,7 @@
 #include "server/session_store.h"
 #include "server/shared_cache.h"
 
-ABSL_FLAG(std::string, model_dir, "", "Model directory (config.json, dataset stats, weights). Or use --preset.");
+ABSL_FLAG(std::string, model_dir, "", "Model directory (config.json, dataset stats, weights). Default: $STWAM_MODEL_DIR or the bundled models/default.");
 ABSL_FLAG(std::string, preset, "", "Serve a preset (tiny, demo, paper-libero, paper-robotwin) with random weights.");
 ABSL_FLAG(uint64_t, seed, 0, "Weight seed for --preset.");
 ABSL_FLAG(std::string, listen, "0.0.0.0:50051", "gRPC listen address (host:port; port 0 picks a free one).");
@@ -115,9 +117,20 @@ int Run() {
     std::fprintf(stderr, "stwam-server: %s\n", std::string(st.message()).c_str());
     return 2;
   }
-  if (absl::GetFlag(FLAGS_model_dir).empty() == absl::GetFlag(FLAGS_preset).empty()) {
-    spdlog::error("give exactly one of --model_dir and --preset");
+  if (!absl::GetFlag(FLAGS_model_dir).empty() && !absl::GetFlag(FLAGS_preset).empty()) {
+    spdlog::error("give one of --model_dir and --preset, not both");
     return 2;
+  }
+  if (absl::GetFlag(FLAGS_model_dir).empty() && absl::GetFlag(FLAGS_preset).empty()) {
+    // Neither given: the bundled default model ($STWAM_MODEL_DIR, else the checkout's models/default).
+    const char* env = std::getenv("STWAM_MODEL_DIR");
+    const std::string fallback = env && *env ? env : STWAM_DEFAULT_MODEL_DIR;
+    if (!std::filesystem::exists(std::filesystem::path(fallback) / "config.json")) {
+      spdlog::error("no --model_dir or --preset given and the default model {} is missing", fallback);
+      return 2;
+    }
+    spdlog::info("serving the default model {}", fallback);
+    absl::SetFlag(&FLAGS_model_dir, fallback);
   }
   const int max_batch = absl::GetFlag(FLAGS_max_batch_size);
   const int max_message_mb = absl::GetFlag(FLAGS_max_message_mb);
