@@ -3,6 +3,7 @@ file(GLOB STWAM_MODEL_SOURCES CONFIGURE_DEPENDS
   ${CMAKE_CURRENT_SOURCE_DIR}/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/io/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/encoders/*.cc
+  ${CMAKE_CURRENT_SOURCE_DIR}/encoders/qwen3_vl/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/mot/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/training/*.cc)
 
@@ -10,6 +11,10 @@ add_library(stwam_model ${STWAM_MODEL_SOURCES})
 target_include_directories(stwam_model PUBLIC ${PROJECT_SOURCE_DIR})
 target_include_directories(stwam_model SYSTEM PUBLIC ${TORCH_INCLUDE_DIRS})
 target_link_libraries(stwam_model PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
+# The Qwen tokenizer's pre-tokenizer regex has a look-ahead (PCRE2) and NFC normalisation (ICU).
+pkg_check_modules(PCRE2 REQUIRED IMPORTED_TARGET libpcre2-8)
+pkg_check_modules(ICU_UC REQUIRED IMPORTED_TARGET icu-uc)
+target_link_libraries(stwam_model PRIVATE PkgConfig::PCRE2 PkgConfig::ICU_UC)
 target_compile_options(stwam_model PUBLIC ${TORCH_CXX_FLAGS})
 stwam_set_warnings(stwam_model)
 stwam_torch_pch(stwam_model)

@@ -83,6 +83,40 @@ struct CairConfig {
   double eps = 1e-5;  // PyTorch LayerNorm default, as in the official adapter.
 };
 
+// Qwen3-VL (the frozen vision-language model whose final hidden states CAIR reads): a ViT vision tower
+// with 2x2 patch merging and DeepStack features, and a Qwen3 text decoder with interleaved M-RoPE.
+// Defaults are Qwen3-VL-4B-Instruct. Weight files use the Hugging Face key names.
+struct VlmConfig {
+  // Text decoder.
+  int vocab_size = 151936;
+  int hidden_dim = 2560;
+  int ffn_dim = 9728;
+  int num_layers = 36;
+  int num_heads = 32;
+  int num_kv_heads = 8;
+  int head_dim = 128;
+  double rope_theta = 5000000.0;
+  std::vector<int> mrope_section{24, 20, 20};  // Rotary frequency pairs for (t, h, w); sums to head_dim / 2.
+  double eps = 1e-6;                           // RMSNorm epsilon (layers, q/k norms, final norm).
+  // Vision tower.
+  int vision_layers = 24;
+  int vision_dim = 1024;
+  int vision_ffn_dim = 4096;
+  int vision_heads = 16;
+  int patch_size = 16;
+  int temporal_patch_size = 2;
+  int spatial_merge_size = 2;
+  int num_position_embeddings = 2304;  // A square grid of learned position embeddings, interpolated.
+  std::vector<int> deepstack_layers{5, 11, 17};
+  // Image processor (Qwen2-VL smart resize to multiples of patch_size * spatial_merge_size).
+  int min_pixels = 65536;
+  int max_pixels = 100352;
+  // A .safetensors file or a Hugging Face shard index (model.safetensors.index.json), and the
+  // tokenizer.json; relative to the model directory, or absolute.
+  std::string weights = "qwen3-vl/model.safetensors.index.json";
+  std::string tokenizer = "qwen3-vl/tokenizer.json";
+};
+
 // One camera as it appears in the composite model input (pixels, top-left origin).
 struct CameraConfig {
   std::string name;
@@ -120,6 +154,7 @@ struct ModelConfig {
   VaeConfig vae;
   TextEncoderConfig text;
   CairConfig cair;
+  VlmConfig vlm;  // Used only when cair.enabled.
 
   // Weight files inside the model directory.
   std::string checkpoint = "model.safetensors";  // mot / proprio_encoder / semantic_history_encoder.

@@ -1,6 +1,7 @@
 #include "model/param_count.h"
 
 #include "model/cair.h"
+#include "model/encoders/qwen3_vl/qwen3_vl_encoder.h"
 
 namespace stwam {
 
@@ -53,6 +54,7 @@ std::vector<ComponentParameters> CountParameters(const ModelConfig& c) {
   }
   out.push_back({"DINOv3 encoder (frozen)", DinoParameterCount(c.dino), false});
   out.push_back({"umT5 encoder (frozen)", TextEncoderParameterCount(c.text), false});
+  if (c.cair.enabled) out.push_back({"Qwen3-VL (frozen)", Qwen3VlParameterCount(c.vlm), false});
   return out;
 }
 

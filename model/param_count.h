@@ -17,7 +17,7 @@ struct ComponentParameters {
 };
 
 // Every component in a fixed order: the three experts, the proprio encoder, CAIR (when enabled),
-// then the frozen DINOv3 and umT5 encoders. The Wan2.2 VAE encoder is not included.
+// then the frozen DINOv3 and umT5 encoders and (with CAIR) Qwen3-VL. The Wan2.2 VAE encoder is not included.
 std::vector<ComponentParameters> CountParameters(const ModelConfig& config);
 
 int64_t ExpertParameterCount(const ExpertConfig& expert, const MoTConfig& mot, bool modulated_head);

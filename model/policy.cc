@@ -4,8 +4,10 @@
 #include <ATen/CPUGeneratorImpl.h>
 #include <torch/cuda.h>
 
+#include <algorithm>
 #include <chrono>
 #include <sstream>
+#include <thread>
 #include <stdexcept>
 
 #include "model/action_denoiser.h"
@@ -44,10 +46,13 @@ class StwamPolicy final : public Policy {
         scheduler_(config_.num_train_timesteps, config_.sigma_shift) {
     model_->To(options_.device, options_.dtype);
     for (auto* m : model_->AllModules()) m->eval();
+    if (model_->vlm) vlm_ = std::make_unique<Qwen3VlEncoder>(model_->vlm, *model_->vlm_tokenizer);
     denoiser_ = std::make_unique<ActionDenoiser>(model_->mot, config_.action_horizon);
     schedule_ = scheduler_.Inference(config_.num_inference_steps,
                                      torch::TensorOptions().device(options_.device).dtype(options_.dtype));
-    if (options_.num_threads > 0) torch::set_num_threads(options_.num_threads);
+    const int threads = options_.num_threads > 0 ? options_.num_threads
+                                                 : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+    if (options_.device.is_cpu()) torch::set_num_threads(threads);
   }
 
   void Save(const std::string& dir) const override { model_->Save(dir); }

@@ -83,6 +83,8 @@ StwamModel::StwamModel(const ModelConfig& config)
   config_.Validate();
   if (config_.cair.enabled) {
     cair = CairAdapter(config_.cair, config_.dino.embed_dim, config_.mot.text_dim, config_.HistoryFrames());
+    vlm = Qwen3VlModel(config_.vlm);
+    Freeze(*vlm);
   }
   Freeze(*vae);
   Freeze(*dino);
@@ -105,6 +107,9 @@ std::unique_ptr<StwamModel> StwamModel::Load(const std::string& model_dir) {
 void StwamModel::InitRandom(uint64_t seed) {
   torch::manual_seed(seed);
   for (auto* m : AllModules()) InitRandomModule(*m);
+  if (vlm)
+    vlm_tokenizer =
+        std::make_unique<BpeTokenizer>(BpeTokenizer::FromJson(ByteLevelTestTokenizerJson(), "test tokenizer"));
   spm_model = CharacterLevelSentencePieceModel(config_.text.vocab_size);
   auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model, "character vocabulary");
   TextEncoder encoder(config_.text);
@@ -143,6 +148,11 @@ void StwamModel::LoadWeights(const std::string& dir) {
   LoadVaeWeights(*vae, ReadSafetensors(vae_path).tensors, vae_path);
   Freeze(*vae);
   Freeze(*dino);
+  if (vlm) {
+    LoadQwen3VlWeights(*vlm, Resolve(dir, config_.vlm.weights));
+    Freeze(*vlm);
+    vlm_tokenizer = std::make_unique<BpeTokenizer>(BpeTokenizer::FromFile(Resolve(dir, config_.vlm.tokenizer)));
+  }
   if (!config_.text.weights.empty()) {
     const std::string spm_path = Resolve(dir, config_.text.tokenizer);
     spm_model = ReadFile(spm_path);
@@ -181,6 +191,12 @@ void StwamModel::Save(const std::string& dir) const {
   };
   WriteSafetensors(Resolve(dir, config_.dino.weights), cpu_state(*dino));
   WriteSafetensors(Resolve(dir, config_.vae.weights), cpu_state(*vae));
+  if (vlm) {
+    SaveQwen3VlWeights(*vlm, Resolve(dir, config_.vlm.weights));
+    const std::string tokenizer_path = Resolve(dir, config_.vlm.tokenizer);
+    if (!fs::path(tokenizer_path).parent_path().empty()) fs::create_directories(fs::path(tokenizer_path).parent_path());
+    WriteFile(tokenizer_path, vlm_tokenizer->json());
+  }
   if (text) {
     WriteSafetensors(Resolve(dir, config_.text.weights), cpu_state(*text->encoder()));
     WriteFile(Resolve(dir, config_.text.tokenizer), spm_model);
@@ -202,6 +218,7 @@ std::vector<torch::nn::Module*> StwamModel::TrainableModules() {
 std::vector<torch::nn::Module*> StwamModel::AllModules() {
   std::vector<torch::nn::Module*> mods = {vae.get(), dino.get(), proprio_encoder.get(), mot.get()};
   if (cair) mods.push_back(cair.get());
+  if (vlm) mods.push_back(vlm.get());
   return mods;
 }
 

@@ -11,7 +11,9 @@
 
 #include "model/cair.h"
 #include "model/config.h"
+#include "model/encoders/bpe_tokenizer.h"
 #include "model/encoders/dino_encoder.h"
+#include "model/encoders/qwen3_vl/qwen3_vl_encoder.h"
 #include "model/encoders/text_pipeline.h"
 #include "model/encoders/vae_encoder.h"
 #include "model/mot/mixture_of_transformers.h"
@@ -24,17 +26,19 @@ namespace stwam {
 class StwamModel {
  public:
   // Reads config.json, the dataset stats, the checkpoint (torch.save `.pt` or `.safetensors`), the
-  // DINO/VAE weights and, when configured, the text encoder from `model_dir`, on the CPU in fp32.
+  // DINO/VAE weights, when configured the text encoder, and with CAIR the Qwen3-VL weights
+  // (vlm.weights: .safetensors or HF shard index) and tokenizer.json from `model_dir`, on the CPU in fp32.
   // Throws std::runtime_error (WeightError for weight files) naming the path and the problem.
   static std::unique_ptr<StwamModel> Load(const std::string& model_dir);
 
   // Deterministic random weights from `seed` (every module, the frozen encoders included), identity
-  // normalisation and a character-level tokenizer. Throws std::invalid_argument for an invalid config.
+  // normalisation, a character-level tokenizer and (with CAIR) the byte-level test tokenizer for the VLM. Throws
+  // std::invalid_argument for an invalid config.
   static std::unique_ptr<StwamModel> Random(const ModelConfig& config, uint64_t seed);
 
   // Writes a directory that Load reads back: config.json, dataset stats, the checkpoint with the
   // official payload keys (mot.*, proprio_encoder.*, semantic_history_encoder.*) and the frozen
-  // encoders' files. Throws std::runtime_error on I/O errors.
+  // encoders' files (the VLM with Hugging Face key names). Throws std::runtime_error on I/O errors.
   void Save(const std::string& model_dir) const;
 
   // Moves every module, the text encoder and the normaliser to `device`/`dtype`.
@@ -58,9 +62,11 @@ class StwamModel {
   DinoEncoder dino;
   torch::nn::Linear proprio_encoder{nullptr};
   MixtureOfTransformers mot;
-  CairAdapter cair{nullptr};           // Null when config.cair.enabled is false.
-  std::unique_ptr<TextPipeline> text;  // Null when the model directory has no text encoder.
-  std::string spm_model;               // Serialized sentencepiece model of `text`.
+  CairAdapter cair{nullptr};                    // Null when config.cair.enabled is false.
+  Qwen3VlModel vlm{nullptr};                    // Frozen Qwen3-VL for CAIR; null when config.cair.enabled is false.
+  std::unique_ptr<BpeTokenizer> vlm_tokenizer;  // Its tokenizer; null exactly when `vlm` is.
+  std::unique_ptr<TextPipeline> text;           // Null when the model directory has no text encoder.
+  std::string spm_model;                        // Serialized sentencepiece model of `text`.
   std::unique_ptr<ActionStateNormalizer> normalizer;
 
  private:

@@ -193,7 +193,6 @@ absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunn
   }
   po.dtype = *dtype;
   po.num_threads = options.num_threads;
-  if (options.num_threads > 0) torch::set_num_threads(options.num_threads);
   try {
     std::unique_ptr<Policy> policy = options.preset.empty()
                                          ? Policy::Load(options.model_dir, po)

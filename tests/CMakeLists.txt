@@ -50,3 +50,65 @@ if(STWAM_BUILD_SERVER)
   gtest_discover_tests(stwam_server_tests TEST_FILTER "ServerIntegration*" PROPERTIES LABELS "integration"
                        DISCOVERY_TIMEOUT 60 TEST_LIST stwam_server_integration_tests)
 endif()
+
+# Client tests (issue 5): a separate, torch-free binary. ClientIntegration* suites start a real
+# `stwam-server --preset tiny` process and run stwam-sim against it; they carry the `integration`
+# label, all others `unit`.
+if(STWAM_BUILD_CLIENTS AND TARGET stwam_client)
+  file(GLOB STWAM_CLIENT_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/client/*_test.cc)
+  if(NOT TARGET stwam_sim)  # No MuJoCo/OSMesa: library tests only.
+    list(FILTER STWAM_CLIENT_TEST_SOURCES EXCLUDE REGEX "/sim_[^/]*_test\\.cc$")
+  endif()
+  add_executable(stwam_client_tests ${STWAM_CLIENT_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/server/server_process.cc)
+  target_link_libraries(stwam_client_tests PRIVATE stwam_client stwam_health_proto nlohmann_json::nlohmann_json
+                        opencv_core opencv_imgproc opencv_imgcodecs GTest::gtest GTest::gtest_main)
+  if(TARGET stwam_sim)
+    target_link_libraries(stwam_client_tests PRIVATE stwam_sim)
+  endif()
+  target_include_directories(stwam_client_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+  stwam_set_warnings(stwam_client_tests)
+  if(TARGET stwam-server)
+    add_dependencies(stwam_client_tests stwam-server)
+    target_compile_definitions(stwam_client_tests PRIVATE STWAM_SERVER_BINARY="$<TARGET_FILE:stwam-server>")
+  endif()
+  if(TARGET stwam-sim)
+    add_dependencies(stwam_client_tests stwam-sim)
+    target_compile_definitions(stwam_client_tests PRIVATE STWAM_SIM_BINARY="$<TARGET_FILE:stwam-sim>")
+  endif()
+  gtest_discover_tests(stwam_client_tests TEST_FILTER "-ClientIntegration*" PROPERTIES LABELS "unit"
+                       DISCOVERY_TIMEOUT 60 TEST_LIST stwam_client_unit_tests)
+  gtest_discover_tests(stwam_client_tests TEST_FILTER "ClientIntegration*" PROPERTIES LABELS "integration"
+                       DISCOVERY_TIMEOUT 60 TEST_LIST stwam_client_integration_tests)
+endif()
+
+# Deployment checks (issue 8): Python scripts in tests/deploy/ (standard library + PyYAML), run with
+# the system interpreter. `unit`: promtool/YAML/JSON/nginx -t checks of deploy/ and docker/;
+# `integration`: real Prometheus, nginx and stwam-server processes. Each exits 77 (reported as
+# skipped, with the reason) when prometheus, nginx or a binary is missing.
+if(STWAM_BUILD_SERVER)
+  find_program(STWAM_DEPLOY_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  if(NOT STWAM_DEPLOY_PYTHON)
+    find_program(STWAM_DEPLOY_PYTHON NAMES python3)
+  endif()
+  if(STWAM_DEPLOY_PYTHON)
+    set(STWAM_DEPLOY_DIR ${CMAKE_CURRENT_SOURCE_DIR}/deploy)
+    set(STWAM_DEPLOY_ENV "PYTHONDONTWRITEBYTECODE=1" "STWAM_SOURCE_DIR=${PROJECT_SOURCE_DIR}"
+                         "STWAM_HEALTH_BINARY=$<TARGET_FILE:stwam-health>"
+                         "STWAM_LOADGEN_BINARY=$<TARGET_FILE:stwam-loadgen>")
+    if(TARGET stwam-server)
+      list(APPEND STWAM_DEPLOY_ENV "STWAM_SERVER_BINARY=$<TARGET_FILE:stwam-server>")
+    endif()
+    foreach(check promtool-config promtool-rules yaml dashboard metric-names nginx-config)
+      add_test(NAME deploy.config.${check} COMMAND ${STWAM_DEPLOY_PYTHON} ${STWAM_DEPLOY_DIR}/config_check.py ${check})
+      set_tests_properties(deploy.config.${check} PROPERTIES LABELS "unit" TIMEOUT 120 SKIP_RETURN_CODE 77
+                           ENVIRONMENT "${STWAM_DEPLOY_ENV}")
+    endforeach()
+    foreach(test health_probe prometheus_scrape nginx_affinity)
+      add_test(NAME deploy.${test} COMMAND ${STWAM_DEPLOY_PYTHON} ${STWAM_DEPLOY_DIR}/${test}_test.py)
+      set_tests_properties(deploy.${test} PROPERTIES LABELS "integration" TIMEOUT 240 SKIP_RETURN_CODE 77
+                           ENVIRONMENT "${STWAM_DEPLOY_ENV}")
+    endforeach()
+  else()
+    message(STATUS "python3 not found: the deploy/ checks (tests/deploy) are not registered")
+  endif()
+endif()

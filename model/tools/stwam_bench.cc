@@ -32,13 +32,15 @@ struct Flags {
   bool no_static_cache = false;
   bool json = false;
   bool count_params = false;
+  bool cair = false;
 };
 
 [[noreturn]] void Usage(const std::string& error) {
   if (!error.empty()) std::cerr << "stwam-bench: " << error << "\n\n";
   std::cerr << "usage: stwam-bench [--preset=NAME | --model_dir=DIR] [--device=cpu|cuda[:N]] [--dtype=fp32|bf16|fp16]\n"
                "                   [--batch=N] [--iters=N] [--warmup=N] [--threads=N] [--no_static_cache] [--json]\n"
-               "                   [--count_params]\n"
+               "                   [--count_params] [--cair]\n"
+               "--cair turns CAIR (and its Qwen3-VL) on for a preset that has it off (tiny, demo)\n"
                "presets: paper-libero, paper-robotwin, tiny, demo\n";
   std::exit(error.empty() ? 0 : 2);
 }
@@ -83,6 +85,8 @@ Flags ParseFlags(int argc, char** argv) {
       f.json = true;
     else if (key == "count_params")
       f.count_params = true;
+    else if (key == "cair")
+      f.cair = true;
     else
       Usage("unknown flag --" + key);
   }
@@ -148,6 +152,11 @@ int main(int argc, char** argv) {
   try {
     stwam::ModelConfig config = flags.model_dir.empty() ? stwam::PresetConfig(flags.preset)
                                                         : stwam::LoadConfigFile(flags.model_dir + "/config.json");
+    if (flags.cair) {
+      if (!flags.model_dir.empty()) Usage("--cair applies to presets only");
+      config.cair.enabled = true;
+      config.Validate();
+    }
     if (flags.count_params) return CountParams(config, flags.json);
 
     stwam::PolicyOptions options;
@@ -180,10 +189,7 @@ int main(int argc, char** argv) {
           {config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
       q.text = text;
       q.noise_seed = i;
-      if (config.cair.enabled) {  // No Qwen3-VL yet: stand-in hidden states of a typical length.
-        q.vlm_hidden = torch::randn({96, config.cair.vlm_dim});
-        q.vlm_mask = torch::ones({96}, torch::kBool);
-      }
+      // With CAIR the policy runs its Qwen3-VL on the image and instruction (the `vlm` stage).
     }
 
     std::map<std::string, std::vector<double>> stages;

@@ -13,6 +13,7 @@
 #include <fstream>
 #include <iostream>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "model/config.h"
@@ -223,7 +224,7 @@ void WriteCurves(const std::string& out_dir, const std::vector<stwam::TrainStepL
 }
 
 int Run(const Flags& f) {
-  if (f.threads > 0) torch::set_num_threads(f.threads);
+  torch::set_num_threads(f.threads > 0 ? f.threads : static_cast<int>(std::max(1u, std::thread::hardware_concurrency())));
   const bool tty = isatty(fileno(stderr));
   stwam::TrainerOptions options = f.trainer;
   options.out_dir = f.out;

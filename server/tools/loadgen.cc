@@ -39,6 +39,9 @@ ABSL_FLAG(std::string, tls_ca, "", "PEM CA of the server certificate (enables TL
 ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate (mutual TLS).");
 ABSL_FLAG(std::string, tls_key, "", "PEM client key (mutual TLS).");
 ABSL_FLAG(bool, json, false, "Print one JSON object instead of text.");
+ABSL_FLAG(std::string, affinity_header, "x-stwam-session",
+          "Metadata key of the session-affinity routing key sent on CreateSession and every later call of "
+          "the session (a fresh random key per session; see proto/stwam/v1/policy.proto). Empty = send none.");
 
 namespace {
 
@@ -67,6 +70,8 @@ struct Shared {
   std::map<std::string, int> errors;  // "CODE: message" -> count.
   int64_t frames = 0;
   int64_t steps = 0;
+  int sessions_created = 0;
+  int sessions_failed = 0;  // Sessions with at least one failed call.
 };
 
 std::string CodeName(grpc::StatusCode c) {
@@ -127,11 +132,31 @@ void AddAuth(grpc::ClientContext* ctx, const std::string& token) {
   if (!token.empty()) ctx->AddMetadata("authorization", "Bearer " + token);
 }
 
+// A client-chosen routing key: 128 random bits as 32 lowercase hex characters. Not the session id
+// (that is a secret and does not exist before CreateSession returns).
+std::string NewAffinityKey() {
+  std::random_device rd;
+  char buf[33];
+  std::snprintf(buf, sizeof(buf), "%08x%08x%08x%08x", rd(), rd(), rd(), rd());
+  return buf;
+}
+
 void RunSession(int index, v1::PolicyService::Stub* stub, const v1::PolicyInfo& info, const std::string& token,
                 double hz, int replan, Clock::time_point measure_from, Clock::time_point end, Shared* shared) {
+  bool failed = false;
   auto record_error = [&](const grpc::Status& st, const char* rpc) {
     std::lock_guard<std::mutex> lock(shared->mu);
     shared->errors[std::string(rpc) + " " + CodeName(st.error_code()) + ": " + st.error_message()]++;
+    if (!failed) shared->sessions_failed++;
+    failed = true;
+  };
+  // Every call of this session carries the same routing key, so a proxy that hashes on it keeps
+  // the whole session (CreateSession included) on one replica.
+  const std::string affinity_header = absl::GetFlag(FLAGS_affinity_header);
+  const std::string affinity_key = affinity_header.empty() ? "" : NewAffinityKey();
+  auto prepare = [&](grpc::ClientContext* ctx) {
+    AddAuth(ctx, token);
+    if (!affinity_header.empty()) ctx->AddMetadata(affinity_header, affinity_key);
   };
   const auto images = MakeImages(info, absl::GetFlag(FLAGS_encoding), static_cast<uint32_t>(index + 1));
   v1::CreateSessionRequest creq;
@@ -140,12 +165,14 @@ void RunSession(int index, v1::PolicyService::Stub* stub, const v1::PolicyInfo& 
   v1::CreateSessionResponse cresp;
   {
     grpc::ClientContext ctx;
-    AddAuth(&ctx, token);
+    prepare(&ctx);
     grpc::Status st = stub->CreateSession(&ctx, creq, &cresp);
     if (!st.ok()) {
       record_error(st, "CreateSession");
       return;
     }
+    std::lock_guard<std::mutex> lock(shared->mu);
+    shared->sessions_created++;
   }
   const std::string sid = cresp.session_id();
   std::mt19937 rng(static_cast<uint32_t>(index * 7919 + 1));
@@ -166,7 +193,7 @@ void RunSession(int index, v1::PolicyService::Stub* stub, const v1::PolicyInfo& 
       *req.mutable_observation() = std::move(obs);
       v1::ActionChunk chunk;
       grpc::ClientContext ctx;
-      AddAuth(&ctx, token);
+      prepare(&ctx);
       if (const double d = absl::GetFlag(FLAGS_deadline_ms); d > 0) {
         ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::microseconds(static_cast<int64_t>(d * 1e3)));
       }
@@ -190,7 +217,7 @@ void RunSession(int index, v1::PolicyService::Stub* stub, const v1::PolicyInfo& 
       *req.add_frames() = std::move(obs);
       v1::PushFramesResponse resp;
       grpc::ClientContext ctx;
-      AddAuth(&ctx, token);
+      prepare(&ctx);
       grpc::Status st = stub->PushFrames(&ctx, req, &resp);
       if (measured) {
         std::lock_guard<std::mutex> lock(shared->mu);
@@ -204,11 +231,11 @@ void RunSession(int index, v1::PolicyService::Stub* stub, const v1::PolicyInfo& 
     }
   }
   grpc::ClientContext ctx;
-  AddAuth(&ctx, token);
+  prepare(&ctx);
   v1::CloseSessionRequest close;
   close.set_session_id(sid);
   v1::CloseSessionResponse close_resp;
-  stub->CloseSession(&ctx, close, &close_resp);
+  if (grpc::Status st = stub->CloseSession(&ctx, close, &close_resp); !st.ok()) record_error(st, "CloseSession");
 }
 
 }  // namespace
@@ -308,6 +335,9 @@ int main(int argc, char** argv) {
   j["server_overhead_ms_mean"] = Mean(server) - Mean(inference);
   j["client_overhead_ms_mean"] = Mean(client) - Mean(server);
   j["errors"] = errors;
+  j["sessions_created"] = shared.sessions_created;
+  j["sessions_failed"] = shared.sessions_failed;
+  j["affinity_header"] = absl::GetFlag(FLAGS_affinity_header);
   j["error_kinds"] = shared.errors;
   if (absl::GetFlag(FLAGS_json)) {
     std::printf("%s\n", j.dump().c_str());
@@ -320,7 +350,8 @@ int main(int argc, char** argv) {
                 Percentile(client, 90), Percentile(client, 99), Mean(client));
     std::printf("  server ms: total %.2f = inference %.2f + queue %.2f + other %.2f; mean batch %.2f\n", Mean(server),
                 Mean(inference), Mean(queue), Mean(server) - Mean(inference) - Mean(queue), Mean(batch));
-    std::printf("  errors: %d\n", errors);
+    std::printf("  sessions: %d created, %d with errors; errors: %d\n", shared.sessions_created, shared.sessions_failed,
+                errors);
     for (const auto& [k, v] : shared.errors) std::printf("    %dx %s\n", v, k.c_str());
   }
   return errors == 0 ? 0 : 1;

@@ -1,0 +1,40 @@
+# Clients of the policy server. Nothing here may link LibTorch: thin clients run on a robot's
+# small computer (check: `ldd build/client/stwam-sim build/tests/stwam_client_tests | grep -E "libtorch|libc10"` is empty).
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio)
+
+# Library: PolicyClient (channel, sessions, streaming), image encoding, chunk executor.
+add_library(stwam_client STATIC policy_client.cc image_encoding.cc chunk_executor.cc)
+target_include_directories(stwam_client PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(stwam_client PUBLIC stwam_proto gRPC::grpc++ absl::status absl::statusor
+                      PRIVATE opencv_core opencv_imgproc opencv_imgcodecs)
+stwam_set_warnings(stwam_client)
+
+# The MuJoCo simulator client. Debian's libmujoco-dev ships a CMake config (target mujoco::mujoco);
+# fall back to a plain library search elsewhere. OSMesa comes through pkg-config; EGL is loaded at
+# run time (dlopen), so it is not a link dependency.
+find_package(mujoco CONFIG QUIET)
+if(NOT TARGET mujoco::mujoco)
+  find_path(STWAM_MUJOCO_INCLUDE mujoco/mujoco.h)
+  find_library(STWAM_MUJOCO_LIB mujoco)
+  if(STWAM_MUJOCO_INCLUDE AND STWAM_MUJOCO_LIB)
+    add_library(mujoco::mujoco UNKNOWN IMPORTED)
+    set_target_properties(mujoco::mujoco PROPERTIES IMPORTED_LOCATION ${STWAM_MUJOCO_LIB}
+                          INTERFACE_INCLUDE_DIRECTORIES ${STWAM_MUJOCO_INCLUDE})
+  endif()
+endif()
+pkg_check_modules(OSMESA IMPORTED_TARGET osmesa)
+
+if(TARGET mujoco::mujoco AND TARGET PkgConfig::OSMESA)
+  add_library(stwam_sim STATIC sim/scene.cc sim/env.cc sim/tasks.cc sim/render.cc sim/shift.cc sim/episode_writer.cc)
+  target_include_directories(stwam_sim PUBLIC ${PROJECT_SOURCE_DIR})
+  target_link_libraries(stwam_sim PUBLIC mujoco::mujoco PRIVATE PkgConfig::OSMESA nlohmann_json::nlohmann_json
+                        ${CMAKE_DL_LIBS})
+  stwam_set_warnings(stwam_sim)
+
+  add_executable(stwam-sim sim/sim_main.cc)
+  target_link_libraries(stwam-sim PRIVATE stwam_sim stwam_client nlohmann_json::nlohmann_json opencv_core
+                        opencv_imgproc opencv_videoio absl::flags absl::flags_parse absl::flags_usage absl::strings)
+  stwam_set_warnings(stwam-sim)
+else()
+  message(STATUS "stwam-sim disabled: MuJoCo (libmujoco-dev) or OSMesa (pkg-config osmesa) not found")
+endif()

@@ -1,0 +1,215 @@
+#include "client/chunk_executor.h"
+
+#include <chrono>
+#include <cmath>
+#include <stdexcept>
+#include <string>
+
+#include "client/policy_client.h"
+
+namespace stwam::client {
+
+namespace {
+
+class UnarySource : public ChunkSource {
+ public:
+  explicit UnarySource(Session* s) : s_(s) {}
+  absl::Status PushFrames(const std::vector<v1::Observation>& frames) override {
+    return s_->PushFrames(frames).status();
+  }
+  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& observation) override {
+    return std::async(std::launch::async, [s = s_, observation] { return s->Act(observation); });
+  }
+
+ private:
+  Session* s_;
+};
+
+class StreamSource : public ChunkSource {
+ public:
+  explicit StreamSource(SessionStream* s) : s_(s) {}
+  absl::Status PushFrames(const std::vector<v1::Observation>& frames) override {
+    // Collect the acks that have arrived; report the first error.
+    while (!acks_.empty() && acks_.front().wait_for(std::chrono::seconds(0)) == std::future_status::ready) {
+      auto r = acks_.front().get();
+      acks_.pop_front();
+      if (!r.ok()) return r.status();
+    }
+    acks_.push_back(s_->SendFrames(frames));
+    return absl::OkStatus();
+  }
+  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& observation) override {
+    return s_->SendAct(observation);
+  }
+
+ private:
+  SessionStream* s_;
+  std::deque<std::future<absl::StatusOr<v1::PushFramesResponse>>> acks_;
+};
+
+}  // namespace
+
+std::unique_ptr<ChunkSource> MakeUnarySource(Session* session) { return std::make_unique<UnarySource>(session); }
+std::unique_ptr<ChunkSource> MakeStreamSource(SessionStream* stream) { return std::make_unique<StreamSource>(stream); }
+
+absl::StatusOr<Aggregation> ParseAggregation(const std::string& name) {
+  if (name == "latest") return Aggregation::kLatest;
+  if (name == "average") return Aggregation::kAverage;
+  return absl::InvalidArgumentError("unknown aggregation '" + name + "' (known: latest, average)");
+}
+
+ChunkExecutor::ChunkExecutor(ChunkSource* source, int action_dim, int horizon, int default_replan_steps,
+                             const ExecutorOptions& options)
+    : source_(source),
+      action_dim_(action_dim),
+      horizon_(horizon),
+      replan_(options.replan_steps > 0 ? options.replan_steps : default_replan_steps),
+      options_(options) {
+  if (action_dim_ <= 0 || horizon_ <= 0)
+    throw std::invalid_argument("ChunkExecutor: action_dim and horizon must be > 0");
+  if (replan_ <= 0 || replan_ > horizon_) {
+    throw std::invalid_argument("ChunkExecutor: replan_steps " + std::to_string(replan_) + " must be in 1.." +
+                                std::to_string(horizon_) + " (the chunk horizon)");
+  }
+  if (options_.prefetch) {
+    const int lead = options_.prefetch_lead;
+    if (lead < 1 || lead >= replan_ || replan_ + lead > horizon_) {
+      throw std::invalid_argument("ChunkExecutor: prefetch_lead " + std::to_string(lead) +
+                                  " needs 1 <= lead < replan_steps (" + std::to_string(replan_) +
+                                  ") and replan_steps + lead <= horizon (" + std::to_string(horizon_) + ")");
+    }
+  }
+  if (!(options_.average_decay >= 0)) throw std::invalid_argument("ChunkExecutor: average_decay must be >= 0");
+}
+
+ChunkExecutor::~ChunkExecutor() {
+  if (pending_) pending_->wait();
+}
+
+void ChunkExecutor::Reset() {
+  if (pending_) {
+    pending_->wait();
+    pending_.reset();
+  }
+  stats_.frames_dropped += static_cast<int64_t>(deferred_.size());
+  deferred_.clear();
+  chunks_.clear();
+  next_step_ = 0;
+  next_replan_ = 0;
+}
+
+absl::Status ChunkExecutor::Accept(absl::StatusOr<v1::ActionChunk> chunk, int64_t query_step, int64_t active_from) {
+  if (!chunk.ok()) return chunk.status();
+  if (chunk->step() != query_step || chunk->horizon() != horizon_ || chunk->action_dim() != action_dim_ ||
+      chunk->actions_size() != horizon_ * action_dim_) {
+    return absl::InternalError("chunk for step " + std::to_string(query_step) + " has step " +
+                               std::to_string(chunk->step()) + ", horizon " + std::to_string(chunk->horizon()) +
+                               ", action_dim " + std::to_string(chunk->action_dim()) + " and " +
+                               std::to_string(chunk->actions_size()) + " values; want horizon " +
+                               std::to_string(horizon_) + ", action_dim " + std::to_string(action_dim_));
+  }
+  Chunk c;
+  c.step = query_step;
+  c.active_from = active_from;
+  c.actions.assign(chunk->actions().begin(), chunk->actions().end());
+  if (options_.aggregation == Aggregation::kLatest) {
+    // Older chunks can never win again.
+    chunks_.clear();
+  }
+  chunks_.push_back(std::move(c));
+  return absl::OkStatus();
+}
+
+absl::Status ChunkExecutor::Push(const v1::Observation& observation) {
+  if (!options_.push_history) return absl::OkStatus();
+  if (pending_) {
+    deferred_.push_back(observation);
+    return absl::OkStatus();
+  }
+  absl::Status st = source_->PushFrames({observation});
+  if (st.ok()) stats_.frames_pushed++;
+  return st;
+}
+
+absl::Status ChunkExecutor::FlushDeferred() {
+  if (deferred_.empty()) return absl::OkStatus();
+  std::vector<v1::Observation> frames;
+  frames.swap(deferred_);
+  absl::Status st = source_->PushFrames(frames);
+  if (st.ok()) stats_.frames_pushed += static_cast<int64_t>(frames.size());
+  return st;
+}
+
+absl::StatusOr<std::vector<float>> ChunkExecutor::Step(const v1::Observation& observation) {
+  const int64_t t = observation.step();
+  if (t != next_step_) {
+    return absl::InvalidArgumentError("ChunkExecutor: observation step " + std::to_string(t) + ", expected " +
+                                      std::to_string(next_step_));
+  }
+  bool queried = false;
+  if (!options_.prefetch || t == 0) {
+    if (t == next_replan_) {
+      stats_.queries++;
+      queried = true;
+      if (absl::Status st = Accept(source_->ActAsync(observation).get(), t, t); !st.ok()) return st;
+      next_replan_ = t + replan_;
+    }
+  } else {
+    if (!pending_ && t >= next_replan_ - options_.prefetch_lead) {
+      stats_.queries++;
+      queried = true;
+      pending_ = source_->ActAsync(observation);
+      pending_step_ = t;
+      pending_active_ = next_replan_;
+    }
+    if (pending_ && t >= pending_active_) {
+      bool ready = pending_->wait_for(std::chrono::seconds(0)) == std::future_status::ready;
+      if (!ready && t == pending_active_) stats_.late_prefetches++;
+      bool covered = false;
+      for (const auto& c : chunks_) covered |= c.step + horizon_ > t;
+      if (!ready && (options_.wait_for_prefetch || !covered)) {
+        pending_->wait();
+        ready = true;
+      }
+      if (ready) {
+        auto result = pending_->get();
+        pending_.reset();
+        if (absl::Status st = Accept(std::move(result), pending_step_, t); !st.ok()) return st;
+        next_replan_ = t + replan_;
+        if (absl::Status st = FlushDeferred(); !st.ok()) return st;
+      }
+    }
+  }
+
+  // Chunks that no longer cover t are done.
+  while (!chunks_.empty() && chunks_.front().step + horizon_ <= t) chunks_.pop_front();
+  std::vector<float> action(static_cast<size_t>(action_dim_), 0.0f);
+  double total = 0;
+  for (auto it = chunks_.rbegin(); it != chunks_.rend(); ++it) {
+    if (it->active_from > t || it->step > t) continue;
+    const double w = options_.aggregation == Aggregation::kAverage
+                         ? std::exp(-options_.average_decay * static_cast<double>(t - it->step))
+                         : 1.0;
+    const float* a = it->actions.data() + (t - it->step) * action_dim_;
+    for (int d = 0; d < action_dim_; ++d) action[static_cast<size_t>(d)] += static_cast<float>(w * a[d]);
+    total += w;
+    if (!it->used) {
+      it->used = true;
+      stats_.chunks_executed++;
+    }
+    if (options_.aggregation == Aggregation::kLatest) break;
+  }
+  if (total <= 0) {
+    return absl::InternalError("ChunkExecutor: no chunk covers step " + std::to_string(t));
+  }
+  for (auto& v : action) v = static_cast<float>(v / total);
+
+  if (!queried) {
+    if (absl::Status st = Push(observation); !st.ok()) return st;
+  }
+  stats_.steps++;
+  next_step_++;
+  return action;
+}
+
+}  // namespace stwam::client

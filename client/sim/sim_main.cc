@@ -1,0 +1,476 @@
+// stwam-sim: MuJoCo rollouts of the Piper-like arm against a policy server (or a scripted expert),
+// with visual shifts, episode recording, per-episode videos and a success-rate table.
+//
+//   stwam-sim --server=127.0.0.1:50051 --task=all --episodes=20
+//   stwam-sim --policy=expert --task=pick_place --episodes=50 --record=/data/piper_pick
+//   stwam-sim --server=... --shift=lighting --shift_strength=0.8 --video=/tmp/videos
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+#include <optional>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
+#include "client/chunk_executor.h"
+#include "client/image_encoding.h"
+#include "client/policy_client.h"
+#include "client/sim/env.h"
+#include "client/sim/episode_writer.h"
+#include "client/sim/render.h"
+#include "client/sim/shift.h"
+#include "client/sim/tasks.h"
+
+ABSL_FLAG(std::string, policy, "server", "server (query a stwam-server) or expert (scripted, privileged state)");
+ABSL_FLAG(std::string, server, "127.0.0.1:50051", "policy server address host:port");
+ABSL_FLAG(bool, tls, false, "use TLS to the server");
+ABSL_FLAG(std::string, tls_root_certs, "", "PEM file of root certificates (empty: system roots)");
+ABSL_FLAG(std::string, tls_client_cert, "", "PEM client certificate (mutual TLS)");
+ABSL_FLAG(std::string, tls_client_key, "", "PEM client private key (mutual TLS)");
+ABSL_FLAG(std::string, tls_server_name, "", "override of the server name checked against its certificate");
+ABSL_FLAG(std::string, auth_token_file, "", "file holding the bearer token");
+ABSL_FLAG(int, act_timeout_ms, 60000, "deadline of one Act call");
+ABSL_FLAG(int, connect_timeout_s, 60, "how long to wait for the server to become ready");
+ABSL_FLAG(std::string, transport, "unary", "unary (Act/PushFrames) or stream (StreamSession)");
+ABSL_FLAG(std::string, encoding, "raw", "image encoding on the wire: raw, jpeg or png");
+ABSL_FLAG(int, jpeg_quality, 90, "JPEG quality 1..100");
+ABSL_FLAG(std::string, task, "all", "task name, comma-separated list, or all (pick_place, push, open_drawer)");
+ABSL_FLAG(int, episodes, 10, "episodes per task");
+ABSL_FLAG(uint64_t, seed, 0, "seed of the first episode; episode i uses seed + i");
+ABSL_FLAG(int, replan_steps, 0, "query every N control steps (0: the server's recommendation)");
+ABSL_FLAG(bool, prefetch, false, "query the next chunk before the current one runs out");
+ABSL_FLAG(int, prefetch_lead, 2, "with --prefetch: steps before the replan point the query is sent");
+ABSL_FLAG(std::string, aggregation, "latest", "overlapping chunks: latest or average (temporal ensembling)");
+ABSL_FLAG(double, average_decay, 0.0, "with --aggregation=average: weight exp(-decay * age)");
+ABSL_FLAG(int, max_steps, 300, "control steps per episode before it counts as a failure");
+ABSL_FLAG(std::string, action_mode, "eef_delta", "eef_delta or joint_position");
+ABSL_FLAG(int, camera_size, 96, "with --policy=expert: width and height of each camera");
+ABSL_FLAG(std::string, gl, "osmesa", "headless GL: osmesa or egl (surfaceless)");
+ABSL_FLAG(std::string, shift, "none",
+          "visual shift: none, background, lighting, object_color, camera, noise, compound");
+ABSL_FLAG(double, shift_strength, 0.5, "shift strength in [0, 1]");
+ABSL_FLAG(uint64_t, shift_seed, 0, "seed of the shift parameters (mixed with each episode's seed)");
+ABSL_FLAG(std::string, record, "", "directory to record episodes into (stwam-episodes-v1)");
+ABSL_FLAG(std::string, video, "", "directory for one MP4 per episode (cameras side by side)");
+ABSL_FLAG(int, video_scale, 0, "video upscaling factor (0: at least 240 pixels tall)");
+ABSL_FLAG(std::string, summary_json, "", "write per-episode results and totals as JSON to this file");
+ABSL_FLAG(int64_t, act_seed, -1, "noise seed base for Act (>= 0: seed = act_seed + step, reproducible chunks)");
+ABSL_FLAG(std::string, dump_xml, "", "write the first task's MJCF to this file and exit");
+
+namespace {
+
+using namespace stwam;
+namespace v1 = stwam::v1;
+using Clock = std::chrono::steady_clock;
+
+double Since(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+
+[[noreturn]] void Die(const std::string& msg) {
+  std::fprintf(stderr, "stwam-sim: %s\n", msg.c_str());
+  std::exit(2);
+}
+
+struct EpisodeResult {
+  std::string task;
+  uint64_t seed = 0;
+  bool success = false;
+  int64_t steps = 0;
+  int64_t queries = 0, chunks_executed = 0, frames_pushed = 0, late_prefetches = 0;
+  double wall_s = 0, physics_s = 0, render_s = 0, policy_s = 0;
+};
+
+// Camera mapping: the server's cameras in its order -> the simulator's cameras.
+struct CameraPlan {
+  std::vector<sim::CameraLayout> layouts;  // Names as the server / dataset knows them.
+  std::vector<std::string> sim_names;      // "front" / "wrist".
+};
+
+CameraPlan PlanCameras(const std::optional<v1::PolicyInfo>& info, int camera_size) {
+  CameraPlan p;
+  if (!info) {
+    for (const char* n : {"front", "wrist"}) {
+      p.layouts.push_back({n, camera_size, camera_size});
+      p.sim_names.push_back(n);
+    }
+    return p;
+  }
+  if (info->cameras_size() < 1 || info->cameras_size() > 2) {
+    Die("the server has " + std::to_string(info->cameras_size()) + " cameras; the simulator renders front and wrist");
+  }
+  for (int i = 0; i < info->cameras_size(); ++i) {
+    const auto& c = info->cameras(i);
+    std::string sim_name = c.name();
+    if (sim_name != "front" && sim_name != "wrist") {
+      sim_name = i == 0 ? "front" : "wrist";
+      std::fprintf(stderr, "stwam-sim: server camera '%s' rendered from the simulator's '%s' camera\n",
+                   c.name().c_str(), sim_name.c_str());
+    }
+    p.layouts.push_back({c.name(), c.width(), c.height()});
+    p.sim_names.push_back(sim_name);
+  }
+  return p;
+}
+
+// Side-by-side frame of all cameras (heights padded), upscaled, BGR for OpenCV.
+cv::Mat VideoFrame(const CameraPlan& plan, const std::vector<std::vector<uint8_t>>& images, int scale) {
+  int w = 0, h = 0;
+  for (const auto& l : plan.layouts) {
+    w += l.width;
+    h = std::max(h, l.height);
+  }
+  cv::Mat frame(h, w, CV_8UC3, cv::Scalar(0, 0, 0));
+  int x = 0;
+  for (size_t i = 0; i < images.size(); ++i) {
+    const auto& l = plan.layouts[i];
+    cv::Mat rgb(l.height, l.width, CV_8UC3, const_cast<uint8_t*>(images[i].data()));
+    cv::Mat bgr;
+    cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
+    bgr.copyTo(frame(cv::Rect(x, 0, l.width, l.height)));
+    x += l.width;
+  }
+  cv::Mat big;
+  cv::resize(frame, big, cv::Size(w * scale, h * scale), 0, 0, cv::INTER_NEAREST);
+  return big;
+}
+
+// The expert's eef delta as joint targets (for --action_mode=joint_position recordings).
+std::vector<float> ToJointAction(const sim::SimEnv& env, const std::array<float, 7>& delta) {
+  const sim::Pose cur = env.EefPose();
+  sim::Pose goal;
+  for (int i = 0; i < 3; ++i) goal.pos[i] = cur.pos[i] + delta[i];
+  goal.rot = sim::MulRot(sim::AxisAngleToRot({delta[3], delta[4], delta[5]}), cur.rot);
+  sim::IkOptions o;
+  o.max_iterations = 20;
+  const auto q = env.ik().Solve(goal, env.ArmQpos(), o).q;
+  std::vector<float> a(q.begin(), q.end());
+  a.push_back(delta[6]);
+  return a;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("MuJoCo simulator client of stwam-server (see client/sim/README.md)");
+  absl::ParseCommandLine(argc, argv);
+
+  const std::string policy = absl::GetFlag(FLAGS_policy);
+  if (policy != "server" && policy != "expert") Die("--policy must be server or expert");
+  std::vector<std::string> tasks;
+  if (absl::GetFlag(FLAGS_task) == "all") {
+    tasks = sim::TaskNames();
+  } else {
+    tasks = absl::StrSplit(absl::GetFlag(FLAGS_task), ',', absl::SkipEmpty());
+  }
+  if (tasks.empty()) Die("--task is empty");
+  sim::ActionMode action_mode;
+  sim::ShiftOptions shift;
+  sim::GlBackend gl;
+  try {
+    for (const auto& t : tasks) sim::MakeTask(t);
+    action_mode = sim::ParseActionMode(absl::GetFlag(FLAGS_action_mode));
+    shift.type = sim::ParseShift(absl::GetFlag(FLAGS_shift));
+    gl = sim::ParseGlBackend(absl::GetFlag(FLAGS_gl));
+  } catch (const std::exception& e) {
+    Die(e.what());
+  }
+  shift.strength = absl::GetFlag(FLAGS_shift_strength);
+  shift.seed = absl::GetFlag(FLAGS_shift_seed);
+  const int episodes = absl::GetFlag(FLAGS_episodes), max_steps = absl::GetFlag(FLAGS_max_steps);
+  if (episodes < 1 || max_steps < 1) Die("--episodes and --max_steps must be >= 1");
+
+  if (!absl::GetFlag(FLAGS_dump_xml).empty()) {
+    auto task = sim::MakeTask(tasks[0]);
+    std::ofstream(absl::GetFlag(FLAGS_dump_xml)) << sim::BuildSceneXml(task->ObjectsXml(), task->AssetsXml(), 320, 320);
+    return 0;
+  }
+
+  // Server connection.
+  std::unique_ptr<client::PolicyClient> pc;
+  std::optional<v1::PolicyInfo> info;
+  client::EncodeOptions enc;
+  if (policy == "server") {
+    client::ClientOptions o;
+    o.target = absl::GetFlag(FLAGS_server);
+    o.use_tls = absl::GetFlag(FLAGS_tls);
+    o.tls_root_certs_file = absl::GetFlag(FLAGS_tls_root_certs);
+    o.tls_client_cert_file = absl::GetFlag(FLAGS_tls_client_cert);
+    o.tls_client_key_file = absl::GetFlag(FLAGS_tls_client_key);
+    o.tls_server_name = absl::GetFlag(FLAGS_tls_server_name);
+    o.act_timeout = std::chrono::milliseconds(absl::GetFlag(FLAGS_act_timeout_ms));
+    o.connect_timeout = std::chrono::seconds(absl::GetFlag(FLAGS_connect_timeout_s));
+    o.client_name = "stwam-sim";
+    if (!absl::GetFlag(FLAGS_auth_token_file).empty()) {
+      auto tok = client::ReadTokenFile(absl::GetFlag(FLAGS_auth_token_file));
+      if (!tok.ok()) Die(std::string(tok.status().message()));
+      o.auth_token = *tok;
+    }
+    auto c = client::PolicyClient::Connect(o);
+    if (!c.ok()) Die(c.status().ToString());
+    pc = std::move(*c);
+    info = pc->info();
+    if (info->state_dim() != sim::kStateDim || info->action_dim() != sim::kActionDim) {
+      Die("the server's model has state_dim " + std::to_string(info->state_dim()) + " and action_dim " +
+          std::to_string(info->action_dim()) + "; the simulator provides 8 and consumes 7");
+    }
+    auto e = client::ParseEncoding(absl::GetFlag(FLAGS_encoding));
+    if (!e.ok()) Die(std::string(e.status().message()));
+    enc.encoding = *e;
+    enc.jpeg_quality = absl::GetFlag(FLAGS_jpeg_quality);
+    std::printf("server %s: model %s %s, cameras %d, horizon %d, replan %d, %.0f Hz\n", o.target.c_str(),
+                info->model_name().c_str(), info->model_version().c_str(), info->cameras_size(), info->action_horizon(),
+                info->replan_steps(), info->control_hz());
+  }
+  const CameraPlan cams = PlanCameras(info, absl::GetFlag(FLAGS_camera_size));
+  int offw = 64, offh = 64, max_h = 0;
+  for (const auto& l : cams.layouts) {
+    offw = std::max(offw, l.width);
+    offh = std::max(offh, l.height);
+    max_h = std::max(max_h, l.height);
+  }
+  const bool record = !absl::GetFlag(FLAGS_record).empty(), video = !absl::GetFlag(FLAGS_video).empty();
+  const bool render = policy == "server" || record || video;
+  int video_scale = absl::GetFlag(FLAGS_video_scale);
+  if (video_scale <= 0) video_scale = std::max(1, (240 + max_h - 1) / max_h);
+
+  std::unique_ptr<sim::EpisodeWriter> writer;
+  if (record) {
+    try {
+      writer = std::make_unique<sim::EpisodeWriter>(absl::GetFlag(FLAGS_record), cams.layouts,
+                                                    sim::ActionModeName(action_mode), sim::kStateDim, sim::kActionDim,
+                                                    sim::kControlHz);
+    } catch (const std::exception& e) {
+      Die(e.what());
+    }
+  }
+  if (video) std::filesystem::create_directories(absl::GetFlag(FLAGS_video));
+
+  client::ExecutorOptions xo;
+  xo.replan_steps = absl::GetFlag(FLAGS_replan_steps);
+  xo.prefetch = absl::GetFlag(FLAGS_prefetch);
+  xo.prefetch_lead = absl::GetFlag(FLAGS_prefetch_lead);
+  xo.average_decay = absl::GetFlag(FLAGS_average_decay);
+  {
+    auto agg = client::ParseAggregation(absl::GetFlag(FLAGS_aggregation));
+    if (!agg.ok()) Die(std::string(agg.status().message()));
+    xo.aggregation = *agg;
+  }
+  const std::string transport = absl::GetFlag(FLAGS_transport);
+  if (transport != "unary" && transport != "stream") Die("--transport must be unary or stream");
+
+  std::unique_ptr<client::Session> session;
+  std::vector<EpisodeResult> results;
+  const uint64_t seed0 = absl::GetFlag(FLAGS_seed);
+  const int64_t act_seed = absl::GetFlag(FLAGS_act_seed);
+  int global_episode = 0;
+
+  for (const std::string& task_name : tasks) {
+    std::unique_ptr<sim::SimEnv> env;
+    std::unique_ptr<sim::Renderer> renderer;
+    std::vector<int> cam_ids;
+    try {
+      env = std::make_unique<sim::SimEnv>(sim::EnvOptions{task_name, action_mode, offw, offh});
+      if (render) renderer = std::make_unique<sim::Renderer>(env->model(), gl);
+      for (const auto& n : cams.sim_names) cam_ids.push_back(mj_name2id(env->model(), mjOBJ_CAMERA, n.c_str()));
+    } catch (const std::exception& e) {
+      Die(e.what());
+    }
+    sim::VisualShifter shifter(env->model(), env->task().ObjectGeoms(env->model()), shift);
+
+    for (int ep = 0; ep < episodes; ++ep, ++global_episode) {
+      EpisodeResult r;
+      r.task = task_name;
+      r.seed = seed0 + static_cast<uint64_t>(ep);
+      const auto t_ep = Clock::now();
+      const double physics0 = env->physics_seconds(), render0 = renderer ? renderer->seconds() : 0;
+      env->Reset(r.seed);
+      shifter.Apply(r.seed, env->mutable_model(), env->mutable_data());
+      std::unique_ptr<sim::Expert> expert;
+      std::unique_ptr<client::SessionStream> stream;
+      std::unique_ptr<client::ChunkSource> source;
+      std::unique_ptr<client::ChunkExecutor> executor;
+      if (policy == "expert") {
+        expert = env->task().MakeExpert();
+      } else {
+        if (!session) {
+          auto s = pc->CreateSession(env->instruction());
+          if (!s.ok()) Die(s.status().ToString());
+          session = std::move(*s);
+        } else if (absl::Status st = session->Reset(env->instruction()); !st.ok()) {
+          Die(st.ToString());
+        }
+        if (transport == "stream") {
+          auto s = session->OpenStream();
+          if (!s.ok()) Die(s.status().ToString());
+          stream = std::move(*s);
+          source = client::MakeStreamSource(stream.get());
+        } else {
+          source = client::MakeUnarySource(session.get());
+        }
+        try {
+          executor = std::make_unique<client::ChunkExecutor>(source.get(), info->action_dim(), info->action_horizon(),
+                                                             info->replan_steps(), xo);
+        } catch (const std::exception& e) {
+          Die(e.what());
+        }
+      }
+      if (writer) writer->BeginEpisode({task_name, env->instruction(), r.seed, sim::ShiftName(shift.type)});
+      cv::VideoWriter vw;
+      if (video) {
+        char name[96];
+        std::snprintf(name, sizeof(name), "/%s_ep%04d_seed%llu.mp4", task_name.c_str(), global_episode,
+                      static_cast<unsigned long long>(r.seed));
+        int w = 0;
+        for (const auto& l : cams.layouts) w += l.width;
+        const std::string path = absl::GetFlag(FLAGS_video) + name;
+        vw.open(path, cv::VideoWriter::fourcc('m', 'p', '4', 'v'), sim::kControlHz,
+                cv::Size(w * video_scale, max_h * video_scale));
+        if (!vw.isOpened())
+          std::fprintf(stderr, "stwam-sim: cannot open video %s (OpenCV without FFmpeg?)\n", path.c_str());
+      }
+
+      std::vector<std::vector<uint8_t>> images(cams.layouts.size());
+      for (int64_t t = 0; t < max_steps; ++t) {
+        const auto s = env->State();
+        std::vector<float> state(s.begin(), s.end());
+        if (renderer) {
+          for (size_t i = 0; i < images.size(); ++i) {
+            renderer->Render(env->model(), env->mutable_data(), cam_ids[i], cams.layouts[i].width,
+                             cams.layouts[i].height, &images[i]);
+            shifter.ApplyImageNoise(t, static_cast<int>(i), &images[i]);
+          }
+        }
+        std::vector<float> action;
+        const auto t_policy = Clock::now();
+        if (expert) {
+          const auto a = expert->Act(*env);
+          action = action_mode == sim::ActionMode::kEefDelta ? std::vector<float>(a.begin(), a.end())
+                                                             : ToJointAction(*env, a);
+        } else {
+          std::vector<client::RgbView> views;
+          for (size_t i = 0; i < images.size(); ++i) {
+            views.push_back({images[i].data(), cams.layouts[i].width, cams.layouts[i].height});
+          }
+          std::optional<uint64_t> ns;
+          if (act_seed >= 0) ns = static_cast<uint64_t>(act_seed) + static_cast<uint64_t>(t);
+          auto obs = client::BuildObservation(*info, t, views, state, enc, ns);
+          if (!obs.ok()) Die(obs.status().ToString());
+          auto a = executor->Step(*obs);
+          if (!a.ok())
+            Die("episode " + std::to_string(global_episode) + " step " + std::to_string(t) + ": " +
+                a.status().ToString());
+          action = std::move(*a);
+        }
+        r.policy_s += Since(t_policy);
+        if (writer) {
+          std::vector<const std::vector<uint8_t>*> ptrs;
+          for (const auto& im : images) ptrs.push_back(&im);
+          writer->AddStep(state, action, ptrs);
+        }
+        if (vw.isOpened()) vw.write(VideoFrame(cams, images, video_scale));
+        env->Step(action);
+        r.steps = t + 1;
+        if (env->Success()) {
+          r.success = true;
+          break;
+        }
+      }
+      if (executor) {
+        executor->Reset();  // Waits for a prefetch still in flight.
+        const auto& st = executor->stats();
+        r.queries = st.queries;
+        r.chunks_executed = st.chunks_executed;
+        r.frames_pushed = st.frames_pushed;
+        r.late_prefetches = st.late_prefetches;
+      }
+      if (stream) {
+        if (absl::Status st = stream->Finish(); !st.ok()) Die(st.ToString());
+      }
+      if (writer) writer->EndEpisode(r.success);
+      r.wall_s = Since(t_ep);
+      r.physics_s = env->physics_seconds() - physics0;
+      r.render_s = renderer ? renderer->seconds() - render0 : 0;
+      std::printf(
+          "[%s %d/%d] seed=%llu success=%d steps=%lld queries=%lld chunks=%lld frames_pushed=%lld wall=%.2fs "
+          "(physics %.2fs, render %.2fs, policy %.2fs)\n",
+          task_name.c_str(), ep + 1, episodes, static_cast<unsigned long long>(r.seed), r.success ? 1 : 0,
+          static_cast<long long>(r.steps), static_cast<long long>(r.queries), static_cast<long long>(r.chunks_executed),
+          static_cast<long long>(r.frames_pushed), r.wall_s, r.physics_s, r.render_s, r.policy_s);
+      std::fflush(stdout);
+      results.push_back(r);
+    }
+  }
+  if (session) (void)session->Close();
+
+  // Success-rate table.
+  std::map<std::string, std::pair<int, int>> per_task;
+  int total = 0, ok = 0;
+  for (const auto& r : results) {
+    per_task[r.task].first++;
+    per_task[r.task].second += r.success;
+    total++;
+    ok += r.success;
+  }
+  std::printf("\n%-14s %9s %9s %8s\n", "task", "episodes", "success", "rate");
+  for (const auto& t : tasks) {
+    const auto& [n, s] = per_task[t];
+    std::printf("%-14s %9d %9d %7.1f%%\n", t.c_str(), n, s, n ? 100.0 * s / n : 0.0);
+  }
+  std::printf("%-14s %9d %9d %7.1f%%\n", "all", total, ok, total ? 100.0 * ok / total : 0.0);
+  std::printf("shift=%s strength=%.2f policy=%s\n", sim::ShiftName(shift.type).c_str(), shift.strength, policy.c_str());
+
+  if (!absl::GetFlag(FLAGS_summary_json).empty()) {
+    nlohmann::json j;
+    j["policy"] = policy;
+    j["shift"] = sim::ShiftName(shift.type);
+    j["shift_strength"] = shift.strength;
+    j["shift_seed"] = shift.seed;
+    j["action_mode"] = sim::ActionModeName(action_mode);
+    if (info) {
+      j["server"] = {{"model_name", info->model_name()},
+                     {"action_horizon", info->action_horizon()},
+                     {"replan_steps", xo.replan_steps > 0 ? xo.replan_steps : info->replan_steps()}};
+    }
+    nlohmann::json eps = nlohmann::json::array();
+    int64_t steps = 0, queries = 0, frames = 0, chunks = 0;
+    for (const auto& r : results) {
+      eps.push_back({{"task", r.task},
+                     {"seed", r.seed},
+                     {"success", r.success},
+                     {"steps", r.steps},
+                     {"queries", r.queries},
+                     {"chunks_executed", r.chunks_executed},
+                     {"frames_pushed", r.frames_pushed},
+                     {"late_prefetches", r.late_prefetches},
+                     {"wall_s", r.wall_s},
+                     {"physics_s", r.physics_s},
+                     {"render_s", r.render_s},
+                     {"policy_s", r.policy_s}});
+      steps += r.steps;
+      queries += r.queries;
+      frames += r.frames_pushed;
+      chunks += r.chunks_executed;
+    }
+    j["episodes"] = eps;
+    nlohmann::json tj = nlohmann::json::object();
+    for (const auto& [t, ns] : per_task) tj[t] = {{"episodes", ns.first}, {"successes", ns.second}};
+    j["tasks"] = tj;
+    j["totals"] = {{"episodes", total},  {"successes", ok},         {"steps", steps},
+                   {"queries", queries}, {"frames_pushed", frames}, {"chunks_executed", chunks}};
+    std::ofstream out(absl::GetFlag(FLAGS_summary_json));
+    out << j.dump(2) << "\n";
+    if (!out) Die("cannot write " + absl::GetFlag(FLAGS_summary_json));
+  }
+  return 0;
+}

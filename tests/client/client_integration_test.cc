@@ -1,0 +1,280 @@
+// End-to-end: the client library and stwam-sim against a real `stwam-server --preset tiny`.
+#include <fcntl.h>
+#include <gtest/gtest.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <sstream>
+
+#include "client/chunk_executor.h"
+#include "client/image_encoding.h"
+#include "client/policy_client.h"
+#include "server/server_process.h"
+
+namespace stwam::client {
+namespace {
+
+using server::testing::ServerProcess;
+using server::testing::TempDir;
+using std::chrono::seconds;
+
+std::string SimBinary() {
+#ifdef STWAM_SIM_BINARY
+  return STWAM_SIM_BINARY;
+#else
+  return "";
+#endif
+}
+
+#define REQUIRE_SERVER_BINARY()                                                                                 \
+  do {                                                                                                          \
+    if (server::testing::ServerBinary().empty())                                                                \
+      GTEST_SKIP() << "this build has no stwam-server (build it: ninja stwam-server); end-to-end test skipped"; \
+  } while (0)
+
+// Runs a command to completion with stdout+stderr in `log`; returns its exit status (-1 on signal).
+int RunCommand(const std::vector<std::string>& args, const std::string& log) {
+  const pid_t pid = fork();
+  if (pid == 0) {
+    const int fd = open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    if (fd >= 0) {
+      dup2(fd, 1);
+      dup2(fd, 2);
+    }
+    std::vector<char*> argv;
+    for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
+    argv.push_back(nullptr);
+    execv(args[0].c_str(), argv.data());
+    _exit(127);
+  }
+  int status = 0;
+  waitpid(pid, &status, 0);
+  return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+}
+
+std::string Slurp(const std::string& path) {
+  std::ifstream in(path);
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+double Metric(const ServerProcess& s, const std::string& name, const std::vector<std::string>& must_contain = {}) {
+  double total = 0;
+  for (const auto& [key, value] :
+       server::testing::ParsePrometheus(server::testing::HttpGet(s.metrics_port(), "/metrics"))) {
+    if (key.rfind(name, 0) != 0) continue;
+    if (key.size() > name.size() && key[name.size()] != '{') continue;
+    bool all = true;
+    for (const auto& m : must_contain) all &= key.find(m) != std::string::npos;
+    if (all) total += value;
+  }
+  return total;
+}
+
+std::vector<uint8_t> Pattern(int w, int h, int variant) {
+  std::vector<uint8_t> d(static_cast<size_t>(w) * h * 3);
+  for (size_t i = 0; i < d.size(); ++i) d[i] = static_cast<uint8_t>((i * 7 + variant * 31) & 255);
+  return d;
+}
+
+v1::Observation MakeObs(const v1::PolicyInfo& info, int64_t step, std::optional<uint64_t> seed = std::nullopt,
+                        int state_size = 8) {
+  const auto a = Pattern(96, 96, static_cast<int>(step)), b = Pattern(80, 60, static_cast<int>(step) + 1);
+  std::vector<float> state(8, 0.1f * static_cast<float>(step));
+  auto obs = BuildObservation(info, step, {{a.data(), 96, 96}, {b.data(), 80, 60}}, state, {}, seed);
+  EXPECT_TRUE(obs.ok()) << obs.status();
+  if (state_size != 8) obs->mutable_state()->Resize(state_size, 0.f);
+  return *obs;
+}
+
+class ClientIntegration : public ::testing::Test {
+ protected:
+  bool StartServer(const std::vector<std::string>& extra = {}) {
+    std::string error;
+    if (!server_.Start(extra, &error)) {
+      ADD_FAILURE() << error;
+      return false;
+    }
+    return true;
+  }
+  ClientOptions Options() const {
+    ClientOptions o;
+    o.target = server_.address();
+    o.connect_timeout = std::chrono::seconds(120);
+    return o;
+  }
+  ServerProcess server_;
+};
+
+TEST_F(ClientIntegration, SessionLifecycleActPushAndStream) {
+  REQUIRE_SERVER_BINARY();
+  ASSERT_TRUE(StartServer());
+  auto client = PolicyClient::Connect(Options());
+  ASSERT_TRUE(client.ok()) << client.status() << "\n" << server_.log();
+  const v1::PolicyInfo& info = (*client)->info();
+  EXPECT_EQ(info.api_version(), "stwam.v1");
+  ASSERT_EQ(info.cameras_size(), 2);
+  EXPECT_EQ(info.cameras(0).name(), "front");
+  EXPECT_EQ(info.cameras(0).width(), 48);
+  EXPECT_EQ(info.cameras(0).height(), 64);
+  EXPECT_EQ(info.state_dim(), 8);
+  EXPECT_EQ(info.action_dim(), 7);
+  const int H = info.action_horizon();
+
+  auto session = (*client)->CreateSession("put the red cube on the blue plate");
+  ASSERT_TRUE(session.ok()) << session.status();
+  Session& s = **session;
+  EXPECT_EQ(s.id().size(), 32u);
+
+  // Act at 0 (images resized client-side from 96x96 and 80x60), history at 1-2, Act at 3 twice
+  // with one seed: a repeated step replaces itself, so the chunk repeats.
+  auto c0 = s.Act(MakeObs(info, 0));
+  ASSERT_TRUE(c0.ok()) << c0.status();
+  EXPECT_EQ(c0->step(), 0);
+  EXPECT_EQ(c0->actions_size(), H * 7);
+  for (float v : c0->actions()) EXPECT_TRUE(std::isfinite(v));
+  auto pushed = s.PushFrames({MakeObs(info, 1), MakeObs(info, 2)});
+  ASSERT_TRUE(pushed.ok()) << pushed.status();
+  EXPECT_EQ(pushed->accepted(), 2);
+  EXPECT_EQ(pushed->latest_step(), 2);
+  auto c3 = s.Act(MakeObs(info, 3, 77));
+  auto c3b = s.Act(MakeObs(info, 3, 77));
+  ASSERT_TRUE(c3.ok() && c3b.ok());
+  EXPECT_EQ(std::vector<float>(c3->actions().begin(), c3->actions().end()),
+            std::vector<float>(c3b->actions().begin(), c3b->actions().end()));
+  // Going backwards is the server's FAILED_PRECONDITION, passed through unchanged.
+  EXPECT_EQ(s.Act(MakeObs(info, 1)).status().code(), absl::StatusCode::kFailedPrecondition);
+
+  ASSERT_TRUE(s.Reset("open the drawer").ok());
+  EXPECT_EQ(s.episode(), 1u);
+  EXPECT_EQ(s.instruction(), "open the drawer");
+
+  {
+    auto stream = s.OpenStream();
+    ASSERT_TRUE(stream.ok()) << stream.status();
+    // One Act in flight per session (the server's rule): wait for each chunk before the next query.
+    auto r0 = (*stream)->SendAct(MakeObs(info, 0)).get();
+    ASSERT_TRUE(r0.ok()) << r0.status();
+    EXPECT_EQ(r0->episode(), 1u);
+    auto f1 = (*stream)->SendFrames({MakeObs(info, 1)});
+    auto bad = (*stream)->SendAct(MakeObs(info, 2, std::nullopt, /*state_size=*/5));
+    auto f3 = (*stream)->SendAct(MakeObs(info, 3));
+    EXPECT_TRUE(f1.get().ok());
+    EXPECT_EQ(bad.get().status().code(), absl::StatusCode::kInvalidArgument);  // The stream goes on.
+    auto r3 = f3.get();
+    ASSERT_TRUE(r3.ok()) << r3.status();
+    EXPECT_EQ(r3->step(), 3);
+    EXPECT_TRUE((*stream)->Finish().ok());
+  }
+
+  // The server forgets the session (as after an idle eviction): the client re-creates it.
+  {
+    auto stub = v1::PolicyService::NewStub(server_.Channel());
+    grpc::ClientContext ctx;
+    v1::CloseSessionRequest req;
+    req.set_session_id(s.id());
+    v1::CloseSessionResponse resp;
+    ASSERT_TRUE(stub->CloseSession(&ctx, req, &resp).ok());
+  }
+  const std::string old_id = s.id();
+  auto c4 = s.Act(MakeObs(info, 4));
+  ASSERT_TRUE(c4.ok()) << c4.status();
+  EXPECT_EQ(s.reopened(), 1);
+  EXPECT_NE(s.id(), old_id);
+
+  EXPECT_TRUE(s.Close().ok());
+  EXPECT_EQ(s.Close().code(), absl::StatusCode::kFailedPrecondition);
+}
+
+TEST_F(ClientIntegration, ConnectWaitsForTheModelAndSendsTheToken) {
+  REQUIRE_SERVER_BINARY();
+  TempDir dir;
+  std::ofstream(dir.File("token")) << "s3cret\n";
+  ASSERT_TRUE(StartServer({"--auth_token_file=" + dir.File("token"), "--debug_delay_model_load_s=2"}));
+  ClientOptions o = Options();
+  auto tok = ReadTokenFile(dir.File("token"));
+  ASSERT_TRUE(tok.ok());
+  EXPECT_EQ(*tok, "s3cret");
+  o.auth_token = "wrong";
+  auto bad = PolicyClient::Connect(o);
+  ASSERT_FALSE(bad.ok());
+  EXPECT_EQ(bad.status().code(), absl::StatusCode::kUnauthenticated);
+  o.auth_token = *tok;
+  auto good = PolicyClient::Connect(o);  // UNAVAILABLE while the model loads, then ready.
+  ASSERT_TRUE(good.ok()) << good.status();
+  EXPECT_GT((*good)->retries(), 0);
+  EXPECT_TRUE((*good)->CreateSession("push the green puck onto the yellow target").ok());
+}
+
+class ClientIntegrationSim : public ClientIntegration {
+ protected:
+  // Runs stwam-sim against the server; returns its summary JSON.
+  nlohmann::json RunSim(const std::vector<std::string>& extra, const TempDir& dir) {
+    std::vector<std::string> args = {SimBinary(), "--server=" + server_.address(),
+                                     "--summary_json=" + dir.File("summary.json"), "--connect_timeout_s=120"};
+    args.insert(args.end(), extra.begin(), extra.end());
+    const int rc = RunCommand(args, dir.File("sim.log"));
+    EXPECT_EQ(rc, 0) << Slurp(dir.File("sim.log")) << "\nserver log:\n" << server_.log();
+    std::ifstream in(dir.File("summary.json"));
+    return nlohmann::json::parse(in, nullptr, /*allow_exceptions=*/false);
+  }
+};
+
+TEST_F(ClientIntegrationSim, ShortEpisodesExecuteChunksAndPushAFrameEveryStep) {
+  REQUIRE_SERVER_BINARY();
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  ASSERT_TRUE(StartServer());
+  ASSERT_TRUE(server_.WaitServing(seconds(120)));
+  const double frames_before = Metric(server_, "stwam_frames_total");
+  TempDir dir;
+  const auto j = RunSim({"--task=pick_place", "--episodes=2", "--max_steps=12", "--replan_steps=5", "--act_seed=1",
+                         "--video=" + dir.File("videos")},
+                        dir);
+  ASSERT_TRUE(j.is_object());
+  ASSERT_EQ(j["episodes"].size(), 2u);
+  for (const auto& ep : j["episodes"]) {
+    EXPECT_EQ(ep["steps"], 12);   // 12 steps (the random tiny model never succeeds).
+    EXPECT_EQ(ep["queries"], 3);  // Steps 0, 5, 10.
+    EXPECT_EQ(ep["chunks_executed"], 3);
+    EXPECT_EQ(ep["frames_pushed"], 9);  // Every other step's observation went as history.
+  }
+  EXPECT_EQ(j["totals"]["steps"], 24);
+  // The server saw one frame per control step: 6 Act observations + 18 pushed frames.
+  EXPECT_EQ(Metric(server_, "stwam_frames_total") - frames_before, 24.0);
+  EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"Act\"", "code=\"OK\""}), 6.0);
+  EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"PushFrames\"", "code=\"OK\""}), 18.0);
+  // One MP4 per episode.
+  int videos = 0;
+  for (const auto& f : std::filesystem::directory_iterator(dir.File("videos"))) {
+    videos += f.path().extension() == ".mp4" && std::filesystem::file_size(f.path()) > 0;
+  }
+  EXPECT_EQ(videos, 2);
+}
+
+TEST_F(ClientIntegrationSim, StreamTransportWithPrefetchAndJpeg) {
+  REQUIRE_SERVER_BINARY();
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  ASSERT_TRUE(StartServer());
+  ASSERT_TRUE(server_.WaitServing(seconds(120)));
+  const double frames_before = Metric(server_, "stwam_frames_total");
+  TempDir dir;
+  const auto j = RunSim({"--task=push", "--episodes=1", "--max_steps=12", "--replan_steps=5", "--prefetch",
+                         "--prefetch_lead=2", "--transport=stream", "--encoding=jpeg", "--shift=compound"},
+                        dir);
+  ASSERT_TRUE(j.is_object());
+  const auto& ep = j["episodes"][0];
+  EXPECT_EQ(ep["steps"], 12);
+  EXPECT_EQ(ep["queries"], 3);  // Steps 0, 3 (takes over at 5) and 8 (takes over at 10).
+  EXPECT_EQ(ep["chunks_executed"], 3);
+  EXPECT_EQ(ep["frames_pushed"], 9);
+  EXPECT_EQ(Metric(server_, "stwam_frames_total") - frames_before, 12.0);
+  EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}), 3.0);
+}
+
+}  // namespace
+}  // namespace stwam::client
