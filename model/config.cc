@@ -288,12 +288,21 @@ void ModelConfig::Validate() const {
   }
 }
 
-std::vector<std::string> PresetNames() { return {"paper-libero", "paper-robotwin", "tiny", "demo"}; }
+std::vector<std::string> PresetNames() { return {"paper-libero", "paper-robotwin", "tiny", "tiny-cair", "demo"}; }
 
 ModelConfig PresetConfig(const std::string& name) {
   if (name == "paper-libero") return PaperLibero();
   if (name == "paper-robotwin") return PaperRobotwin();
   if (name == "tiny") return Tiny();
+  if (name == "tiny-cair") {
+    // Full ST-WAM at the tiny sizes: CAIR on, fed by the tiny Qwen3-VL.
+    ModelConfig c = Tiny();
+    c.name = "stwam-tiny-cair";
+    c.preset = "tiny-cair";
+    c.cair.enabled = true;
+    c.Validate();
+    return c;
+  }
   if (name == "demo") return Demo();
   std::string known;
   for (const auto& n : PresetNames()) known += (known.empty() ? "" : ", ") + n;

@@ -7,8 +7,8 @@
 #include <algorithm>
 #include <chrono>
 #include <sstream>
-#include <thread>
 #include <stdexcept>
+#include <thread>
 
 #include "model/action_denoiser.h"
 #include "model/flow_scheduler.h"

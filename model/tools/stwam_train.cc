@@ -224,7 +224,8 @@ void WriteCurves(const std::string& out_dir, const std::vector<stwam::TrainStepL
 }
 
 int Run(const Flags& f) {
-  torch::set_num_threads(f.threads > 0 ? f.threads : static_cast<int>(std::max(1u, std::thread::hardware_concurrency())));
+  torch::set_num_threads(f.threads > 0 ? f.threads
+                                       : static_cast<int>(std::max(1u, std::thread::hardware_concurrency())));
   const bool tty = isatty(fileno(stderr));
   stwam::TrainerOptions options = f.trainer;
   options.out_dir = f.out;

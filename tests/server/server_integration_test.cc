@@ -624,6 +624,25 @@ TEST_F(ServerIntegrationBasic, LoadgenReportsChunks) {
 
 // ---------------------------------------------------------------------------------------------
 
+// Full ST-WAM (CAIR on, tiny Qwen3-VL) behind the server: the vision-language stage runs and the
+// chunks stay reproducible per seed.
+TEST(ServerIntegrationCair, FullStwamWithCairServesChunks) {
+  REQUIRE_SERVER_BINARY();
+  auto server = StartServer({"--preset=tiny-cair"});
+  ASSERT_NE(server, nullptr);
+  Client client(server->Channel());
+  const std::string a = client.MustCreate(), b = client.MustCreate();
+  v1::ActionChunk ca = client.MustAct(a, Obs(0, 5, 77));
+  v1::ActionChunk cb = client.MustAct(b, Obs(0, 5, 77));
+  ASSERT_EQ(ca.actions_size(), 32 * 7);
+  for (float x : ca.actions()) ASSERT_TRUE(std::isfinite(x));
+  EXPECT_GT(ca.timings().vlm_ms(), 0.0);
+  EXPECT_GT(ca.timings().cair_ms(), 0.0);
+  EXPECT_LE(MaxAbsDiff(ca, cb), kTol);
+  v1::ActionChunk other = client.MustAct(a, Obs(1, 6, 78));
+  EXPECT_GT(MaxAbsDiff(ca, other), 1e-3);
+}
+
 TEST(ServerIntegrationLimits, SessionLimitAndIdleEviction) {
   REQUIRE_SERVER_BINARY();
   auto server = StartServer({"--max_sessions=2", "--session_idle_timeout_s=1"});
