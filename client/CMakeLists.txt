@@ -38,3 +38,6 @@ if(TARGET mujoco::mujoco AND TARGET PkgConfig::OSMESA)
 else()
   message(STATUS "stwam-sim disabled: MuJoCo (libmujoco-dev) or OSMesa (pkg-config osmesa) not found")
 endif()
+
+# ---- The Agilex Piper real-robot client (issue 7): library stwam_piper, binary stwam-piper. ----
+add_subdirectory(piper)

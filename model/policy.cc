@@ -50,9 +50,7 @@ class StwamPolicy final : public Policy {
     denoiser_ = std::make_unique<ActionDenoiser>(model_->mot, config_.action_horizon);
     schedule_ = scheduler_.Inference(config_.num_inference_steps,
                                      torch::TensorOptions().device(options_.device).dtype(options_.dtype));
-    const int threads = options_.num_threads > 0 ? options_.num_threads
-                                                 : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
-    if (options_.device.is_cpu()) torch::set_num_threads(threads);
+    if (options_.num_threads > 0) torch::set_num_threads(options_.num_threads);
   }
 
   void Save(const std::string& dir) const override { model_->Save(dir); }

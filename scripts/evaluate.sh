@@ -7,6 +7,8 @@
 #   STRENGTH   shift strength (default 0.5)
 #   OUT        output folder (default out/eval)
 #   BUILD_DIR  build folder holding stwam-server and stwam-sim (default build/release)
+#   PARALLEL   1 = run the shifts concurrently (the server batches their queries); default 0
+#   MAX_STEPS  control steps before an episode counts as failed (default 250)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR=${BUILD_DIR:-build/release}
@@ -15,6 +17,8 @@ EPISODES=${EPISODES:-50}
 SHIFTS=${SHIFTS:-"none background lighting object_color camera noise compound"}
 STRENGTH=${STRENGTH:-0.5}
 OUT=${OUT:-out/eval}
+PARALLEL=${PARALLEL:-0}
+MAX_STEPS=${MAX_STEPS:-250}
 for bin in server/stwam-server client/stwam-sim; do
   [ -x "$BUILD_DIR/$bin" ] || { echo "missing $BUILD_DIR/$bin: build it first (cmake --build $BUILD_DIR)"; exit 1; }
 done
@@ -31,12 +35,23 @@ for _ in $(seq 1 300); do
 done
 PORT=$(sed -E 's/.*"grpc_port":([0-9]+).*/\1/' "$OUT/ports.json")
 start=$(date +%s)
-for shift in $SHIFTS; do
-  echo "[eval] shift=$shift ($EPISODES episodes per task)"
+run_shift() {
   "$BUILD_DIR/client/stwam-sim" --server="127.0.0.1:$PORT" --task=all --episodes="$EPISODES" --seed=100000 \
-    --shift="$shift" --shift_strength="$STRENGTH" --shift_seed=7 --video="$OUT/videos/$shift" \
-    --summary_json="$OUT/$shift.json" | grep -E "^\[|^task|^all|^(pick|push|open)"
+    --max_steps="$MAX_STEPS" --shift="$1" --shift_strength="$STRENGTH" --shift_seed=7 --video="$OUT/videos/$1" \
+    --summary_json="$OUT/$1.json" >"$OUT/$1.log" 2>&1
+}
+pids=()
+for shift in $SHIFTS; do
+  echo "[eval] shift=$shift ($EPISODES episodes per task, log $OUT/$shift.log)"
+  if [ "$PARALLEL" = 1 ]; then
+    run_shift "$shift" &
+    pids+=($!)
+  else
+    run_shift "$shift"
+    grep -E "^(task|all|pick_place|push|open_drawer) " "$OUT/$shift.log" || true
+  fi
 done
+for p in "${pids[@]}"; do wait "$p"; done
 python3 - "$OUT" "$MODEL_DIR" "$STRENGTH" $SHIFTS <<'PY'
 import json, sys, os
 out, model, strength, shifts = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]

@@ -17,7 +17,7 @@ struct PolicyRunnerOptions {
   uint64_t seed = 0;
   std::string device = "cpu";     // "cpu", "cuda", "cuda:1".
   std::string dtype = "float32";  // float32 | bfloat16 | float16 (also fp32, bf16, fp16).
-  int num_threads = 0;            // CPU intra-op threads; 0 = one per hardware thread.
+  int num_threads = 0;            // CPU intra-op threads; 0 = LibTorch default.
 };
 
 // Loads the policy. INVALID_ARGUMENT for bad options (unknown preset/device/dtype), NOT_FOUND or

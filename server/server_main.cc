@@ -45,7 +45,7 @@ ABSL_FLAG(std::string, listen, "0.0.0.0:50051", "gRPC listen address (host:port;
 ABSL_FLAG(std::string, metrics_listen, "0.0.0.0:9090", "Prometheus /metrics address; empty disables.");
 ABSL_FLAG(std::string, device, "cpu", "Torch device(s): cpu, cuda, cuda:N; a comma list runs one model worker each.");
 ABSL_FLAG(std::string, dtype, "float32", "Compute dtype: float32, bfloat16, float16.");
-ABSL_FLAG(int32_t, num_threads, 0, "CPU intra-op threads for the model (0 = one per hardware thread).");
+ABSL_FLAG(int32_t, num_threads, 0, "CPU intra-op threads for the model (0 = LibTorch default).");
 ABSL_FLAG(int32_t, max_batch_size, 8, "Most queries per model call.");
 ABSL_FLAG(double, max_queue_delay_ms, 5.0, "Longest a query waits for batch mates before a partial batch runs.");
 ABSL_FLAG(int32_t, max_sessions, 256, "Open sessions allowed; CreateSession beyond is RESOURCE_EXHAUSTED.");

@@ -36,6 +36,7 @@ struct Flags {
   stwam::TrainerOptions trainer;
   int threads = 0, log_every = 10, max_episodes = 0;
   bool all_episodes = false;
+  bool plot_only = false;
 };
 
 [[noreturn]] void Usage(const std::string& error) {
@@ -46,6 +47,7 @@ struct Flags {
          "                   [--warmup_steps=N] [--final_lr_ratio=X] [--seed=N] [--checkpoint_every=N]\n"
          "                   [--device=cpu|cuda[:N]] [--threads=N] [--video_frames=9] [--video_stride=4]\n"
          "                   [--max_episodes=N] [--all_episodes] [--log_every=N]\n"
+         "       stwam-train --plot_only --out=MODEL_DIR   (redraws loss_curve.png from MODEL_DIR/losses.csv)\n"
          "  --preset   start from random weights of a preset (demo, tiny, ...)\n"
          "  --init     fine-tune an existing model directory (its dataset stats are recomputed)\n"
          "  --resume   continue a run: loads the model, optimizer.pt and trainer_state.json from DIR\n"
@@ -128,6 +130,10 @@ Flags ParseFlags(int argc, char** argv) {
     else
       Usage("unknown flag --" + key);
   }
+  if (f.plot_only) {
+    if (f.out.empty()) Usage("--plot_only needs --out=MODEL_DIR");
+    return f;
+  }
   if (f.data.empty()) Usage("--data is required");
   if (!f.init.empty() && !f.resume.empty()) Usage("--init and --resume are exclusive");
   if (f.out.empty()) f.out = f.resume;
@@ -153,17 +159,9 @@ double MeanTotal(const std::vector<stwam::TrainStepLog>& logs, size_t from, size
   return to > from ? sum / static_cast<double>(to - from) : 0.0;
 }
 
-// losses.csv with every step (appended on resume), and loss_curve.png: the smoothed total and its
-// three terms on a log scale.
-void WriteCurves(const std::string& out_dir, const std::vector<stwam::TrainStepLog>& logs) {
+// loss_curve.png from losses.csv: the smoothed total and its three terms on a log scale.
+void WriteCurves(const std::string& out_dir) {
   const fs::path csv = fs::path(out_dir) / "losses.csv";
-  const bool fresh = !fs::exists(csv);
-  std::ofstream out(csv, std::ios::app);
-  if (fresh) out << "step,total,video,dino,action,lr,grad_norm,seconds\n";
-  for (const auto& l : logs) {
-    out << l.step << ',' << l.total << ',' << l.video << ',' << l.dino << ',' << l.action << ',' << l.lr << ','
-        << l.grad_norm << ',' << l.seconds << '\n';
-  }
 #ifdef STWAM_HAVE_OPENCV
   // Re-read the whole history so a resumed run plots from step 1.
   std::vector<std::array<double, 5>> rows;
@@ -220,6 +218,8 @@ void WriteCurves(const std::string& out_dir, const std::vector<stwam::TrainStepL
   cv::putText(img, "step " + std::to_string(static_cast<int64_t>(max_step)), cv::Point(w - 150, h - 15),
               cv::FONT_HERSHEY_SIMPLEX, 0.5, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
   cv::imwrite((fs::path(out_dir) / "loss_curve.png").string(), img);
+#else
+  std::cerr << "(built without OpenCV: no loss_curve.png; the losses are in " << csv.string() << ")\n";
 #endif
 }
 
@@ -267,9 +267,19 @@ int Run(const Flags& f) {
 
   const int64_t first = trainer.step();
   const auto start = std::chrono::steady_clock::now();
+  // Every step goes to losses.csv as it happens (appended on resume), so an interrupted run keeps its
+  // history; loss_curve.png is drawn from it at the end (or with --plot_only).
+  fs::create_directories(f.out);
+  const fs::path csv_path = fs::path(f.out) / "losses.csv";
+  const bool fresh_csv = !fs::exists(csv_path) || first == 0;
+  std::ofstream csv(csv_path, fresh_csv ? std::ios::trunc : std::ios::app);
+  if (fresh_csv) csv << "step,total,video,dino,action,lr,grad_norm,seconds\n";
   double window = 0;
   int window_n = 0;
   auto logs = trainer.Train([&](const stwam::TrainStepLog& l) {
+    csv << l.step << ',' << l.total << ',' << l.video << ',' << l.dino << ',' << l.action << ',' << l.lr << ','
+        << l.grad_norm << ',' << l.seconds << '\n';
+    if (l.step % f.log_every == 0) csv.flush();
     window += l.total;
     ++window_n;
     const bool show = l.step % f.log_every == 0 || l.step == options.steps;
@@ -290,7 +300,8 @@ int Run(const Flags& f) {
   });
   if (tty) std::fprintf(stderr, "\n");
   const double train_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-  WriteCurves(f.out, logs);
+  csv.close();
+  WriteCurves(f.out);
 
   const size_t n = logs.size(), k = std::min<size_t>(50, n);
   std::cerr << "\n== summary ==\n"
@@ -310,6 +321,11 @@ int Run(const Flags& f) {
 
 int main(int argc, char** argv) {
   const Flags flags = ParseFlags(argc, argv);
+  if (flags.plot_only) {
+    WriteCurves(flags.out);
+    std::cerr << "drew " << (fs::path(flags.out) / "loss_curve.png").string() << "\n";
+    return 0;
+  }
   try {
     return Run(flags);
   } catch (const std::exception& e) {

@@ -1,0 +1,152 @@
+// The stwam-piper control loop: a policy thread that pushes one observation per control step
+// (cameras + arm state) and queries the server every replan step through client::ChunkExecutor,
+// and a 200 Hz servo loop that interpolates the chunk's joint targets, applies the safety clamps
+// and the watchdog, and talks to the arm over a CanBus.
+//
+// Action space (--action_space=joint): the model's 7 outputs are 6 absolute joint targets (rad)
+// and the gripper; its state is 6 measured joints (rad), the gripper, and zeros up to state_dim
+// (8 for the tiny/demo presets). The gripper is in [-1 open, +1 closed] (GripperUnits::kSigned, as
+// stwam-sim) mapped linearly to the stroke 0.07..0 m, or a stroke in m (kMeters).
+// End-effector deltas through the arm's pose interface (0x152..0x154, MOVE P) are encoded by the
+// protocol layer but not driven by this loop: ActionSpace::kEefDelta is refused (see README).
+//
+// Safety, in the order the servo loop checks it every tick:
+//   - feedback older than feedback_timeout, a fault in the status frame (IsFault) or a driver
+//     error bit of any motor stops the run;
+//   - operator stop / emergency stop requests stop it (the latter sends 0x150 emergency stop);
+//   - watchdog: no new target for watchdog_hold -> the command freezes where it is (hold);
+//     for watchdog_disable -> the run stops;
+//   - every command is clamped to the joint limits shrunk by limit_margin and moves at most
+//     max_joint_velocity / servo_hz per tick (gripper: [0, gripper_max] and max_gripper_velocity).
+// Whatever stops the run, the motors are disabled before Run returns (0x471, all motors), and
+// no motion frame follows the disable. Nothing moves before the arm reported healthy feedback
+// and `confirm` returned true. With dry_run no frame at all is sent.
+#pragma once
+
+#include <atomic>
+#include <chrono>
+#include <functional>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "client/chunk_executor.h"
+#include "client/image_encoding.h"
+#include "client/piper/cameras.h"
+#include "client/piper/can_bus.h"
+#include "client/piper/piper_protocol.h"
+#include "stwam/v1/policy.pb.h"
+
+namespace stwam::piper {
+
+enum class ActionSpace { kJoint, kEefDelta };
+enum class GripperUnits { kSigned, kMeters };
+// "joint" / "eef_delta"; "signed" / "meters". INVALID_ARGUMENT otherwise.
+absl::StatusOr<ActionSpace> ParseActionSpace(const std::string& name);
+absl::StatusOr<GripperUnits> ParseGripperUnits(const std::string& name);
+
+// What the servo loop knows about the arm, from its feedback frames.
+struct ArmState {
+  Joints q{};
+  double gripper_m = 0;
+  ArmStatus status;
+  uint8_t motor_status[6] = {};
+  bool have_status = false;
+  int joint_frames_mask = 0;  // Bit i: joint feedback frame 0x2A5 + i seen.
+  int motor_status_mask = 0;  // Bit i: low-speed feedback of motor i + 1 seen.
+  std::chrono::steady_clock::time_point last_joint_feedback{};
+  bool AllMotorsEnabled() const;
+  bool AllMotorsDisabled() const;
+  uint8_t MotorErrors() const;  // OR of every motor's driver error bits.
+};
+
+// The model's state vector from the arm (see the header comment). `state_dim` >= 7.
+std::vector<float> StateFromArm(const ArmState& arm, GripperUnits units, double gripper_max_m, int state_dim);
+// 7 model outputs -> joint targets (rad) and gripper stroke (m), not yet clamped.
+void TargetsFromAction(const std::vector<float>& action, GripperUnits units, double gripper_max_m, Joints* q,
+                       double* gripper_m);
+
+struct ControllerOptions {
+  ActionSpace action_space = ActionSpace::kJoint;
+  GripperUnits gripper_units = GripperUnits::kSigned;
+  double servo_hz = 200.0;
+  double max_joint_velocity = 1.0;    // rad/s, every joint.
+  double max_gripper_velocity = 0.1;  // m/s.
+  double limit_margin = 0.02;         // rad inside each SDK joint limit.
+  JointLimits limits;
+  uint8_t speed_percent = 50;      // 0x151 speed.
+  uint16_t gripper_effort = 1000;  // 0x159 effort, 0.001 N*m.
+  std::chrono::milliseconds watchdog_hold{250};
+  std::chrono::milliseconds watchdog_disable{1000};
+  std::chrono::milliseconds first_chunk_timeout{60000};  // Before the first target (model warm-up).
+  std::chrono::milliseconds feedback_timeout{500};
+  std::chrono::milliseconds startup_timeout{3000};  // Feedback, resume and enable handshakes.
+  bool dry_run = false;
+  bool clear_estop = false;  // Send 0x150 resume when the arm starts in emergency stop.
+  int64_t max_steps = 0;     // Control steps, 0 = until stopped.
+  client::EncodeOptions encode;
+  client::ExecutorOptions executor;
+  std::optional<uint64_t> act_seed;  // noise seed = act_seed + step.
+  // Asked once the arm reported healthy feedback, before anything is enabled; false aborts.
+  // Empty: confirmed.
+  std::function<bool(const ArmState&)> confirm;
+  // Called on the servo thread after each tick's commands (tests, logging); may be empty.
+  std::function<void(const Joints& command, double gripper_m, bool holding)> on_tick;
+};
+
+enum class StopReason {
+  kCompleted,      // max_steps reached.
+  kOperatorStop,   // RequestStop().
+  kEmergencyStop,  // RequestEmergencyStop().
+  kWatchdog,
+  kArmFault,
+  kPolicyError,  // The server or an observation failed.
+  kBusError,     // No/stale feedback, a send failed, or a handshake timed out.
+  kNotConfirmed,
+};
+const char* StopReasonName(StopReason r);
+
+struct RunResult {
+  StopReason reason = StopReason::kCompleted;
+  std::string message;
+  int64_t steps = 0;            // Control steps whose action reached the servo loop.
+  int64_t servo_ticks = 0;      // Ticks with motion enabled.
+  int64_t motion_frames = 0;    // 0x151/0x155..0x157/0x159 frames sent.
+  int64_t position_clamps = 0;  // Ticks where a joint/gripper target was limited by the limits.
+  int64_t velocity_clamps = 0;  // Ticks where the velocity clamp shortened a step.
+  bool watchdog_held = false;
+  bool motors_disabled = false;  // The arm reported all six motors disabled at the end.
+  Joints last_command{};
+  ArmState final_state;
+  client::ExecutorStats executor;
+};
+
+class PiperController {
+ public:
+  // `bus`, `cameras` (one per info.cameras(), in that order) and `source` are not owned and must
+  // outlive the controller. Throws std::invalid_argument for an unsupported action space, a model
+  // whose action_dim is not 7 or state_dim below 7, a camera count mismatch, or bad options.
+  PiperController(CanBus* bus, std::vector<Camera*> cameras, const v1::PolicyInfo& info, client::ChunkSource* source,
+                  const ControllerOptions& options);
+
+  // Runs one episode to its end (see StopReason); the motors are disabled when it returns.
+  // Call once.
+  RunResult Run();
+
+  // Thread-safe and async-signal-safe (an atomic store): stop at the next servo tick.
+  void RequestStop() { stop_requested_.store(true); }
+  void RequestEmergencyStop() { estop_requested_.store(true); }
+
+ private:
+  struct Impl;
+  CanBus* bus_;
+  std::vector<Camera*> cameras_;
+  v1::PolicyInfo info_;
+  client::ChunkSource* source_;
+  ControllerOptions options_;
+  std::atomic<bool> stop_requested_{false};
+  std::atomic<bool> estop_requested_{false};
+};
+
+}  // namespace stwam::piper

@@ -1,0 +1,255 @@
+// stwam-piper: drives an Agilex Piper arm (SocketCAN) or a simulated one with a stwam-server
+// policy. See client/piper/README.md.
+//
+//   stwam-piper --server=10.0.0.5:50051 --can=can0 --cameras=front=/dev/video0,wrist=/dev/video2
+//       --instruction="put the red cube on the plate"
+//   stwam-piper --server=127.0.0.1:50051 --can=sim --cameras=front=synthetic,wrist=synthetic --yes
+#include <poll.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <csignal>
+#include <cstdio>
+#include <iostream>
+#include <memory>
+#include <string>
+#include <thread>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "client/chunk_executor.h"
+#include "client/image_encoding.h"
+#include "client/piper/cameras.h"
+#include "client/piper/can_bus.h"
+#include "client/piper/piper_controller.h"
+#include "client/piper/sim_piper.h"
+#include "client/policy_client.h"
+
+ABSL_FLAG(std::string, server, "127.0.0.1:50051", "policy server address host:port");
+ABSL_FLAG(bool, tls, false, "use TLS to the server");
+ABSL_FLAG(std::string, tls_root_certs, "", "PEM file of root certificates (empty: system roots)");
+ABSL_FLAG(std::string, tls_client_cert, "", "PEM client certificate (mutual TLS)");
+ABSL_FLAG(std::string, tls_client_key, "", "PEM client private key (mutual TLS)");
+ABSL_FLAG(std::string, tls_server_name, "", "override of the server name checked against its certificate");
+ABSL_FLAG(std::string, auth_token_file, "", "file holding the bearer token");
+ABSL_FLAG(int, act_timeout_ms, 10000, "deadline of one Act call");
+ABSL_FLAG(int, connect_timeout_s, 60, "how long to wait for the server to become ready");
+ABSL_FLAG(std::string, instruction, "", "task instruction (required)");
+ABSL_FLAG(std::string, can, "can0", "SocketCAN interface (e.g. can0), or sim for the simulated arm");
+ABSL_FLAG(
+    std::string, cameras, "",
+    "name=source per server camera, comma-separated; source: /dev/videoN, an index, a video file, synthetic[:WxH]");
+ABSL_FLAG(std::string, action_space, "joint", "joint (6 joint targets + gripper) or eef_delta (not implemented)");
+ABSL_FLAG(std::string, gripper_units, "signed", "model gripper value: signed (-1 open .. +1 closed) or meters");
+ABSL_FLAG(double, servo_hz, 200.0, "rate of joint commands to the arm");
+ABSL_FLAG(double, max_joint_vel, 1.0, "velocity clamp of every joint, rad/s");
+ABSL_FLAG(double, max_gripper_vel, 0.1, "velocity clamp of the gripper, m/s");
+ABSL_FLAG(double, limit_margin, 0.02, "rad kept inside each SDK joint limit");
+ABSL_FLAG(int, speed_percent, 50, "0x151 speed percentage 0..100");
+ABSL_FLAG(int, gripper_effort, 1000, "gripper effort 0..5000 (0.001 N*m)");
+ABSL_FLAG(int, watchdog_hold_ms, 250, "no new target for this long: hold position");
+ABSL_FLAG(int, watchdog_disable_ms, 1000, "no new target for this long: stop and disable the motors");
+ABSL_FLAG(int, first_chunk_timeout_ms, 60000, "wait for the first action (server warm-up) before giving up");
+ABSL_FLAG(int, feedback_timeout_ms, 500, "stop when joint feedback is older than this");
+ABSL_FLAG(int64_t, max_steps, 0, "control steps to run (0: until stopped)");
+ABSL_FLAG(bool, dry_run, false, "run everything but send no frame to the arm (no enable, no motion)");
+ABSL_FLAG(bool, yes, false, "skip the operator confirmation (tests, --can=sim)");
+ABSL_FLAG(bool, clear_estop, false, "send resume (0x150 0x02) when the arm starts in emergency stop");
+ABSL_FLAG(int, replan_steps, 0, "query every N control steps (0: the server's recommendation)");
+ABSL_FLAG(bool, prefetch, false, "query the next chunk before the current one runs out");
+ABSL_FLAG(int, prefetch_lead, 2, "with --prefetch: steps before the replan point the query is sent");
+ABSL_FLAG(std::string, transport, "unary", "unary (Act/PushFrames) or stream (StreamSession)");
+ABSL_FLAG(std::string, encoding, "jpeg", "image encoding on the wire: raw, jpeg or png");
+ABSL_FLAG(int, jpeg_quality, 90, "JPEG quality 1..100");
+ABSL_FLAG(int64_t, act_seed, -1, "noise seed base for Act (>= 0: seed = act_seed + step)");
+ABSL_FLAG(double, sim_tau_ms, 50.0, "with --can=sim: time constant of the simulated joints");
+
+namespace {
+
+using namespace stwam;
+std::atomic<stwam::piper::PiperController*> g_controller{nullptr};
+
+void OnSignal(int sig) {
+  auto* c = g_controller.load();
+  if (!c) _exit(130);  // Nothing enabled yet.
+  if (sig == SIGQUIT) {
+    c->RequestEmergencyStop();
+  } else {
+    c->RequestStop();
+  }
+}
+
+[[noreturn]] void Die(const std::string& msg) {
+  std::fprintf(stderr, "stwam-piper: %s\n", msg.c_str());
+  std::exit(2);
+}
+
+template <typename T>
+T OrDie(absl::StatusOr<T> v) {
+  if (!v.ok()) Die(v.status().ToString());
+  return std::move(*v);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("Agilex Piper client of stwam-server (see client/piper/README.md)");
+  absl::ParseCommandLine(argc, argv);
+  if (absl::GetFlag(FLAGS_instruction).empty()) Die("--instruction is required");
+
+  client::ClientOptions co;
+  co.target = absl::GetFlag(FLAGS_server);
+  co.use_tls = absl::GetFlag(FLAGS_tls);
+  co.tls_root_certs_file = absl::GetFlag(FLAGS_tls_root_certs);
+  co.tls_client_cert_file = absl::GetFlag(FLAGS_tls_client_cert);
+  co.tls_client_key_file = absl::GetFlag(FLAGS_tls_client_key);
+  co.tls_server_name = absl::GetFlag(FLAGS_tls_server_name);
+  co.act_timeout = std::chrono::milliseconds(absl::GetFlag(FLAGS_act_timeout_ms));
+  co.connect_timeout = std::chrono::seconds(absl::GetFlag(FLAGS_connect_timeout_s));
+  co.client_name = "stwam-piper";
+  if (!absl::GetFlag(FLAGS_auth_token_file).empty())
+    co.auth_token = OrDie(client::ReadTokenFile(absl::GetFlag(FLAGS_auth_token_file)));
+
+  piper::ControllerOptions o;
+  o.action_space = OrDie(piper::ParseActionSpace(absl::GetFlag(FLAGS_action_space)));
+  o.gripper_units = OrDie(piper::ParseGripperUnits(absl::GetFlag(FLAGS_gripper_units)));
+  o.servo_hz = absl::GetFlag(FLAGS_servo_hz);
+  o.max_joint_velocity = absl::GetFlag(FLAGS_max_joint_vel);
+  o.max_gripper_velocity = absl::GetFlag(FLAGS_max_gripper_vel);
+  o.limit_margin = absl::GetFlag(FLAGS_limit_margin);
+  const int speed = absl::GetFlag(FLAGS_speed_percent), effort = absl::GetFlag(FLAGS_gripper_effort);
+  if (speed < 0 || speed > 100) Die("--speed_percent must be 0..100");
+  if (effort < 0 || effort > 5000) Die("--gripper_effort must be 0..5000");
+  o.speed_percent = static_cast<uint8_t>(speed);
+  o.gripper_effort = static_cast<uint16_t>(effort);
+  o.watchdog_hold = std::chrono::milliseconds(absl::GetFlag(FLAGS_watchdog_hold_ms));
+  o.watchdog_disable = std::chrono::milliseconds(absl::GetFlag(FLAGS_watchdog_disable_ms));
+  o.first_chunk_timeout = std::chrono::milliseconds(absl::GetFlag(FLAGS_first_chunk_timeout_ms));
+  o.feedback_timeout = std::chrono::milliseconds(absl::GetFlag(FLAGS_feedback_timeout_ms));
+  o.max_steps = absl::GetFlag(FLAGS_max_steps);
+  o.dry_run = absl::GetFlag(FLAGS_dry_run);
+  o.clear_estop = absl::GetFlag(FLAGS_clear_estop);
+  o.encode.encoding = OrDie(client::ParseEncoding(absl::GetFlag(FLAGS_encoding)));
+  o.encode.jpeg_quality = absl::GetFlag(FLAGS_jpeg_quality);
+  o.executor.replan_steps = absl::GetFlag(FLAGS_replan_steps);
+  o.executor.prefetch = absl::GetFlag(FLAGS_prefetch);
+  o.executor.prefetch_lead = absl::GetFlag(FLAGS_prefetch_lead);
+  if (absl::GetFlag(FLAGS_act_seed) >= 0) o.act_seed = static_cast<uint64_t>(absl::GetFlag(FLAGS_act_seed));
+  const std::string transport = absl::GetFlag(FLAGS_transport);
+  if (transport != "unary" && transport != "stream") Die("--transport must be unary or stream");
+  if (o.action_space == piper::ActionSpace::kEefDelta) {
+    Die("--action_space=eef_delta is not implemented (joint only); see client/piper/README.md");
+  }
+
+  // Server first: its cameras decide which sources are needed.
+  auto pc = OrDie(client::PolicyClient::Connect(co));
+  const v1::PolicyInfo& info = pc->info();
+  std::printf("server %s: model %s, action_dim %d, state_dim %d, horizon %d, replan %d, %.1f Hz, cameras:",
+              co.target.c_str(), info.model_name().c_str(), info.action_dim(), info.state_dim(), info.action_horizon(),
+              info.replan_steps(), info.control_hz());
+  for (const auto& c : info.cameras()) std::printf(" %s(%dx%d)", c.name().c_str(), c.width(), c.height());
+  std::printf("\n");
+
+  const auto specs = OrDie(piper::ParseCameraSpecs(absl::GetFlag(FLAGS_cameras)));
+  std::vector<std::unique_ptr<piper::Camera>> cams;
+  std::vector<piper::Camera*> cam_ptrs;
+  for (const auto& c : info.cameras()) {
+    auto it = std::find_if(specs.begin(), specs.end(), [&](const auto& s) { return s.first == c.name(); });
+    if (it == specs.end()) Die("no --cameras entry for the server's camera '" + c.name() + "'");
+    cams.push_back(OrDie(piper::OpenCamera(it->second)));
+    cam_ptrs.push_back(cams.back().get());
+  }
+  for (const auto& s : specs) {
+    bool known = false;
+    for (const auto& c : info.cameras()) known |= c.name() == s.first;
+    if (!known) Die("--cameras names '" + s.first + "', which the server does not have");
+  }
+
+  // The bus: SocketCAN, or the simulated arm on an in-process bus.
+  std::unique_ptr<piper::CanBus> bus, arm_end;
+  std::unique_ptr<piper::SimPiper> sim;
+  const std::string can = absl::GetFlag(FLAGS_can);
+  if (can == "sim") {
+    auto pair = piper::MakeInProcessBus();
+    bus = std::move(pair.first);
+    arm_end = std::move(pair.second);
+    piper::SimPiperOptions so;
+    so.tau_s = absl::GetFlag(FLAGS_sim_tau_ms) / 1000.0;
+    so.initial = {0.0, 0.3, -0.3, 0.0, 0.2, 0.0};
+    sim = std::make_unique<piper::SimPiper>(arm_end.get(), so);
+  } else {
+    bus = OrDie(piper::OpenSocketCan(can));
+  }
+
+  auto session = OrDie(pc->CreateSession(absl::GetFlag(FLAGS_instruction)));
+  std::unique_ptr<client::SessionStream> stream;
+  std::unique_ptr<client::ChunkSource> source;
+  if (transport == "stream") {
+    stream = OrDie(session->OpenStream());
+    source = client::MakeStreamSource(stream.get());
+  } else {
+    source = client::MakeUnarySource(session.get());
+  }
+
+  const bool interactive = !absl::GetFlag(FLAGS_yes) && !o.dry_run;
+  o.confirm = [&](const piper::ArmState& arm) {
+    std::printf("arm: %s; joints (rad):", piper::DescribeArmStatus(arm.status).c_str());
+    for (double q : arm.q) std::printf(" %.3f", q);
+    std::printf("; gripper %.4f m\n", arm.gripper_m);
+    if (!interactive) return true;
+    std::printf(
+        "Type 'go' and Enter to ENABLE the motors and start (anything else aborts).\n"
+        "While running: 'e' + Enter or Ctrl-\\ = emergency stop; 'q' + Enter or Ctrl-C = stop.\n> ");
+    std::fflush(stdout);
+    std::string line;
+    if (!std::getline(std::cin, line)) return false;
+    return line == "go";
+  };
+
+  std::unique_ptr<piper::PiperController> controller;
+  try {
+    controller = std::make_unique<piper::PiperController>(bus.get(), cam_ptrs, info, source.get(), o);
+  } catch (const std::exception& e) {
+    Die(e.what());
+  }
+  g_controller = controller.get();
+  std::signal(SIGINT, OnSignal);
+  std::signal(SIGTERM, OnSignal);
+  std::signal(SIGQUIT, OnSignal);
+
+  // Keys on stdin while running (polled, so the thread ends with the run).
+  std::atomic<bool> running{true};
+  std::thread keys;
+  if (interactive) {
+    keys = std::thread([&] {
+      std::string buf;
+      while (running) {
+        pollfd p{0, POLLIN, 0};
+        if (poll(&p, 1, 100) <= 0) continue;
+        char c;
+        if (read(0, &c, 1) != 1) break;
+        if (c == 'e' || c == 'E') controller->RequestEmergencyStop();
+        if (c == 'q' || c == 'Q') controller->RequestStop();
+      }
+    });
+  }
+  const piper::RunResult r = controller->Run();
+  running = false;
+  if (keys.joinable()) keys.join();
+  g_controller = nullptr;
+  if (stream) (void)stream->Finish();
+  (void)session->Close();
+
+  std::printf(
+      "stopped: %s (%s)\nsteps=%lld queries=%lld frames_pushed=%lld servo_ticks=%lld motion_frames=%lld "
+      "position_clamps=%lld velocity_clamps=%lld watchdog_held=%d motors_disabled=%d dry_run=%d\n",
+      piper::StopReasonName(r.reason), r.message.c_str(), static_cast<long long>(r.steps),
+      static_cast<long long>(r.executor.queries), static_cast<long long>(r.executor.frames_pushed),
+      static_cast<long long>(r.servo_ticks), static_cast<long long>(r.motion_frames),
+      static_cast<long long>(r.position_clamps), static_cast<long long>(r.velocity_clamps), r.watchdog_held ? 1 : 0,
+      r.motors_disabled ? 1 : 0, o.dry_run ? 1 : 0);
+  if (!r.motors_disabled && !o.dry_run) std::fprintf(stderr, "stwam-piper: WARNING: the arm did not confirm disable\n");
+  const bool ok = r.reason == piper::StopReason::kCompleted || r.reason == piper::StopReason::kOperatorStop;
+  return ok ? 0 : 1;
+}

@@ -1,0 +1,172 @@
+#include "client/piper/sim_piper.h"
+
+#include <cmath>
+
+namespace stwam::piper {
+
+SimPiper::SimPiper(CanBus* bus, const SimPiperOptions& options) : bus_(bus), options_(options) {
+  s_.q = s_.target = options.initial;
+  s_.gripper_m = s_.gripper_target_m = options.initial_gripper_m;
+  s_.status.ctrl_mode = 0x00;  // Standby until a motion-control frame arrives.
+  thread_ = std::thread([this] { Loop(); });
+}
+
+SimPiper::~SimPiper() {
+  stop_ = true;
+  thread_.join();
+}
+
+SimPiper::Snapshot SimPiper::snapshot() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return s_;
+}
+
+void SimPiper::InjectArmFault(uint8_t arm_status) {
+  std::lock_guard<std::mutex> lock(mu_);
+  s_.status.arm_status = arm_status;
+}
+
+void SimPiper::InjectMotorError(int motor, uint8_t bits) {
+  std::lock_guard<std::mutex> lock(mu_);
+  if (motor >= 1 && motor <= 6) motor_error_[motor - 1] = bits & kMotorErrorBits;
+}
+
+void SimPiper::Handle(const CanFrame& f) {
+  const JointLimits limits;
+  switch (f.id) {
+    case kIdMotorEnable: {
+      auto m = DecodeMotorEnable(f);
+      if (!m.ok()) break;
+      (m->enable ? s_.enable_frames : s_.disable_frames)++;
+      for (int i = 0; i < 7; ++i) {
+        if (m->motor == 0xFF || m->motor == kAllMotors || m->motor == i + 1) s_.enabled[i] = m->enable;
+      }
+      return;
+    }
+    case kIdMotionControl: {
+      auto m = DecodeMotionControl(f);
+      if (!m.ok()) break;
+      mode_ = *m;
+      have_mode_ = true;
+      s_.status.ctrl_mode = m->ctrl_mode;
+      s_.status.mode_feedback = m->move_mode;
+      return;
+    }
+    case kIdJointTarget12:
+    case kIdJointTarget12 + 1:
+    case kIdJointTarget12 + 2: {
+      auto p = DecodeJointPair(kIdJointTarget12, f);
+      if (!p.ok()) break;
+      pending_[2 * p->pair] = p->first;
+      pending_[2 * p->pair + 1] = p->second;
+      pending_mask_ |= 1 << p->pair;
+      if (pending_mask_ != 7) return;
+      pending_mask_ = 0;
+      bool ok = have_mode_ && mode_.ctrl_mode == kCtrlModeCan && mode_.move_mode == kMoveModeJ &&
+                s_.status.arm_status != kArmEmergencyStop;
+      for (int j = 0; j < 6 && ok; ++j) ok = s_.enabled[j];
+      bool beyond = false;
+      for (int j = 0; j < 6; ++j) {
+        // Half a count of slack: the limits themselves must be reachable after rounding.
+        if (pending_[j] < limits.lower[j] - 1e-5 || pending_[j] > limits.upper[j] + 1e-5) {
+          beyond = true;
+          s_.status.err_code |= static_cast<uint16_t>(1u << j);
+        }
+      }
+      if (beyond && s_.status.arm_status == kArmNormal) s_.status.arm_status = kArmJointLimit;
+      if (!ok || beyond) {
+        s_.rejected_commands++;
+        return;
+      }
+      s_.target = pending_;
+      s_.joint_commands++;
+      return;
+    }
+    case kIdGripperCommand: {
+      auto g = DecodeGripperCommand(f);
+      if (!g.ok()) break;
+      s_.enabled[6] = (g->code & 0x01) != 0;
+      if (s_.enabled[6] && s_.status.arm_status != kArmEmergencyStop) {
+        s_.gripper_target_m = std::min(std::max(g->stroke_m, 0.0), limits.gripper_max_m);
+      }
+      return;
+    }
+    case kIdEmergencyStop: {
+      auto e = DecodeEmergency(f);
+      if (!e.ok()) break;
+      if (*e == EmergencyAction::kStop) {
+        s_.estop_frames++;
+        s_.status.arm_status = kArmEmergencyStop;
+        s_.target = s_.q;  // The arm stops where it is.
+      } else if (*e == EmergencyAction::kResume && s_.status.arm_status == kArmEmergencyStop) {
+        s_.status.arm_status = kArmNormal;
+      }
+      return;
+    }
+    default:
+      return;  // Not a frame the arm listens to (feedback of another node, etc.).
+  }
+  s_.malformed_frames++;
+}
+
+void SimPiper::Publish() {
+  std::vector<CanFrame> out;
+  out.push_back(EncodeArmStatus(s_.status));
+  for (const auto& f : EncodeJointFeedback(s_.q)) out.push_back(f);
+  GripperFeedback g;
+  g.stroke_m = s_.gripper_m;
+  g.status = s_.enabled[6] ? 0x40 : 0x00;
+  out.push_back(EncodeGripperFeedback(g));
+  for (int m = 1; m <= 6; ++m) {
+    MotorHighSpeed h;
+    h.motor = m;
+    h.speed_rad_s = (s_.target[m - 1] - s_.q[m - 1]) / options_.tau_s;
+    h.speed_rad_s = std::max(-30.0, std::min(30.0, h.speed_rad_s));
+    h.position_raw = static_cast<int32_t>(std::lround(s_.q[m - 1] * 1000));
+    out.push_back(EncodeMotorHighSpeed(h));
+    MotorLowSpeed l;
+    l.motor = m;
+    l.voltage_dv = 240;
+    l.driver_temp_c = 35;
+    l.motor_temp_c = 30;
+    l.status = static_cast<uint8_t>((s_.enabled[m - 1] ? kMotorEnabledBit : 0) | motor_error_[m - 1]);
+    out.push_back(EncodeMotorLowSpeed(l));
+  }
+  for (const auto& f : out) (void)bus_->Send(f);
+}
+
+void SimPiper::Loop() {
+  using Clock = std::chrono::steady_clock;
+  const auto period =
+      std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / options_.rate_hz));
+  auto next = Clock::now();
+  auto last = next;
+  while (!stop_) {
+    // Handle every frame that arrives before the next tick.
+    for (;;) {
+      const auto now = Clock::now();
+      if (now >= next) break;
+      auto f = bus_->Receive(std::chrono::duration_cast<std::chrono::microseconds>(next - now));
+      if (!f.ok() || !f->has_value()) continue;
+      std::lock_guard<std::mutex> lock(mu_);
+      Handle(**f);
+    }
+    const auto now = Clock::now();
+    const double dt = std::chrono::duration<double>(now - last).count();
+    last = now;
+    next += period;
+    if (next < now) next = now + period;  // Starved by a loaded machine: do not burst.
+    std::lock_guard<std::mutex> lock(mu_);
+    const double a = 1.0 - std::exp(-dt / options_.tau_s);
+    for (int j = 0; j < 6; ++j) {
+      if (s_.enabled[j]) s_.q[j] += (s_.target[j] - s_.q[j]) * a;
+    }
+    if (s_.enabled[6]) s_.gripper_m += (s_.gripper_target_m - s_.gripper_m) * a;
+    double moving = 0;
+    for (int j = 0; j < 6; ++j) moving = std::max(moving, std::abs(s_.target[j] - s_.q[j]));
+    s_.status.motion_status = moving > 1e-4 ? 0x01 : 0x00;
+    Publish();
+  }
+}
+
+}  // namespace stwam::piper
