@@ -9,6 +9,7 @@
 #   BUILD_DIR  build folder holding stwam-server and stwam-sim (default build/release)
 #   PARALLEL   1 = run the shifts concurrently (the server batches their queries); default 0
 #   MAX_STEPS  control steps before an episode counts as failed (default 250)
+#   SERVER_FLAGS  extra stwam-server flags (default --num_threads=1: several simulators share the CPU)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR=${BUILD_DIR:-build/release}
@@ -25,7 +26,7 @@ done
 mkdir -p "$OUT"
 rm -f "$OUT/ports.json"
 "$BUILD_DIR/server/stwam-server" --model_dir="$MODEL_DIR" --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 \
-  --port_file="$OUT/ports.json" >"$OUT/server.log" 2>&1 &
+  --port_file="$OUT/ports.json" ${SERVER_FLAGS:---num_threads=1} >"$OUT/server.log" 2>&1 &
 SERVER_PID=$!
 trap 'kill -TERM $SERVER_PID 2>/dev/null || true; wait $SERVER_PID 2>/dev/null || true' EXIT
 for _ in $(seq 1 300); do

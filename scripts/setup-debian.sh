@@ -6,9 +6,9 @@ set -euo pipefail
 PACKAGES=(
   build-essential cmake ninja-build ccache pkg-config git
   libtorch-dev
-  # Debian's LibTorch calls the system BLAS through libblas.so.3; the reference BLAS it gets by default is
-  # ~30x slower than OpenBLAS at the matrix products that dominate training and inference.
-  libopenblas0-openmp
+  # NOTE: Debian's LibTorch calls libblas.so.3, i.e. the slow reference BLAS by default; OpenBLAS would be
+  # ~30x faster, but with it loaded prometheus-cpp's civetweb fails to start (/metrics), so it is not
+  # installed here (see README, Performance).
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   libopencv-dev libabsl-dev prometheus-cpp-dev libspdlog-dev nlohmann-json3-dev
   libgtest-dev libgmock-dev
