@@ -127,6 +127,8 @@ Flags ParseFlags(int argc, char** argv) {
       f.max_episodes = static_cast<int>(as_int(0));
     else if (key == "all_episodes")
       f.all_episodes = true;
+    else if (key == "plot_only")
+      f.plot_only = true;
     else
       Usage("unknown flag --" + key);
   }
