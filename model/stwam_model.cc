@@ -148,6 +148,11 @@ void StwamModel::LoadWeights(const std::string& dir) {
   LoadVaeWeights(*vae, ReadSafetensors(vae_path).tensors, vae_path);
   Freeze(*vae);
   Freeze(*dino);
+  if (vlm && !fs::exists(Resolve(dir, config_.vlm.weights))) {
+    // CAIR without the vision-language model's files (e.g. the official checkpoint alone): the
+    // adapter then reads PolicyQuery::vlm_hidden, and Policy::Act says so when a query lacks it.
+    vlm = Qwen3VlModel(nullptr);
+  }
   if (vlm) {
     LoadQwen3VlWeights(*vlm, Resolve(dir, config_.vlm.weights));
     Freeze(*vlm);

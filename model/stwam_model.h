@@ -28,6 +28,7 @@ class StwamModel {
   // Reads config.json, the dataset stats, the checkpoint (torch.save `.pt` or `.safetensors`), the
   // DINO/VAE weights, when configured the text encoder, and with CAIR the Qwen3-VL weights
   // (vlm.weights: .safetensors or HF shard index) and tokenizer.json from `model_dir`, on the CPU in fp32.
+  // Without the vlm.weights file the model has no VLM and CAIR reads PolicyQuery::vlm_hidden instead.
   // Throws std::runtime_error (WeightError for weight files) naming the path and the problem.
   static std::unique_ptr<StwamModel> Load(const std::string& model_dir);
 
