@@ -2,20 +2,23 @@
 # Reproduces models/default: records scripted-expert demonstrations of every simulator task and
 # trains the `demo` preset on them with stwam-train (CPU). The bundled model was made with exactly
 # this script and its defaults; see the README for the time it took on a 2-core machine.
-#   DEMOS      expert episodes per task (default 60)
-#   STEPS      optimisation steps (default 3000)
-#   BATCH      batch size (default 8)
-#   LR         peak learning rate (default 3e-4)
+#   DEMOS      expert episodes per task (default 80)
+#   STEPS      optimisation steps of the cosine schedule (default 2500; the bundled weights are the
+#              step-1500 checkpoint of such a run, stopped early to fit the session)
+#   BATCH      batch size (default 16)
+#   LR         peak learning rate (default 5e-4)
+#   TRAIN_ENV  environment for stwam-train, e.g. LD_LIBRARY_PATH=/usr/lib/x86_64-linux-gnu/openblas-pthread
+#              (README, Performance notes: ~10x faster training)
 #   OUT        model directory to write (default models/default)
 #   DATA       where the episodes are recorded (default out/demos)
 #   BUILD_DIR  build folder (default build/release)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR=${BUILD_DIR:-build/release}
-DEMOS=${DEMOS:-60}
-STEPS=${STEPS:-3000}
-BATCH=${BATCH:-8}
-LR=${LR:-3e-4}
+DEMOS=${DEMOS:-80}
+STEPS=${STEPS:-2500}
+BATCH=${BATCH:-16}
+LR=${LR:-5e-4}
 OUT=${OUT:-models/default}
 DATA=${DATA:-out/demos}
 cmake -S . -B "$BUILD_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSTWAM_BUILD_TESTS=OFF >/dev/null
@@ -26,7 +29,7 @@ rm -rf "$DATA"
 "$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size=64 \
   --record="$DATA" | grep -E "^task|^all|^(pick|push|open)"
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
-"$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$OUT" --steps="$STEPS" --batch_size="$BATCH" \
-  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=500 --seed=0
+env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$OUT" --steps="$STEPS" --batch_size="$BATCH" \
+  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads=2
 rm -f "$OUT/optimizer.pt"  # Only needed to resume; not shipped.
 echo "[train-default] total $(( $(date +%s) - start )) s"
