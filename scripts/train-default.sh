@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Reproduces models/default: records scripted-expert demonstrations of every simulator task and
-# trains the `demo` preset on them with stwam-train (CPU). The bundled model was made with exactly
-# this script and its defaults; see the README for the time it took on a 2-core machine.
+# trains the `demo` preset on them with stwam-train (CPU). The bundled model was made with these same
+# two commands and settings (run by hand, stopped after the step-1500 checkpoint); see the README for the
+# time it took on a 2-core machine.
 #   DEMOS      expert episodes per task (default 80)
 #   STEPS      optimisation steps of the cosine schedule (default 2500; the bundled weights are the
 #              step-1500 checkpoint of such a run, stopped early to fit the session)
