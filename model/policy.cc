@@ -8,7 +8,6 @@
 #include <chrono>
 #include <sstream>
 #include <stdexcept>
-#include <thread>
 
 #include "model/action_denoiser.h"
 #include "model/flow_scheduler.h"

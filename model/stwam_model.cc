@@ -67,6 +67,14 @@ void InitRandomModule(torch::nn::Module& module) {
   }
 }
 
+// A module's parameters and buffers in float32 on the CPU, the form every saved file uses whatever
+// the training device and dtype were.
+TensorMap CpuFloatState(const torch::nn::Module& module) {
+  TensorMap out;
+  for (const auto& [k, t] : StateDict(module)) out[k] = t.detach().to(torch::kCPU, torch::kFloat32);
+  return out;
+}
+
 // Frozen encoders are never trained here: their parameters do not ask for gradients.
 void Freeze(torch::nn::Module& module) {
   for (auto& p : module.parameters(/*recurse=*/true)) p.set_requires_grad(false);
@@ -177,7 +185,7 @@ void StwamModel::Save(const std::string& dir) const {
   TensorMap flat;
   // Saved in float32 on the CPU whatever the training device/dtype, like the official checkpoints.
   auto add = [&flat](const std::string& prefix, const torch::nn::Module& m) {
-    for (const auto& [k, t] : StateDict(m)) flat[prefix + k] = t.detach().to(torch::kCPU, torch::kFloat32);
+    for (auto& [k, t] : CpuFloatState(m)) flat[prefix + k] = std::move(t);
   };
   add("mot.", *mot);
   add("proprio_encoder.", *proprio_encoder);
@@ -189,13 +197,8 @@ void StwamModel::Save(const std::string& dir) const {
     nlohmann::ordered_json extra = {{"step", nullptr}, {"torch_dtype", "torch.float32"}};
     WriteTorchCheckpoint(checkpoint, flat, extra);
   }
-  auto cpu_state = [](const torch::nn::Module& m) {
-    TensorMap out;
-    for (const auto& [k, t] : StateDict(m)) out[k] = t.detach().to(torch::kCPU, torch::kFloat32);
-    return out;
-  };
-  WriteSafetensors(Resolve(dir, config_.dino.weights), cpu_state(*dino));
-  WriteSafetensors(Resolve(dir, config_.vae.weights), cpu_state(*vae));
+  WriteSafetensors(Resolve(dir, config_.dino.weights), CpuFloatState(*dino));
+  WriteSafetensors(Resolve(dir, config_.vae.weights), CpuFloatState(*vae));
   if (vlm) {
     SaveQwen3VlWeights(*vlm, Resolve(dir, config_.vlm.weights));
     const std::string tokenizer_path = Resolve(dir, config_.vlm.tokenizer);
@@ -203,7 +206,7 @@ void StwamModel::Save(const std::string& dir) const {
     WriteFile(tokenizer_path, vlm_tokenizer->json());
   }
   if (text) {
-    WriteSafetensors(Resolve(dir, config_.text.weights), cpu_state(*text->encoder()));
+    WriteSafetensors(Resolve(dir, config_.text.weights), CpuFloatState(*text->encoder()));
     WriteFile(Resolve(dir, config_.text.tokenizer), spm_model);
   }
 }

@@ -38,7 +38,9 @@
 #include "server/session_store.h"
 #include "server/shared_cache.h"
 
-ABSL_FLAG(std::string, model_dir, "", "Model directory (config.json, dataset stats, weights). Default: $STWAM_MODEL_DIR or the bundled models/default.");
+ABSL_FLAG(
+    std::string, model_dir, "",
+    "Model directory (config.json, dataset stats, weights). Default: $STWAM_MODEL_DIR or the bundled models/default.");
 ABSL_FLAG(std::string, preset, "", "Serve a preset (tiny, demo, paper-libero, paper-robotwin) with random weights.");
 ABSL_FLAG(uint64_t, seed, 0, "Weight seed for --preset.");
 ABSL_FLAG(std::string, listen, "0.0.0.0:50051", "gRPC listen address (host:port; port 0 picks a free one).");
