@@ -1,8 +1,46 @@
 #include "server/model_worker.h"
 
 #include <algorithm>
+#include <stdexcept>
 
 namespace stwam::server {
+
+namespace {
+
+class FaultInjectingWorker final : public ModelWorker {
+ public:
+  FaultInjectingWorker(std::unique_ptr<ModelWorker> inner, int every_n) : inner_(std::move(inner)), every_n_(every_n) {}
+
+  const ModelConfig& config() const override { return inner_->config(); }
+  std::string device() const override { return inner_->device(); }
+  std::string dtype() const override { return inner_->dtype(); }
+  absl::StatusOr<std::shared_ptr<const TextContext>> EncodeInstruction(const std::string& instruction) override {
+    return inner_->EncodeInstruction(instruction);
+  }
+  absl::StatusOr<std::vector<std::shared_ptr<const Latent>>> EncodeFrames(
+      const std::vector<const std::vector<float>*>& images) override {
+    return inner_->EncodeFrames(images);
+  }
+  absl::StatusOr<BatchOutput> Act(const std::vector<QueryInput>& batch) override {
+    if (++calls_ % every_n_ == 0) {
+      throw std::runtime_error("injected model fault in call " + std::to_string(calls_) +
+                               " (--debug_fail_every_n_batches=" + std::to_string(every_n_) + ")");
+    }
+    return inner_->Act(batch);
+  }
+
+ private:
+  std::unique_ptr<ModelWorker> inner_;
+  const int every_n_;
+  int64_t calls_ = 0;  // Act is called from one worker thread at a time.
+};
+
+}  // namespace
+
+std::unique_ptr<ModelWorker> WithInjectedFaults(std::unique_ptr<ModelWorker> inner, int every_n) {
+  if (every_n <= 0) return inner;
+  return std::make_unique<FaultInjectingWorker>(std::move(inner), every_n);
+}
 
 absl::Status WarmUp(ModelWorker& worker, int max_batch_size) {
   const ModelConfig& c = worker.config();

@@ -67,4 +67,9 @@ class ModelWorker {
 // request does not pay for lazy initialization. Returns the first error.
 absl::Status WarmUp(ModelWorker& worker, int max_batch_size);
 
+// Fault injection for tests (--debug_fail_every_n_batches): forwards to `inner`, except that every
+// `every_n`th Act call throws std::runtime_error, as a model that breaks mid-batch would. The
+// batcher must turn that into INTERNAL for that batch only.
+std::unique_ptr<ModelWorker> WithInjectedFaults(std::unique_ptr<ModelWorker> inner, int every_n);
+
 }  // namespace stwam::server

@@ -62,6 +62,18 @@ struct PolicyServiceImpl::StreamState {
     }
     cv.notify_all();
   }
+
+  // Blocks the reading handler while `limit` responses wait for a client that does not read them:
+  // a slow consumer then holds a bounded backlog, and HTTP/2 flow control stops its sends. False
+  // once the call is cancelled.
+  bool WaitForRoom(size_t limit, grpc::ServerContext* ctx) {
+    std::unique_lock<std::mutex> lock(mu);
+    while (outbox.size() >= limit) {
+      if (ctx->IsCancelled()) return false;
+      cv.wait_for(lock, std::chrono::milliseconds(50));
+    }
+    return true;
+  }
 };
 
 PolicyServiceImpl::PolicyServiceImpl(ServiceOptions options, Metrics* metrics, const TokenAuthenticator* auth)
@@ -86,13 +98,20 @@ void PolicyServiceImpl::BeginDrain() {
   }
 }
 
-absl::Status PolicyServiceImpl::Admit(grpc::ServerContext* ctx) const {
+absl::StatusOr<std::string> PolicyServiceImpl::Admit(grpc::ServerContext* ctx) const {
+  std::string identity;
   if (auth_ && auth_->enabled()) {
     std::optional<std::string_view> header;
     const auto& md = ctx->client_metadata();
     if (auto it = md.find("authorization"); it != md.end())
       header = std::string_view(it->second.data(), it->second.size());
-    if (absl::Status st = auth_->Check(header); !st.ok()) return st;
+    auto who = auth_->Authenticate(header);
+    if (!who.ok()) return who.status();
+    identity = std::move(*who);
+  } else if (auto auth_ctx = ctx->auth_context(); auth_ctx && auth_ctx->IsPeerAuthenticated()) {
+    // Mutual TLS without tokens: the verified client certificate names the caller.
+    const auto cn = auth_ctx->FindPropertyValues("x509_common_name");
+    if (!cn.empty()) identity = "cn:" + std::string(cn.front().data(), cn.front().size());
   }
   switch (phase_.load(std::memory_order_acquire)) {
     case Phase::kStarting:
@@ -100,9 +119,9 @@ absl::Status PolicyServiceImpl::Admit(grpc::ServerContext* ctx) const {
     case Phase::kDraining:
       return absl::UnavailableError("the server is shutting down");
     case Phase::kReady:
-      return absl::OkStatus();
+      break;
   }
-  return absl::OkStatus();
+  return identity;
 }
 
 void PolicyServiceImpl::Record(const std::string& rpc, const absl::Status& status, Clock::time_point start) {
@@ -140,7 +159,7 @@ absl::StatusOr<Instruction> PolicyServiceImpl::MakeInstruction(const std::string
 grpc::Status PolicyServiceImpl::GetPolicyInfo(grpc::ServerContext* ctx, const v1::GetPolicyInfoRequest*,
                                               v1::PolicyInfo* resp) {
   const auto start = Clock::now();
-  absl::Status st = Admit(ctx);
+  absl::Status st = Admit(ctx).status();
   if (st.ok()) {
     const ModelConfig& c = *backend_.config;
     resp->set_api_version("stwam.v1");
@@ -178,7 +197,8 @@ grpc::Status PolicyServiceImpl::GetPolicyInfo(grpc::ServerContext* ctx, const v1
 grpc::Status PolicyServiceImpl::CreateSession(grpc::ServerContext* ctx, const v1::CreateSessionRequest* req,
                                               v1::CreateSessionResponse* resp) {
   const auto start = Clock::now();
-  absl::Status st = Admit(ctx);
+  auto identity = Admit(ctx);
+  absl::Status st = identity.status();
   if (st.ok() && req->client_name().size() > 256) {
     st = absl::InvalidArgumentError("client_name has " + std::to_string(req->client_name().size()) +
                                     " bytes, the limit is 256");
@@ -193,14 +213,14 @@ grpc::Status PolicyServiceImpl::CreateSession(grpc::ServerContext* ctx, const v1
     if (!instruction.ok()) {
       st = instruction.status();
     } else {
-      auto session = backend_.sessions->Create(std::move(*instruction), req->client_name());
+      auto session = backend_.sessions->Create(std::move(*instruction), req->client_name(), *identity);
       if (!session.ok()) {
         st = session.status();
       } else {
         resp->set_session_id((*session)->id());
         resp->set_idle_timeout_s(std::chrono::duration<double>(backend_.sessions->options().idle_timeout).count());
-        spdlog::info("session {} created for client '{}' ({} open)", ShortId((*session)->id()), req->client_name(),
-                     backend_.sessions->size());
+        spdlog::info("session {} created for client '{}'{} ({} open)", ShortId((*session)->id()), req->client_name(),
+                     identity->empty() ? "" : " of identity '" + *identity + "'", backend_.sessions->size());
       }
     }
   }
@@ -212,9 +232,10 @@ grpc::Status PolicyServiceImpl::CreateSession(grpc::ServerContext* ctx, const v1
 grpc::Status PolicyServiceImpl::ResetSession(grpc::ServerContext* ctx, const v1::ResetSessionRequest* req,
                                              v1::ResetSessionResponse* resp) {
   const auto start = Clock::now();
-  absl::Status st = Admit(ctx);
+  auto identity = Admit(ctx);
+  absl::Status st = identity.status();
   if (st.ok()) {
-    auto session = backend_.sessions->Get(req->session_id());
+    auto session = backend_.sessions->Get(req->session_id(), *identity);
     if (!session.ok()) {
       st = session.status();
     } else {
@@ -237,8 +258,9 @@ grpc::Status PolicyServiceImpl::ResetSession(grpc::ServerContext* ctx, const v1:
 grpc::Status PolicyServiceImpl::CloseSession(grpc::ServerContext* ctx, const v1::CloseSessionRequest* req,
                                              v1::CloseSessionResponse*) {
   const auto start = Clock::now();
-  absl::Status st = Admit(ctx);
-  if (st.ok()) st = backend_.sessions->Close(req->session_id());
+  auto identity = Admit(ctx);
+  absl::Status st = identity.status();
+  if (st.ok()) st = backend_.sessions->Close(req->session_id(), *identity);
   if (st.ok()) spdlog::info("session {} closed ({} open)", ShortId(req->session_id()), backend_.sessions->size());
   UpdateSessionGauge();
   Record("CloseSession", st, start);
@@ -246,9 +268,14 @@ grpc::Status PolicyServiceImpl::CloseSession(grpc::ServerContext* ctx, const v1:
 }
 
 absl::Status PolicyServiceImpl::DoPushFrames(const v1::PushFramesRequest& req, const std::string& session_id,
-                                             v1::PushFramesResponse* resp) {
-  auto session = backend_.sessions->Get(session_id);
+                                             const std::string& identity, v1::PushFramesResponse* resp) {
+  auto session = backend_.sessions->Get(session_id, identity);
   if (!session.ok()) return session.status();
+  if (req.frames_size() > options_.max_frames_per_push) {
+    return absl::InvalidArgumentError("frames has " + std::to_string(req.frames_size()) + " entries, the limit is " +
+                                      std::to_string(options_.max_frames_per_push) +
+                                      " per request (--max_frames_per_push)");
+  }
   std::vector<DecodedObservation> frames(static_cast<size_t>(req.frames_size()));
   std::vector<int64_t> steps(frames.size());
   for (int i = 0; i < req.frames_size(); ++i) {
@@ -275,15 +302,17 @@ absl::Status PolicyServiceImpl::DoPushFrames(const v1::PushFramesRequest& req, c
 grpc::Status PolicyServiceImpl::PushFrames(grpc::ServerContext* ctx, const v1::PushFramesRequest* req,
                                            v1::PushFramesResponse* resp) {
   const auto start = Clock::now();
-  absl::Status st = Admit(ctx);
-  if (st.ok()) st = DoPushFrames(*req, req->session_id(), resp);
+  auto identity = Admit(ctx);
+  absl::Status st = identity.status();
+  if (st.ok()) st = DoPushFrames(*req, req->session_id(), *identity, resp);
   Record("PushFrames", st, start);
   return ToGrpcStatus(st);
 }
 
 absl::Status PolicyServiceImpl::StartAct(grpc::ServerContext* ctx, const v1::ActRequest& req,
-                                         const std::string& session_id, Clock::time_point start, ActDone done) {
-  auto session_or = backend_.sessions->Get(session_id);
+                                         const std::string& session_id, const std::string& identity,
+                                         Clock::time_point start, ActDone done) {
+  auto session_or = backend_.sessions->Get(session_id, identity);
   if (!session_or.ok()) return session_or.status();
   std::shared_ptr<Session> session = *session_or;
   if (!req.has_observation()) return absl::InvalidArgumentError("observation is missing");
@@ -341,12 +370,13 @@ absl::Status PolicyServiceImpl::StartAct(grpc::ServerContext* ctx, const v1::Act
 
 grpc::Status PolicyServiceImpl::Act(grpc::ServerContext* ctx, const v1::ActRequest* req, v1::ActionChunk* resp) {
   const auto start = Clock::now();
-  absl::Status st = Admit(ctx);
+  auto identity = Admit(ctx);
+  absl::Status st = identity.status();
   if (st.ok()) {
     // Owned by the callback so the worker thread never touches a dead promise.
     auto promise = std::make_shared<std::promise<absl::StatusOr<v1::ActionChunk>>>();
     auto future = promise->get_future();
-    st = StartAct(ctx, *req, req->session_id(), start,
+    st = StartAct(ctx, *req, req->session_id(), *identity, start,
                   [promise](absl::StatusOr<v1::ActionChunk> r) { promise->set_value(std::move(r)); });
     if (st.ok()) {
       absl::StatusOr<v1::ActionChunk> chunk = future.get();
@@ -365,11 +395,12 @@ grpc::Status PolicyServiceImpl::Act(grpc::ServerContext* ctx, const v1::ActReque
 grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
                                               grpc::ServerReaderWriter<v1::StreamResponse, v1::StreamRequest>* stream) {
   const auto stream_start = Clock::now();
-  absl::Status admit = Admit(ctx);
-  if (!admit.ok()) {
-    Record("StreamSession", admit, stream_start);
-    return ToGrpcStatus(admit);
+  auto admitted = Admit(ctx);
+  if (!admitted.ok()) {
+    Record("StreamSession", admitted.status(), stream_start);
+    return ToGrpcStatus(admitted.status());
   }
+  const std::string identity = std::move(*admitted);
   StreamState state;
   {
     std::lock_guard<std::mutex> lock(streams_mu_);
@@ -388,6 +419,7 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
         v1::StreamResponse r = std::move(state.outbox.front());
         state.outbox.pop_front();
         lock.unlock();
+        state.cv.notify_all();  // Room for the reader (WaitForRoom).
         stream->Write(r);
         lock.lock();
         continue;
@@ -398,7 +430,7 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
   });
 
   v1::StreamRequest req;
-  while (stream->Read(&req)) {
+  while (state.WaitForRoom(options_.max_stream_backlog, ctx) && stream->Read(&req)) {
     const auto start = Clock::now();
     const uint64_t id = req.request_id();
     auto error_response = [id](const absl::Status& st) {
@@ -414,7 +446,7 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
       const std::string& sid = req.frames().session_id().empty() ? req.session_id() : req.frames().session_id();
       v1::StreamResponse r;
       r.set_request_id(id);
-      if (st.ok()) st = DoPushFrames(req.frames(), sid, r.mutable_frames());
+      if (st.ok()) st = DoPushFrames(req.frames(), sid, identity, r.mutable_frames());
       state.Push(st.ok() ? std::move(r) : error_response(st));
       Record("StreamSession/PushFrames", st, start);
     } else if (req.kind_case() == v1::StreamRequest::kAct) {
@@ -424,24 +456,25 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
           std::lock_guard<std::mutex> lock(state.mu);
           ++state.outstanding;
         }
-        st = StartAct(ctx, req.act(), sid, start, [this, &state, id, start](absl::StatusOr<v1::ActionChunk> chunk) {
-          v1::StreamResponse r;
-          r.set_request_id(id);
-          absl::Status result = chunk.status();
-          if (chunk.ok()) {
-            *r.mutable_chunk() = std::move(*chunk);
-          } else {
-            r.mutable_error()->set_code(static_cast<int32_t>(result.code()));
-            r.mutable_error()->set_message(std::string(result.message()));
-          }
-          Record("StreamSession/Act", result, start);
-          {
-            std::lock_guard<std::mutex> lock(state.mu);
-            state.outbox.push_back(std::move(r));
-            --state.outstanding;
-          }
-          state.cv.notify_all();
-        });
+        st = StartAct(ctx, req.act(), sid, identity, start,
+                      [this, &state, id, start](absl::StatusOr<v1::ActionChunk> chunk) {
+                        v1::StreamResponse r;
+                        r.set_request_id(id);
+                        absl::Status result = chunk.status();
+                        if (chunk.ok()) {
+                          *r.mutable_chunk() = std::move(*chunk);
+                        } else {
+                          r.mutable_error()->set_code(static_cast<int32_t>(result.code()));
+                          r.mutable_error()->set_message(std::string(result.message()));
+                        }
+                        Record("StreamSession/Act", result, start);
+                        {
+                          std::lock_guard<std::mutex> lock(state.mu);
+                          state.outbox.push_back(std::move(r));
+                          --state.outstanding;
+                        }
+                        state.cv.notify_all();
+                      });
         if (!st.ok()) {
           std::lock_guard<std::mutex> lock(state.mu);
           --state.outstanding;

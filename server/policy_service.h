@@ -33,6 +33,10 @@ struct ServiceOptions {
   int max_batch_size = 8;
   int64_t max_message_bytes = 64 << 20;
   size_t max_instruction_bytes = 4096;
+  int max_frames_per_push = 64;
+  // Responses a StreamSession may queue for a client that does not read them; beyond, the server
+  // stops reading that stream's requests (flow control pushes back on the client).
+  size_t max_stream_backlog = 64;
 };
 
 // What the RPCs need once the model is up. Not owned; must outlive the service.
@@ -75,16 +79,18 @@ class PolicyServiceImpl final : public v1::PolicyService::Service {
   struct StreamState;
   using ActDone = std::function<void(absl::StatusOr<v1::ActionChunk>)>;
 
-  // Auth, readiness and drain checks shared by every RPC.
-  absl::Status Admit(grpc::ServerContext* ctx) const;
+  // Auth, readiness and drain checks shared by every RPC. Returns the caller's identity: the bearer
+  // token's name when tokens are on, else "cn:<common name>" of a verified client certificate,
+  // else "" (anonymous).
+  absl::StatusOr<std::string> Admit(grpc::ServerContext* ctx) const;
   void Record(const std::string& rpc, const absl::Status& status, Clock::time_point start);
 
   absl::Status DoPushFrames(const v1::PushFramesRequest& req, const std::string& session_id,
-                            v1::PushFramesResponse* resp);
+                            const std::string& identity, v1::PushFramesResponse* resp);
   // Validates and queues one Act. On OK, `done` is called exactly once from a worker thread; on
   // error it is not called.
   absl::Status StartAct(grpc::ServerContext* ctx, const v1::ActRequest& req, const std::string& session_id,
-                        Clock::time_point start, ActDone done);
+                        const std::string& identity, Clock::time_point start, ActDone done);
   absl::StatusOr<Instruction> MakeInstruction(const std::string& text);
   uint64_t RandomSeed();
   void UpdateSessionGauge();

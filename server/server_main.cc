@@ -52,6 +52,11 @@ ABSL_FLAG(int32_t, max_batch_size, 8, "Most queries per model call.");
 ABSL_FLAG(double, max_queue_delay_ms, 5.0, "Longest a query waits for batch mates before a partial batch runs.");
 ABSL_FLAG(int32_t, max_sessions, 256, "Open sessions allowed; CreateSession beyond is RESOURCE_EXHAUSTED.");
 ABSL_FLAG(double, session_idle_timeout_s, 300.0, "Sessions unused this long are closed (0 = never).");
+ABSL_FLAG(int32_t, max_sessions_per_identity, 0,
+          "Open sessions one identity (bearer token or client certificate) may hold; 0 = only --max_sessions.");
+ABSL_FLAG(int32_t, max_frames_per_push, 64, "Most history frames in one PushFrames request.");
+ABSL_FLAG(int32_t, max_threads, 512,
+          "Most gRPC handler threads (each open StreamSession holds one); calls beyond get RESOURCE_EXHAUSTED.");
 ABSL_FLAG(int32_t, max_message_mb, 16, "Largest request/response message in MiB (larger: RESOURCE_EXHAUSTED).");
 ABSL_FLAG(int32_t, text_cache_size, 64, "Encoded instructions kept beyond those in use.");
 ABSL_FLAG(std::string, log_format, "text", "Log format: text or json.");
@@ -59,9 +64,13 @@ ABSL_FLAG(std::string, log_level, "info", "Log level: trace, debug, info, warn, 
 ABSL_FLAG(std::string, tls_cert, "", "PEM server certificate chain (enables TLS, needs --tls_key).");
 ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert.");
 ABSL_FLAG(std::string, tls_client_ca, "", "PEM CA bundle: require and verify client certificates (mutual TLS).");
-ABSL_FLAG(std::string, auth_token_file, "", "File whose first line is the bearer token clients must send.");
+ABSL_FLAG(std::string, auth_token_file, "",
+          "Bearer tokens clients must send, one per line: 'TOKEN' or 'IDENTITY TOKEN'. Sessions belong to the "
+          "identity that created them.");
 ABSL_FLAG(double, drain_timeout_s, 30.0, "On SIGTERM, how long in-flight work may take before it is cancelled.");
 ABSL_FLAG(std::string, port_file, "", "Write {\"grpc_port\":N,\"metrics_port\":M} here once listening.");
+ABSL_FLAG(int32_t, debug_fail_every_n_batches, 0,
+          "Testing (fault injection): every Nth model call throws inside the model worker (0 = never).");
 ABSL_FLAG(double, debug_delay_model_load_s, 0,
           "Testing: wait this long before loading the model (health stays NOT_SERVING).");
 
@@ -136,8 +145,15 @@ int Run() {
   }
   const int max_batch = absl::GetFlag(FLAGS_max_batch_size);
   const int max_message_mb = absl::GetFlag(FLAGS_max_message_mb);
-  if (max_batch < 1 || max_message_mb < 1 || absl::GetFlag(FLAGS_max_sessions) < 1) {
-    spdlog::error("--max_batch_size, --max_message_mb and --max_sessions must be >= 1");
+  if (max_batch < 1 || max_message_mb < 1 || absl::GetFlag(FLAGS_max_sessions) < 1 ||
+      absl::GetFlag(FLAGS_max_frames_per_push) < 1 || absl::GetFlag(FLAGS_max_threads) < 4) {
+    spdlog::error(
+        "--max_batch_size, --max_message_mb, --max_sessions and --max_frames_per_push must be >= 1, "
+        "--max_threads >= 4");
+    return 2;
+  }
+  if (absl::GetFlag(FLAGS_max_sessions_per_identity) < 0 || absl::GetFlag(FLAGS_debug_fail_every_n_batches) < 0) {
+    spdlog::error("--max_sessions_per_identity and --debug_fail_every_n_batches must be >= 0");
     return 2;
   }
   signals.Start();
@@ -150,6 +166,10 @@ int Run() {
       return 2;
     }
     auth = std::move(*a);
+    spdlog::info("bearer-token authentication on: {} identit{}", auth.size(), auth.size() == 1 ? "y" : "ies");
+    for (const std::string& weak : auth.WeakIdentities(16)) {
+      spdlog::warn("the token of identity '{}' is shorter than 16 characters; use a long random token", weak);
+    }
   }
 
   Metrics metrics;
@@ -172,6 +192,7 @@ int Run() {
   sopts.dtype = absl::GetFlag(FLAGS_dtype);
   sopts.max_batch_size = max_batch;
   sopts.max_message_bytes = static_cast<int64_t>(max_message_mb) << 20;
+  sopts.max_frames_per_push = absl::GetFlag(FLAGS_max_frames_per_push);
   PolicyServiceImpl service(sopts, &metrics, &auth);
 
   std::shared_ptr<grpc::ServerCredentials> creds;
@@ -205,6 +226,10 @@ int Run() {
   builder.AddListeningPort(absl::GetFlag(FLAGS_listen), creds, &port);
   builder.SetMaxReceiveMessageSize(max_message_mb << 20);
   builder.SetMaxSendMessageSize(max_message_mb << 20);
+  // Bounds the threads a flood of calls or open streams can take; the excess is refused.
+  grpc::ResourceQuota quota("stwam-server");
+  quota.SetMaxThreads(absl::GetFlag(FLAGS_max_threads));
+  builder.SetResourceQuota(quota);
   builder.RegisterService(&service);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {
@@ -251,7 +276,8 @@ int Run() {
       server->Shutdown();
       return 1;
     }
-    workers.push_back(std::move(*worker_or));
+    // After the warm-up, so injected faults only hit real requests.
+    workers.push_back(WithInjectedFaults(std::move(*worker_or), absl::GetFlag(FLAGS_debug_fail_every_n_batches)));
   }
   if (workers.empty()) {
     spdlog::error("--device lists no device");
@@ -267,6 +293,7 @@ int Run() {
 
   SessionStoreOptions store_opts;
   store_opts.max_sessions = static_cast<size_t>(absl::GetFlag(FLAGS_max_sessions));
+  store_opts.max_sessions_per_identity = static_cast<size_t>(absl::GetFlag(FLAGS_max_sessions_per_identity));
   store_opts.idle_timeout = std::chrono::duration_cast<Clock::duration>(
       std::chrono::duration<double>(absl::GetFlag(FLAGS_session_idle_timeout_s)));
   store_opts.history_offsets = config.history_offsets;

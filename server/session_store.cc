@@ -38,9 +38,10 @@ std::string Quote(std::string_view id) {
 
 }  // namespace
 
-Session::Session(std::string id, std::string client_name, Instruction instruction, std::vector<int> history_offsets,
-                 Clock::time_point now)
+Session::Session(std::string id, std::string owner, std::string client_name, Instruction instruction,
+                 std::vector<int> history_offsets, Clock::time_point now)
     : id_(std::move(id)),
+      owner_(std::move(owner)),
       client_name_(std::move(client_name)),
       instruction_(std::move(instruction)),
       history_(std::move(history_offsets)),
@@ -141,43 +142,59 @@ SessionStore::SessionStore(SessionStoreOptions options) : options_(std::move(opt
 
 Clock::time_point SessionStore::Now() const { return options_.clock ? options_.clock() : Clock::now(); }
 
-absl::StatusOr<std::shared_ptr<Session>> SessionStore::Create(Instruction instruction, std::string client_name) {
+absl::StatusOr<std::shared_ptr<Session>> SessionStore::Create(Instruction instruction, std::string client_name,
+                                                              std::string owner) {
   std::lock_guard<std::mutex> lock(mu_);
   if (sessions_.size() >= options_.max_sessions) {
     return absl::ResourceExhaustedError("session limit of " + std::to_string(options_.max_sessions) +
                                         " reached (--max_sessions); close idle sessions first");
   }
+  size_t& owned = owned_[owner];
+  if (options_.max_sessions_per_identity > 0 && owned >= options_.max_sessions_per_identity) {
+    return absl::ResourceExhaustedError("identity '" + owner + "' has " + std::to_string(owned) +
+                                        " open sessions, the limit is " +
+                                        std::to_string(options_.max_sessions_per_identity) +
+                                        " (--max_sessions_per_identity); close idle sessions first");
+  }
   std::string id;
   do {
     id = NewSessionId();
   } while (sessions_.count(id));  // 2^-128 per try; the loop is for form's sake.
-  auto session =
-      std::make_shared<Session>(id, std::move(client_name), std::move(instruction), options_.history_offsets, Now());
+  auto session = std::make_shared<Session>(id, std::move(owner), std::move(client_name), std::move(instruction),
+                                           options_.history_offsets, Now());
   sessions_.emplace(id, session);
+  ++owned;
   return session;
 }
 
-absl::StatusOr<std::shared_ptr<Session>> SessionStore::Get(std::string_view id) {
+namespace {
+
+absl::Status UnknownSession(std::string_view id) {
+  return absl::NotFoundError("unknown session id " + Quote(id) +
+                             " (never created, closed, or evicted after the idle timeout)");
+}
+
+}  // namespace
+
+absl::StatusOr<std::shared_ptr<Session>> SessionStore::Get(std::string_view id, std::string_view owner) {
   std::shared_ptr<Session> s;
   {
     std::lock_guard<std::mutex> lock(mu_);
     auto it = sessions_.find(std::string(id));
-    if (it == sessions_.end()) {
-      return absl::NotFoundError("unknown session id " + Quote(id) +
-                                 " (never created, closed, or evicted after the idle timeout)");
-    }
+    // Someone else's session looks exactly like an unknown one.
+    if (it == sessions_.end() || it->second->owner() != owner) return UnknownSession(id);
     s = it->second;
   }
   s->Touch(Now());
   return s;
 }
 
-absl::Status SessionStore::Close(std::string_view id) {
+absl::Status SessionStore::Close(std::string_view id, std::string_view owner) {
   std::lock_guard<std::mutex> lock(mu_);
-  if (sessions_.erase(std::string(id)) == 0) {
-    return absl::NotFoundError("unknown session id " + Quote(id) +
-                               " (never created, already closed, or evicted after the idle timeout)");
-  }
+  auto it = sessions_.find(std::string(id));
+  if (it == sessions_.end() || it->second->owner() != owner) return UnknownSession(id);
+  Forget(it->second->owner());
+  sessions_.erase(it);
   return absl::OkStatus();
 }
 
@@ -189,12 +206,24 @@ std::vector<std::string> SessionStore::EvictIdle() {
   for (auto it = sessions_.begin(); it != sessions_.end();) {
     if (it->second->IdleSince(now, options_.idle_timeout)) {
       evicted.push_back(it->first);
+      Forget(it->second->owner());
       it = sessions_.erase(it);
     } else {
       ++it;
     }
   }
   return evicted;
+}
+
+void SessionStore::Forget(const std::string& owner) {
+  auto it = owned_.find(owner);
+  if (it != owned_.end() && --it->second == 0) owned_.erase(it);
+}
+
+size_t SessionStore::CountOwnedBy(std::string_view owner) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  auto it = owned_.find(std::string(owner));
+  return it == owned_.end() ? 0 : it->second;
 }
 
 size_t SessionStore::size() const {

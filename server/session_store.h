@@ -47,10 +47,12 @@ struct ActTicket {
 // One session. Thread-safe; all methods lock the session.
 class Session {
  public:
-  Session(std::string id, std::string client_name, Instruction instruction, std::vector<int> history_offsets,
-          Clock::time_point now);
+  Session(std::string id, std::string owner, std::string client_name, Instruction instruction,
+          std::vector<int> history_offsets, Clock::time_point now);
 
   const std::string& id() const { return id_; }
+  // The authenticated identity that created the session ("" = anonymous); only it can use the session.
+  const std::string& owner() const { return owner_; }
   const std::string& client_name() const { return client_name_; }
   std::string instruction() const;
   uint64_t episode() const;
@@ -83,6 +85,7 @@ class Session {
 
  private:
   const std::string id_;
+  const std::string owner_;
   const std::string client_name_;
   mutable std::mutex mu_;
   Instruction instruction_;
@@ -95,6 +98,7 @@ class Session {
 
 struct SessionStoreOptions {
   size_t max_sessions = 1024;
+  size_t max_sessions_per_identity = 0;                    // 0 = only max_sessions applies.
   Clock::duration idle_timeout = std::chrono::minutes(5);  // <= 0 disables eviction.
   std::vector<int> history_offsets{-24, -16, -8, -1};
   std::function<Clock::time_point()> clock;  // Default: Clock::now. Tests inject a fake.
@@ -105,27 +109,35 @@ class SessionStore {
  public:
   explicit SessionStore(SessionStoreOptions options);
 
-  // A new session with an unguessable id; RESOURCE_EXHAUSTED at the session limit.
-  absl::StatusOr<std::shared_ptr<Session>> Create(Instruction instruction, std::string client_name);
+  // A new session with an unguessable id, owned by `owner` (the caller's identity, "" when
+  // authentication is off); RESOURCE_EXHAUSTED at the session limit or the owner's limit.
+  absl::StatusOr<std::shared_ptr<Session>> Create(Instruction instruction, std::string client_name,
+                                                  std::string owner = "");
 
-  // The session and marks it used; NOT_FOUND for unknown, closed or evicted ids.
-  absl::StatusOr<std::shared_ptr<Session>> Get(std::string_view id);
+  // The session and marks it used. NOT_FOUND for unknown, closed or evicted ids, and for sessions of
+  // another owner (the same message: an id of someone else's session reveals nothing).
+  absl::StatusOr<std::shared_ptr<Session>> Get(std::string_view id, std::string_view owner = "");
 
-  // Removes the session (an Act in flight still completes); NOT_FOUND if unknown.
-  absl::Status Close(std::string_view id);
+  // Removes the session (an Act in flight still completes); NOT_FOUND as for Get.
+  absl::Status Close(std::string_view id, std::string_view owner = "");
 
   // Removes sessions idle for longer than the timeout; returns their ids.
   std::vector<std::string> EvictIdle();
 
   size_t size() const;
+  // Open sessions of `owner`.
+  size_t CountOwnedBy(std::string_view owner) const;
   const SessionStoreOptions& options() const { return options_; }
 
  private:
   Clock::time_point Now() const;
+  // Decrements the owner's count (mu_ held).
+  void Forget(const std::string& owner);
 
   SessionStoreOptions options_;
   mutable std::mutex mu_;
   std::unordered_map<std::string, std::shared_ptr<Session>> sessions_;
+  std::unordered_map<std::string, size_t> owned_;  // Open sessions per owner.
 };
 
 }  // namespace stwam::server

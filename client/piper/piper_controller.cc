@@ -13,6 +13,7 @@ namespace stwam::piper {
 namespace {
 
 using Clock = std::chrono::steady_clock;
+constexpr double kPi = 3.14159265358979323846;
 
 double Seconds(Clock::duration d) { return std::chrono::duration<double>(d).count(); }
 
@@ -32,6 +33,12 @@ void ApplyFeedback(const CanFrame& f, ArmState* arm, int64_t* malformed) {
       if (arm->joint_frames_mask == 7) arm->last_joint_feedback = Clock::now();
       return;
     }
+  } else if (f.id >= kIdEndPoseFeedbackXY && f.id < kIdEndPoseFeedbackXY + 3) {
+    if (DecodeEndPoseFrame(kIdEndPoseFeedbackXY, f, &arm->pose).ok()) {
+      arm->pose_frames_mask |= 1 << (f.id - kIdEndPoseFeedbackXY);
+      if (arm->pose_frames_mask == 7) arm->last_pose_feedback = Clock::now();
+      return;
+    }
   } else if (f.id == kIdGripperFeedback) {
     if (auto g = DecodeGripperFeedback(f); g.ok()) {
       arm->gripper_m = g->stroke_m;
@@ -44,7 +51,7 @@ void ApplyFeedback(const CanFrame& f, ArmState* arm, int64_t* malformed) {
       return;
     }
   } else {
-    return;  // Other feedback (end pose, high-speed motor data) is not needed by the loop.
+    return;  // Other feedback (high-speed motor data) is not needed by the loop.
   }
   ++*malformed;
 }
@@ -83,9 +90,26 @@ absl::StatusOr<GripperUnits> ParseGripperUnits(const std::string& name) {
   return absl::InvalidArgumentError(absl::StrCat("--gripper_units must be signed or meters, got '", name, "'"));
 }
 
-std::vector<float> StateFromArm(const ArmState& arm, GripperUnits units, double gripper_max_m, int state_dim) {
+Command PoseToCommand(const EndPose& p) { return {p.x, p.y, p.z, p.rx, p.ry, p.rz}; }
+
+EndPose CommandToPose(const Command& c) {
+  EndPose p;
+  p.x = c[0];
+  p.y = c[1];
+  p.z = c[2];
+  p.rx = c[3];
+  p.ry = c[4];
+  p.rz = c[5];
+  return p;
+}
+
+double WrapAngle(double a) { return std::remainder(a, 2 * kPi); }
+
+std::vector<float> StateFromArm(const ArmState& arm, GripperUnits units, double gripper_max_m, int state_dim,
+                                ActionSpace space) {
   std::vector<float> s(static_cast<size_t>(std::max(state_dim, 7)), 0.f);
-  for (int j = 0; j < 6; ++j) s[j] = static_cast<float>(arm.q[j]);
+  const Command v = space == ActionSpace::kEefDelta ? PoseToCommand(arm.pose) : arm.q;
+  for (int j = 0; j < 6; ++j) s[j] = static_cast<float>(v[j]);
   s[6] = static_cast<float>(units == GripperUnits::kSigned ? 1.0 - 2.0 * arm.gripper_m / gripper_max_m : arm.gripper_m);
   return s;
 }
@@ -94,6 +118,31 @@ void TargetsFromAction(const std::vector<float>& action, GripperUnits units, dou
                        double* gripper_m) {
   for (int j = 0; j < 6; ++j) (*q)[j] = action[j];
   *gripper_m = units == GripperUnits::kSigned ? gripper_max_m * (1.0 - action[6]) / 2.0 : action[6];
+}
+
+bool EefTargetFromAction(const std::vector<float>& action, const EndPose& measured, const EefLimits& limits,
+                         GripperUnits units, double gripper_max_m, EndPose* target, double* gripper_m) {
+  double d[6];
+  for (int k = 0; k < 6; ++k) d[k] = action[k];
+  bool limited = false;
+  // Translation: scaled as a vector (keeps the direction); rotation: the three angles scaled
+  // together so that none exceeds the limit.
+  const double norm = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+  if (norm > limits.max_delta_m) {
+    for (int k = 0; k < 3; ++k) d[k] *= limits.max_delta_m / norm;
+    limited = true;
+  }
+  const double rmax = std::max({std::abs(d[3]), std::abs(d[4]), std::abs(d[5])});
+  if (rmax > limits.max_delta_rad) {
+    for (int k = 3; k < 6; ++k) d[k] *= limits.max_delta_rad / rmax;
+    limited = true;
+  }
+  Command t = PoseToCommand(measured);
+  for (int k = 0; k < 6; ++k) t[k] += d[k];
+  for (int k = 3; k < 6; ++k) t[k] = WrapAngle(t[k]);
+  *target = CommandToPose(t);
+  *gripper_m = units == GripperUnits::kSigned ? gripper_max_m * (1.0 - action[6]) / 2.0 : action[6];
+  return limited;
 }
 
 const char* StopReasonName(StopReason r) {
@@ -121,17 +170,31 @@ const char* StopReasonName(StopReason r) {
 PiperController::PiperController(CanBus* bus, std::vector<Camera*> cameras, const v1::PolicyInfo& info,
                                  client::ChunkSource* source, const ControllerOptions& options)
     : bus_(bus), cameras_(std::move(cameras)), info_(info), source_(source), options_(options) {
-  if (options.action_space == ActionSpace::kEefDelta) {
-    throw std::invalid_argument(
-        "--action_space=eef_delta is not implemented by stwam-piper (only joint; see client/piper/README.md)");
-  }
+  const bool eef = options.action_space == ActionSpace::kEefDelta;
   if (info.action_dim() != 7) {
-    throw std::invalid_argument(absl::StrCat("the served model has action_dim ", info.action_dim(),
-                                             "; the joint action space needs 7 (6 joints + gripper)"));
+    throw std::invalid_argument(absl::StrCat(
+        "the served model has action_dim ", info.action_dim(), "; the ",
+        eef ? "eef_delta action space needs 7 (6 pose deltas" : "joint action space needs 7 (6 joints", " + gripper)"));
   }
   if (info.state_dim() < 7) {
-    throw std::invalid_argument(
-        absl::StrCat("the served model has state_dim ", info.state_dim(), "; at least 7 (6 joints + gripper) needed"));
+    throw std::invalid_argument(absl::StrCat("the served model has state_dim ", info.state_dim(), "; at least 7 (6 ",
+                                             eef ? "pose values" : "joints", " + gripper) needed"));
+  }
+  if (eef) {
+    const EefLimits& e = options.eef;
+    if (!(e.max_delta_m > 0) || !(e.max_delta_rad > 0) || !(e.max_linear_velocity > 0) ||
+        !(e.max_angular_velocity > 0)) {
+      throw std::invalid_argument(
+          "eef max_delta_m, max_delta_rad, max_linear_velocity and max_angular_velocity must be > 0");
+    }
+    for (int k = 0; k < 3; ++k) {
+      if (!(e.workspace_lower[k] < e.workspace_upper[k]) || !std::isfinite(e.workspace_lower[k]) ||
+          !std::isfinite(e.workspace_upper[k])) {
+        throw std::invalid_argument(absl::StrCat("workspace ", std::string(1, "xyz"[k]), " range [",
+                                                 e.workspace_lower[k], ", ", e.workspace_upper[k],
+                                                 "] is empty or not finite"));
+      }
+    }
   }
   if (static_cast<int>(cameras_.size()) != info.cameras_size()) {
     throw std::invalid_argument(absl::StrCat("the server has ", info.cameras_size(), " cameras, ", cameras_.size(),
@@ -156,6 +219,7 @@ PiperController::PiperController(CanBus* bus, std::vector<Camera*> cameras, cons
 
 RunResult PiperController::Run() {
   const ControllerOptions& o = options_;
+  const bool eef = o.action_space == ActionSpace::kEefDelta;
   RunResult result;
   ArmState arm;
   int64_t malformed = 0;
@@ -198,14 +262,16 @@ RunResult PiperController::Run() {
   };
 
   // 1. Healthy feedback before anything else.
+  auto complete = [&] {
+    return arm.have_status && arm.joint_frames_mask == 7 && arm.motor_status_mask == 0x3F &&
+           (!eef || arm.pose_frames_mask == 7);
+  };
   const auto startup_deadline = Clock::now() + o.startup_timeout;
-  while (Clock::now() < startup_deadline &&
-         !(arm.have_status && arm.joint_frames_mask == 7 && arm.motor_status_mask == 0x3F)) {
-    drain(std::chrono::milliseconds(10));
-  }
-  if (!(arm.have_status && arm.joint_frames_mask == 7 && arm.motor_status_mask == 0x3F)) {
+  while (Clock::now() < startup_deadline && !complete()) drain(std::chrono::milliseconds(10));
+  if (!complete()) {
     return finish(StopReason::kBusError,
-                  absl::StrCat("no complete feedback (status 0x2A1, joints 0x2A5-0x2A7, motors 0x261-0x266) within ",
+                  absl::StrCat("no complete feedback (status 0x2A1, joints 0x2A5-0x2A7, ",
+                               eef ? "end pose 0x2A2-0x2A4, " : "", "motors 0x261-0x266) within ",
                                o.startup_timeout.count(), " ms", bus_error.empty() ? "" : ": " + bus_error));
   }
   if (arm.status.arm_status == kArmEmergencyStop && o.clear_estop && !o.dry_run) {
@@ -248,7 +314,8 @@ RunResult PiperController::Run() {
   // 4. The policy thread: one observation per control step, targets into `slot`.
   struct Target {
     int64_t seq = 0;
-    Joints q{};
+    int64_t step = 0;
+    Command v{};  // Joints, or the pose (kEefDelta).
     double gripper_m = 0;
   };
   std::mutex mu;
@@ -257,6 +324,7 @@ RunResult PiperController::Run() {
   bool policy_done = false;          // Guarded by mu.
   absl::Status policy_status;        // Guarded by mu.
   client::ExecutorStats exec_stats;  // Guarded by mu.
+  int64_t delta_clamps = 0;          // Guarded by mu.
   std::atomic<bool> policy_stop{false};
   const double control_period = 1.0 / info_.control_hz();
 
@@ -291,7 +359,8 @@ RunResult PiperController::Run() {
       std::optional<uint64_t> seed;
       if (o.act_seed) seed = *o.act_seed + static_cast<uint64_t>(t);
       auto obs = client::BuildObservation(
-          info_, t, views, StateFromArm(a, o.gripper_units, o.limits.gripper_max_m, info_.state_dim()), o.encode, seed);
+          info_, t, views, StateFromArm(a, o.gripper_units, o.limits.gripper_max_m, info_.state_dim(), o.action_space),
+          o.encode, seed);
       if (!obs.ok()) {
         status = obs.status();
         break;
@@ -302,9 +371,19 @@ RunResult PiperController::Run() {
         break;
       }
       Target tg;
-      TargetsFromAction(*action, o.gripper_units, o.limits.gripper_max_m, &tg.q, &tg.gripper_m);
+      tg.step = t;
+      bool limited = false;
+      if (eef) {
+        // The delta is relative to the pose the observation's state reported.
+        EndPose p;
+        limited =
+            EefTargetFromAction(*action, a.pose, o.eef, o.gripper_units, o.limits.gripper_max_m, &p, &tg.gripper_m);
+        tg.v = PoseToCommand(p);
+      } else {
+        TargetsFromAction(*action, o.gripper_units, o.limits.gripper_max_m, &tg.v, &tg.gripper_m);
+      }
       bool finite = std::isfinite(tg.gripper_m);
-      for (double v : tg.q) finite &= std::isfinite(v);
+      for (double v : tg.v) finite &= std::isfinite(v);
       if (!finite) {
         status = absl::InternalError(absl::StrCat("non-finite action at step ", t));
         break;
@@ -314,10 +393,15 @@ RunResult PiperController::Run() {
         tg.seq = slot.seq + 1;
         slot = tg;
         exec_stats = executor->stats();
+        delta_clamps += limited;
       }
-      next += std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(control_period));
+      const auto period = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(control_period));
+      next += period;
+      // Late (a query): keep the period from here, do not rush. Publishing the next step at once
+      // would overwrite this target before the servo loop took it (a lost step; in eef_delta a
+      // lost delta).
       const auto now = Clock::now();
-      if (next < now) next = now;  // Late (a query): keep the period from here, do not rush.
+      if (next < now) next = now + period;
       while (!policy_stop && Clock::now() < next) {
         std::this_thread::sleep_for(std::min<Clock::duration>(next - Clock::now(), std::chrono::milliseconds(5)));
       }
@@ -331,13 +415,24 @@ RunResult PiperController::Run() {
   // 5. The servo loop.
   const auto tick = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / o.servo_hz));
   const double max_step = o.max_joint_velocity / o.servo_hz;
+  const double max_lin_step = o.eef.max_linear_velocity / o.servo_hz;
+  const double max_ang_step = o.eef.max_angular_velocity / o.servo_hz;
   const double max_grip_step = o.max_gripper_velocity / o.servo_hz;
   Joints lo, hi;
   for (int j = 0; j < 6; ++j) {
     lo[j] = o.limits.lower[j] + o.limit_margin;
     hi[j] = o.limits.upper[j] - o.limit_margin;
   }
-  Joints cmd = arm.q, seg_start = arm.q, seg_target = arm.q;
+  // kEefDelta keeps the command's angles unwrapped within a segment (so interpolation never jumps
+  // at +-pi) and wraps them for sending.
+  auto as_sent = [&](const Command& c) {
+    Command out = c;
+    if (eef)
+      for (int k = 3; k < 6; ++k) out[k] = WrapAngle(out[k]);
+    return out;
+  };
+  Command cmd = eef ? PoseToCommand(arm.pose) : arm.q;
+  Command seg_start = cmd, seg_target = cmd;
   double grip = std::clamp(arm.gripper_m, 0.0, o.limits.gripper_max_m), grip_start = grip, grip_target = grip;
   int64_t seen_seq = 0;
   const auto run_start = Clock::now();
@@ -347,7 +442,9 @@ RunResult PiperController::Run() {
   std::string message;
   auto next_tick = Clock::now();
   MotionControl mc;
+  mc.move_mode = eef ? kMoveModeP : kMoveModeJ;
   mc.speed_percent = o.speed_percent;
+  Target taken;  // The target taken this tick (seq 0: none), reported outside the lock.
 
   for (;; ++result.servo_ticks) {
     drain(std::chrono::microseconds(0));
@@ -360,11 +457,20 @@ RunResult PiperController::Run() {
       done = policy_done;
       pst = policy_status;
       result.executor = exec_stats;
+      result.delta_clamps = delta_clamps;
+      taken.seq = 0;
       if (slot.seq != seen_seq) {
         seen_seq = slot.seq;
+        taken = slot;
         result.steps++;
+        if (eef) {
+          // Go the short way round to each target angle.
+          for (int k = 3; k < 6; ++k) cmd[k] = WrapAngle(cmd[k]);
+        }
         seg_start = cmd;
-        seg_target = slot.q;
+        seg_target = slot.v;
+        if (eef)
+          for (int k = 3; k < 6; ++k) seg_target[k] = cmd[k] + WrapAngle(slot.v[k] - cmd[k]);
         grip_start = grip;
         grip_target = slot.gripper_m;
         seg_t0 = last_target = now;
@@ -372,6 +478,7 @@ RunResult PiperController::Run() {
         holding = false;
       }
     }
+    if (taken.seq != 0 && o.on_target) o.on_target(taken.step, taken.v, taken.gripper_m);
     if (!bus_error.empty()) {
       reason = StopReason::kBusError;
       message = bus_error;
@@ -380,6 +487,11 @@ RunResult PiperController::Run() {
     if (now - arm.last_joint_feedback > o.feedback_timeout) {
       reason = StopReason::kBusError;
       message = absl::StrCat("no joint feedback for ", Seconds(now - arm.last_joint_feedback), " s");
+      break;
+    }
+    if (eef && now - arm.last_pose_feedback > o.feedback_timeout) {
+      reason = StopReason::kBusError;
+      message = absl::StrCat("no end-pose feedback for ", Seconds(now - arm.last_pose_feedback), " s");
       break;
     }
     if (IsFault(arm.status) || arm.MotorErrors()) {
@@ -397,18 +509,28 @@ RunResult PiperController::Run() {
       message = "stop requested";
       break;
     }
+    const auto since = now - last_target;
     if (done && seen_seq == slot.seq) {
-      if (!pst.ok()) {
-        reason = StopReason::kPolicyError;
-        message = pst.ToString();
-      } else {
+      if (pst.ok()) {
         reason = StopReason::kCompleted;
         message = absl::StrCat(result.steps, " control steps");
+        break;
       }
-      break;
+      // The policy failed (e.g. the server went away): no target will come. Hold as the watchdog
+      // would and disable no sooner than it would: a disabled Piper drops.
+      if (seen_seq == 0 || since > o.watchdog_disable) {
+        reason = StopReason::kPolicyError;
+        message = absl::StrCat(pst.ToString(), seen_seq == 0 ? "" : absl::StrCat(" (held ", Seconds(since), " s)"));
+        break;
+      }
+      if (!holding) {
+        holding = true;
+        result.watchdog_held = true;
+        seg_start = seg_target = cmd;
+        grip_start = grip_target = grip;
+      }
     }
     // Watchdog.
-    const auto since = now - last_target;
     if (seen_seq == 0) {
       if (since > o.first_chunk_timeout) {
         reason = StopReason::kWatchdog;
@@ -430,20 +552,48 @@ RunResult PiperController::Run() {
     // Interpolate towards the newest target over one control period, then clamp.
     const double alpha = std::clamp(Seconds(now - seg_t0) / control_period, 0.0, 1.0);
     bool pos_clamped = false, vel_clamped = false;
-    for (int j = 0; j < 6; ++j) {
-      double desired = seg_start[j] + (seg_target[j] - seg_start[j]) * alpha;
-      if (desired < lo[j] || desired > hi[j]) {
-        desired = std::clamp(desired, lo[j], hi[j]);
-        pos_clamped = true;
+    Command desired;
+    for (int k = 0; k < 6; ++k) desired[k] = seg_start[k] + (seg_target[k] - seg_start[k]) * alpha;
+    if (!eef) {
+      for (int j = 0; j < 6; ++j) {
+        if (desired[j] < lo[j] || desired[j] > hi[j]) {
+          desired[j] = std::clamp(desired[j], lo[j], hi[j]);
+          pos_clamped = true;
+        }
+        double step = desired[j] - cmd[j];
+        if (std::abs(step) > max_step) {
+          step = std::copysign(max_step, step);
+          vel_clamped = true;
+        }
+        // The hard limits bound the command even while it converges from a start pose outside the
+        // margin (the real arm rests at J2 = J3 = 0, on their limits).
+        cmd[j] = std::clamp(cmd[j] + step, o.limits.lower[j], o.limits.upper[j]);
       }
-      double step = desired - cmd[j];
-      if (std::abs(step) > max_step) {
-        step = std::copysign(max_step, step);
+    } else {
+      // Position: into the workspace box, then at most max_lin_step along the straight line.
+      double d[3], norm2 = 0;
+      for (int k = 0; k < 3; ++k) {
+        if (desired[k] < o.eef.workspace_lower[k] || desired[k] > o.eef.workspace_upper[k]) {
+          desired[k] = std::clamp(desired[k], o.eef.workspace_lower[k], o.eef.workspace_upper[k]);
+          pos_clamped = true;
+        }
+        d[k] = desired[k] - cmd[k];
+        norm2 += d[k] * d[k];
+      }
+      double scale = 1.0;
+      if (std::sqrt(norm2) > max_lin_step) {
+        scale = max_lin_step / std::sqrt(norm2);
         vel_clamped = true;
       }
-      // The hard limits bound the command even while it converges from a start pose outside the
-      // margin (the real arm rests at J2 = J3 = 0, on their limits).
-      cmd[j] = std::clamp(cmd[j] + step, o.limits.lower[j], o.limits.upper[j]);
+      for (int k = 0; k < 3; ++k) cmd[k] += d[k] * scale;
+      for (int k = 3; k < 6; ++k) {
+        double step = desired[k] - cmd[k];
+        if (std::abs(step) > max_ang_step) {
+          step = std::copysign(max_ang_step, step);
+          vel_clamped = true;
+        }
+        cmd[k] += step;
+      }
     }
     {
       double desired = grip_start + (grip_target - grip_start) * alpha;
@@ -460,9 +610,14 @@ RunResult PiperController::Run() {
     }
     result.position_clamps += pos_clamped;
     result.velocity_clamps += vel_clamped;
+    const Command sent = as_sent(cmd);
     if (!o.dry_run) {
       send(EncodeMotionControl(mc));
-      for (const auto& f : EncodeJointTargets(cmd)) send(f);
+      if (eef) {
+        for (const auto& f : EncodeEndPose(kIdEndPoseXY, CommandToPose(sent))) send(f);
+      } else {
+        for (const auto& f : EncodeJointTargets(sent)) send(f);
+      }
       GripperCommand g;
       g.stroke_m = grip;
       g.effort = o.gripper_effort;
@@ -470,8 +625,8 @@ RunResult PiperController::Run() {
       send(EncodeGripperCommand(g));
       result.motion_frames += 5;
     }
-    result.last_command = cmd;
-    if (o.on_tick) o.on_tick(cmd, grip, holding);
+    result.last_command = sent;
+    if (o.on_tick) o.on_tick(sent, grip, holding);
 
     next_tick += tick;
     if (next_tick < Clock::now()) next_tick = Clock::now();  // Overran: no burst of catch-up ticks.
@@ -489,6 +644,7 @@ RunResult PiperController::Run() {
   {
     std::lock_guard<std::mutex> lock(mu);
     result.executor = exec_stats;
+    result.delta_clamps = delta_clamps;
   }
   if (malformed > 0) message += absl::StrCat(" (", malformed, " malformed feedback frames ignored)");
   return finish(reason, message);

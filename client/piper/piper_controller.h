@@ -1,28 +1,39 @@
 // The stwam-piper control loop: a policy thread that pushes one observation per control step
 // (cameras + arm state) and queries the server every replan step through client::ChunkExecutor,
-// and a 200 Hz servo loop that interpolates the chunk's joint targets, applies the safety clamps
-// and the watchdog, and talks to the arm over a CanBus.
+// and a 200 Hz servo loop that interpolates the chunk's targets, applies the safety clamps and the
+// watchdog, and talks to the arm over a CanBus.
 //
-// Action space (--action_space=joint): the model's 7 outputs are 6 absolute joint targets (rad)
-// and the gripper; its state is 6 measured joints (rad), the gripper, and zeros up to state_dim
-// (8 for the tiny/demo presets). The gripper is in [-1 open, +1 closed] (GripperUnits::kSigned, as
-// stwam-sim) mapped linearly to the stroke 0.07..0 m, or a stroke in m (kMeters).
-// End-effector deltas through the arm's pose interface (0x152..0x154, MOVE P) are encoded by the
-// protocol layer but not driven by this loop: ActionSpace::kEefDelta is refused (see README).
+// Action spaces (the gripper is in [-1 open, +1 closed] (GripperUnits::kSigned, as stwam-sim)
+// mapped linearly to the stroke 0.07..0 m, or a stroke in m (kMeters)):
+//   - kJoint: the model's 7 outputs are 6 absolute joint targets (rad) and the gripper; its state
+//     is 6 measured joints (rad), the gripper, and zeros up to state_dim (8 for tiny/demo). Sent
+//     as 0x151 (MOVE J) + 0x155..0x157 + 0x159 every servo tick.
+//   - kEefDelta: the 7 outputs are end-effector deltas dx, dy, dz (m), droll, dpitch, dyaw (rad)
+//     and the gripper; the state is the measured end pose x, y, z (m), rx, ry, rz (rad, the arm's
+//     0x2A2..0x2A4 feedback), the gripper, and zeros. Each control step's target is the pose
+//     measured for that step's observation plus the delta (limited per step, see EefLimits),
+//     added per Euler component (not composed as rotations). Sent as 0x151 (MOVE P) + 0x152..0x154
+//     + 0x159 every servo tick; the arm's own IK turns poses into joint motion.
 //
 // Safety, in the order the servo loop checks it every tick:
-//   - feedback older than feedback_timeout, a fault in the status frame (IsFault) or a driver
-//     error bit of any motor stops the run;
+//   - feedback older than feedback_timeout (joints; also the end pose in kEefDelta), a fault in
+//     the status frame (IsFault, e.g. 0x02 no IK solution) or a driver error bit of any motor
+//     stops the run;
 //   - operator stop / emergency stop requests stop it (the latter sends 0x150 emergency stop);
 //   - watchdog: no new target for watchdog_hold -> the command freezes where it is (hold);
-//     for watchdog_disable -> the run stops;
-//   - every command is clamped to the joint limits shrunk by limit_margin and moves at most
-//     max_joint_velocity / servo_hz per tick (gripper: [0, gripper_max] and max_gripper_velocity).
+//     for watchdog_disable -> the run stops. A failed policy (server error, after the client's
+//     retries) holds at once and stops when watchdog_disable has passed since the last target;
+//   - kJoint: every command is clamped to the joint limits shrunk by limit_margin and moves at
+//     most max_joint_velocity / servo_hz per tick; kEefDelta: the commanded position is clamped
+//     to the workspace box and moves at most max_linear_velocity / servo_hz per tick (vector
+//     norm), each angle at most max_angular_velocity / servo_hz; the gripper stays in
+//     [0, gripper_max] and moves at most max_gripper_velocity / servo_hz.
 // Whatever stops the run, the motors are disabled before Run returns (0x471, all motors), and
 // no motion frame follows the disable. Nothing moves before the arm reported healthy feedback
 // and `confirm` returned true. With dry_run no frame at all is sent.
 #pragma once
 
+#include <array>
 #include <atomic>
 #include <chrono>
 #include <functional>
@@ -49,23 +60,51 @@ absl::StatusOr<GripperUnits> ParseGripperUnits(const std::string& name);
 // What the servo loop knows about the arm, from its feedback frames.
 struct ArmState {
   Joints q{};
+  EndPose pose;  // 0x2A2..0x2A4.
   double gripper_m = 0;
   ArmStatus status;
   uint8_t motor_status[6] = {};
   bool have_status = false;
   int joint_frames_mask = 0;  // Bit i: joint feedback frame 0x2A5 + i seen.
   int motor_status_mask = 0;  // Bit i: low-speed feedback of motor i + 1 seen.
+  int pose_frames_mask = 0;   // Bit i: end-pose feedback frame 0x2A2 + i seen.
   std::chrono::steady_clock::time_point last_joint_feedback{};
+  std::chrono::steady_clock::time_point last_pose_feedback{};
   bool AllMotorsEnabled() const;
   bool AllMotorsDisabled() const;
   uint8_t MotorErrors() const;  // OR of every motor's driver error bits.
 };
 
+// A servo command: joint angles (rad) in kJoint; x, y, z (m), rx, ry, rz (rad) in kEefDelta.
+using Command = std::array<double, 6>;
+Command PoseToCommand(const EndPose& p);
+EndPose CommandToPose(const Command& c);
+// `a` wrapped to [-pi, pi].
+double WrapAngle(double a);
+
 // The model's state vector from the arm (see the header comment). `state_dim` >= 7.
-std::vector<float> StateFromArm(const ArmState& arm, GripperUnits units, double gripper_max_m, int state_dim);
+std::vector<float> StateFromArm(const ArmState& arm, GripperUnits units, double gripper_max_m, int state_dim,
+                                ActionSpace space = ActionSpace::kJoint);
 // 7 model outputs -> joint targets (rad) and gripper stroke (m), not yet clamped.
 void TargetsFromAction(const std::vector<float>& action, GripperUnits units, double gripper_max_m, Joints* q,
                        double* gripper_m);
+
+// Limits of the kEefDelta action space.
+struct EefLimits {
+  double max_delta_m = 0.01;          // Per control step: the norm of (dx, dy, dz); longer deltas are scaled down.
+  double max_delta_rad = 0.05;        // Per control step: each of droll, dpitch, dyaw (scaled down together).
+  double max_linear_velocity = 0.1;   // m/s of the commanded position (vector norm).
+  double max_angular_velocity = 0.5;  // rad/s of each commanded angle.
+  // The commanded position stays in this box (m, the arm's base frame). The defaults are about the
+  // Piper's reach above its mounting plane; set the box of your table and fixtures.
+  std::array<double, 3> workspace_lower{-0.6, -0.6, 0.05};
+  std::array<double, 3> workspace_upper{0.6, 0.6, 0.6};
+};
+// 7 model outputs (deltas + gripper) and the measured pose -> the target pose (angles wrapped to
+// [-pi, pi]) and gripper stroke (m), deltas limited per EefLimits but not yet clamped to the
+// workspace. Returns true when a delta was limited.
+bool EefTargetFromAction(const std::vector<float>& action, const EndPose& measured, const EefLimits& limits,
+                         GripperUnits units, double gripper_max_m, EndPose* target, double* gripper_m);
 
 struct ControllerOptions {
   ActionSpace action_space = ActionSpace::kJoint;
@@ -75,6 +114,7 @@ struct ControllerOptions {
   double max_gripper_velocity = 0.1;  // m/s.
   double limit_margin = 0.02;         // rad inside each SDK joint limit.
   JointLimits limits;
+  EefLimits eef;                   // kEefDelta only.
   uint8_t speed_percent = 50;      // 0x151 speed.
   uint16_t gripper_effort = 1000;  // 0x159 effort, 0.001 N*m.
   std::chrono::milliseconds watchdog_hold{250};
@@ -91,8 +131,11 @@ struct ControllerOptions {
   // Asked once the arm reported healthy feedback, before anything is enabled; false aborts.
   // Empty: confirmed.
   std::function<bool(const ArmState&)> confirm;
-  // Called on the servo thread after each tick's commands (tests, logging); may be empty.
-  std::function<void(const Joints& command, double gripper_m, bool holding)> on_tick;
+  // Called on the servo thread when it takes a new control step's target (joints, or the pose in
+  // kEefDelta, before the servo clamps) and after each tick's commands (tests, logging); may be
+  // empty. Commands are as sent (angles of a pose wrapped to [-pi, pi]).
+  std::function<void(int64_t step, const Command& target, double gripper_m)> on_target;
+  std::function<void(const Command& command, double gripper_m, bool holding)> on_tick;
 };
 
 enum class StopReason {
@@ -101,7 +144,7 @@ enum class StopReason {
   kEmergencyStop,  // RequestEmergencyStop().
   kWatchdog,
   kArmFault,
-  kPolicyError,  // The server or an observation failed.
+  kPolicyError,  // The server or an observation failed (after holding, see the header comment).
   kBusError,     // No/stale feedback, a send failed, or a handshake timed out.
   kNotConfirmed,
 };
@@ -110,14 +153,15 @@ const char* StopReasonName(StopReason r);
 struct RunResult {
   StopReason reason = StopReason::kCompleted;
   std::string message;
-  int64_t steps = 0;            // Control steps whose action reached the servo loop.
-  int64_t servo_ticks = 0;      // Ticks with motion enabled.
-  int64_t motion_frames = 0;    // 0x151/0x155..0x157/0x159 frames sent.
-  int64_t position_clamps = 0;  // Ticks where a joint/gripper target was limited by the limits.
-  int64_t velocity_clamps = 0;  // Ticks where the velocity clamp shortened a step.
-  bool watchdog_held = false;
+  int64_t steps = 0;             // Control steps whose action reached the servo loop.
+  int64_t servo_ticks = 0;       // Ticks with motion enabled.
+  int64_t motion_frames = 0;     // 0x151/0x152..0x157/0x159 frames sent.
+  int64_t position_clamps = 0;   // Ticks where a joint/gripper target was limited by the limits (or the workspace).
+  int64_t velocity_clamps = 0;   // Ticks where the velocity clamp shortened a step.
+  int64_t delta_clamps = 0;      // kEefDelta: control steps whose delta was limited.
+  bool watchdog_held = false;    // The command was frozen for lack of targets (watchdog, failed policy).
   bool motors_disabled = false;  // The arm reported all six motors disabled at the end.
-  Joints last_command{};
+  Command last_command{};
   ArmState final_state;
   client::ExecutorStats executor;
 };
@@ -125,8 +169,8 @@ struct RunResult {
 class PiperController {
  public:
   // `bus`, `cameras` (one per info.cameras(), in that order) and `source` are not owned and must
-  // outlive the controller. Throws std::invalid_argument for an unsupported action space, a model
-  // whose action_dim is not 7 or state_dim below 7, a camera count mismatch, or bad options.
+  // outlive the controller. Throws std::invalid_argument for a model whose action_dim is not 7 or
+  // state_dim below 7, a camera count mismatch, or bad options.
   PiperController(CanBus* bus, std::vector<Camera*> cameras, const v1::PolicyInfo& info, client::ChunkSource* source,
                   const ControllerOptions& options);
 

@@ -18,6 +18,8 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
 #include "client/chunk_executor.h"
 #include "client/image_encoding.h"
 #include "client/piper/cameras.h"
@@ -40,12 +42,19 @@ ABSL_FLAG(std::string, can, "can0", "SocketCAN interface (e.g. can0), or sim for
 ABSL_FLAG(
     std::string, cameras, "",
     "name=source per server camera, comma-separated; source: /dev/videoN, an index, a video file, synthetic[:WxH]");
-ABSL_FLAG(std::string, action_space, "joint", "joint (6 joint targets + gripper) or eef_delta (not implemented)");
+ABSL_FLAG(std::string, action_space, "joint",
+          "joint (6 joint targets + gripper) or eef_delta (end-pose deltas dx dy dz droll dpitch dyaw + gripper)");
 ABSL_FLAG(std::string, gripper_units, "signed", "model gripper value: signed (-1 open .. +1 closed) or meters");
-ABSL_FLAG(double, servo_hz, 200.0, "rate of joint commands to the arm");
+ABSL_FLAG(double, servo_hz, 200.0, "rate of commands (joint or pose targets) to the arm");
 ABSL_FLAG(double, max_joint_vel, 1.0, "velocity clamp of every joint, rad/s");
 ABSL_FLAG(double, max_gripper_vel, 0.1, "velocity clamp of the gripper, m/s");
 ABSL_FLAG(double, limit_margin, 0.02, "rad kept inside each SDK joint limit");
+ABSL_FLAG(double, max_eef_delta_m, 0.01, "eef_delta: longest translation delta per control step, m (vector norm)");
+ABSL_FLAG(double, max_eef_delta_rad, 0.05, "eef_delta: largest rotation delta per control step, rad (each angle)");
+ABSL_FLAG(double, max_linear_vel, 0.1, "eef_delta: velocity clamp of the commanded position, m/s (vector norm)");
+ABSL_FLAG(double, max_angular_vel, 0.5, "eef_delta: velocity clamp of each commanded angle, rad/s");
+ABSL_FLAG(std::string, workspace, "-0.6,0.6,-0.6,0.6,0.05,0.6",
+          "eef_delta: box of the commanded position, xmin,xmax,ymin,ymax,zmin,zmax in m (arm base frame)");
 ABSL_FLAG(int, speed_percent, 50, "0x151 speed percentage 0..100");
 ABSL_FLAG(int, gripper_effort, 1000, "gripper effort 0..5000 (0.001 N*m)");
 ABSL_FLAG(int, watchdog_hold_ms, 250, "no new target for this long: hold position");
@@ -138,8 +147,20 @@ int main(int argc, char** argv) {
   if (absl::GetFlag(FLAGS_act_seed) >= 0) o.act_seed = static_cast<uint64_t>(absl::GetFlag(FLAGS_act_seed));
   const std::string transport = absl::GetFlag(FLAGS_transport);
   if (transport != "unary" && transport != "stream") Die("--transport must be unary or stream");
-  if (o.action_space == piper::ActionSpace::kEefDelta) {
-    Die("--action_space=eef_delta is not implemented (joint only); see client/piper/README.md");
+  o.eef.max_delta_m = absl::GetFlag(FLAGS_max_eef_delta_m);
+  o.eef.max_delta_rad = absl::GetFlag(FLAGS_max_eef_delta_rad);
+  o.eef.max_linear_velocity = absl::GetFlag(FLAGS_max_linear_vel);
+  o.eef.max_angular_velocity = absl::GetFlag(FLAGS_max_angular_vel);
+  {
+    const std::vector<std::string> parts = absl::StrSplit(absl::GetFlag(FLAGS_workspace), ',');
+    double v[6];
+    bool ok = parts.size() == 6;
+    for (size_t i = 0; ok && i < 6; ++i) ok = absl::SimpleAtod(parts[i], &v[i]);
+    if (!ok) Die("--workspace must be six numbers xmin,xmax,ymin,ymax,zmin,zmax (m)");
+    for (int k = 0; k < 3; ++k) {
+      o.eef.workspace_lower[k] = v[2 * k];
+      o.eef.workspace_upper[k] = v[2 * k + 1];
+    }
   }
 
   // Server first: its cameras decide which sources are needed.
@@ -196,7 +217,8 @@ int main(int argc, char** argv) {
   o.confirm = [&](const piper::ArmState& arm) {
     std::printf("arm: %s; joints (rad):", piper::DescribeArmStatus(arm.status).c_str());
     for (double q : arm.q) std::printf(" %.3f", q);
-    std::printf("; gripper %.4f m\n", arm.gripper_m);
+    std::printf("; end pose (m, rad): %.4f %.4f %.4f %.3f %.3f %.3f; gripper %.4f m\n", arm.pose.x, arm.pose.y,
+                arm.pose.z, arm.pose.rx, arm.pose.ry, arm.pose.rz, arm.gripper_m);
     if (!interactive) return true;
     std::printf(
         "Type 'go' and Enter to ENABLE the motors and start (anything else aborts).\n"
@@ -243,12 +265,12 @@ int main(int argc, char** argv) {
 
   std::printf(
       "stopped: %s (%s)\nsteps=%lld queries=%lld frames_pushed=%lld servo_ticks=%lld motion_frames=%lld "
-      "position_clamps=%lld velocity_clamps=%lld watchdog_held=%d motors_disabled=%d dry_run=%d\n",
+      "position_clamps=%lld velocity_clamps=%lld delta_clamps=%lld watchdog_held=%d motors_disabled=%d dry_run=%d\n",
       piper::StopReasonName(r.reason), r.message.c_str(), static_cast<long long>(r.steps),
       static_cast<long long>(r.executor.queries), static_cast<long long>(r.executor.frames_pushed),
       static_cast<long long>(r.servo_ticks), static_cast<long long>(r.motion_frames),
-      static_cast<long long>(r.position_clamps), static_cast<long long>(r.velocity_clamps), r.watchdog_held ? 1 : 0,
-      r.motors_disabled ? 1 : 0, o.dry_run ? 1 : 0);
+      static_cast<long long>(r.position_clamps), static_cast<long long>(r.velocity_clamps),
+      static_cast<long long>(r.delta_clamps), r.watchdog_held ? 1 : 0, r.motors_disabled ? 1 : 0, o.dry_run ? 1 : 0);
   if (!r.motors_disabled && !o.dry_run) std::fprintf(stderr, "stwam-piper: WARNING: the arm did not confirm disable\n");
   const bool ok = r.reason == piper::StopReason::kCompleted || r.reason == piper::StopReason::kOperatorStop;
   return ok ? 0 : 1;

@@ -1,12 +1,21 @@
 #include "client/piper/sim_piper.h"
 
+#include <algorithm>
 #include <cmath>
+#include <vector>
 
 namespace stwam::piper {
+namespace {
+
+constexpr double kPi = 3.14159265358979323846;
+double Wrap(double a) { return std::remainder(a, 2 * kPi); }
+
+}  // namespace
 
 SimPiper::SimPiper(CanBus* bus, const SimPiperOptions& options) : bus_(bus), options_(options) {
   s_.q = s_.target = options.initial;
   s_.gripper_m = s_.gripper_target_m = options.initial_gripper_m;
+  s_.pose = s_.pose_target = options.initial_pose;
   s_.status.ctrl_mode = 0x00;  // Standby until a motion-control frame arrives.
   thread_ = std::thread([this] { Loop(); });
 }
@@ -82,6 +91,27 @@ void SimPiper::Handle(const CanFrame& f) {
       s_.joint_commands++;
       return;
     }
+    case kIdEndPoseXY:
+    case kIdEndPoseXY + 1:
+    case kIdEndPoseXY + 2: {
+      if (!DecodeEndPoseFrame(kIdEndPoseXY, f, &pending_pose_).ok()) break;
+      pending_pose_mask_ |= 1 << (f.id - kIdEndPoseXY);
+      if (pending_pose_mask_ != 7) return;
+      pending_pose_mask_ = 0;
+      bool ok = have_mode_ && mode_.ctrl_mode == kCtrlModeCan && mode_.move_mode == kMoveModeP &&
+                s_.status.arm_status != kArmEmergencyStop;
+      for (int j = 0; j < 6 && ok; ++j) ok = s_.enabled[j];
+      const EndPose& p = pending_pose_;
+      const bool unreachable = std::sqrt(p.x * p.x + p.y * p.y + p.z * p.z) > options_.reach_m;
+      if (unreachable && s_.status.arm_status == kArmNormal) s_.status.arm_status = 0x02;  // No IK solution.
+      if (!ok || unreachable) {
+        s_.rejected_commands++;
+        return;
+      }
+      s_.pose_target = p;
+      s_.pose_commands++;
+      return;
+    }
     case kIdGripperCommand: {
       auto g = DecodeGripperCommand(f);
       if (!g.ok()) break;
@@ -98,6 +128,7 @@ void SimPiper::Handle(const CanFrame& f) {
         s_.estop_frames++;
         s_.status.arm_status = kArmEmergencyStop;
         s_.target = s_.q;  // The arm stops where it is.
+        s_.pose_target = s_.pose;
       } else if (*e == EmergencyAction::kResume && s_.status.arm_status == kArmEmergencyStop) {
         s_.status.arm_status = kArmNormal;
       }
@@ -112,6 +143,7 @@ void SimPiper::Handle(const CanFrame& f) {
 void SimPiper::Publish() {
   std::vector<CanFrame> out;
   out.push_back(EncodeArmStatus(s_.status));
+  for (const auto& f : EncodeEndPose(kIdEndPoseFeedbackXY, s_.pose)) out.push_back(f);
   for (const auto& f : EncodeJointFeedback(s_.q)) out.push_back(f);
   GripperFeedback g;
   g.stroke_m = s_.gripper_m;
@@ -162,8 +194,21 @@ void SimPiper::Loop() {
       if (s_.enabled[j]) s_.q[j] += (s_.target[j] - s_.q[j]) * a;
     }
     if (s_.enabled[6]) s_.gripper_m += (s_.gripper_target_m - s_.gripper_m) * a;
+    bool all_enabled = true;
+    for (int j = 0; j < 6; ++j) all_enabled &= s_.enabled[j];
+    EndPose& p = s_.pose;
+    const EndPose& t = s_.pose_target;
+    if (all_enabled) {
+      p.x += (t.x - p.x) * a;
+      p.y += (t.y - p.y) * a;
+      p.z += (t.z - p.z) * a;
+      p.rx = Wrap(p.rx + Wrap(t.rx - p.rx) * a);  // The short way round.
+      p.ry = Wrap(p.ry + Wrap(t.ry - p.ry) * a);
+      p.rz = Wrap(p.rz + Wrap(t.rz - p.rz) * a);
+    }
     double moving = 0;
     for (int j = 0; j < 6; ++j) moving = std::max(moving, std::abs(s_.target[j] - s_.q[j]));
+    moving = std::max({moving, std::abs(t.x - p.x), std::abs(t.y - p.y), std::abs(t.z - p.z)});
     s_.status.motion_status = moving > 1e-4 ? 0x01 : 0x00;
     Publish();
   }

@@ -5,10 +5,13 @@
 #include <unistd.h>
 
 #include <cmath>
+#include <csignal>
 #include <filesystem>
 #include <fstream>
+#include <future>
 #include <nlohmann/json.hpp>
 #include <sstream>
+#include <thread>
 
 #include "client/chunk_executor.h"
 #include "client/image_encoding.h"
@@ -274,6 +277,45 @@ TEST_F(ClientIntegrationSim, StreamTransportWithPrefetchAndJpeg) {
   EXPECT_EQ(ep["frames_pushed"], 9);
   EXPECT_EQ(Metric(server_, "stwam_frames_total") - frames_before, 12.0);
   EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}), 3.0);
+}
+
+// Fault injection: the server crashes (SIGKILL) and a new one starts on the same port while the
+// robot runs. The library retries UNAVAILABLE with backoff, then re-creates the lost session.
+TEST_F(ClientIntegration, ServerRestartIsTransparentToTheClient) {
+  REQUIRE_SERVER_BINARY();
+  ASSERT_TRUE(StartServer());
+  ClientOptions o = Options();
+  o.max_attempts = 60;  // Enough backoff (capped at 1 s) to span a restart and the model load.
+  o.max_backoff = std::chrono::milliseconds(1000);
+  auto client = PolicyClient::Connect(o);
+  ASSERT_TRUE(client.ok()) << client.status();
+  const v1::PolicyInfo& info = (*client)->info();
+  auto session = (*client)->CreateSession("open the drawer");
+  ASSERT_TRUE(session.ok()) << session.status();
+  Session& s = **session;
+  ASSERT_TRUE(s.Act(MakeObs(info, 0)).ok());
+  const std::string old_id = s.id();
+  const int port = server_.grpc_port();
+  server_.Signal(SIGKILL, seconds(10));
+
+  ServerProcess restarted;
+  std::string error;
+  auto start = std::async(std::launch::async, [&] {
+    std::this_thread::sleep_for(std::chrono::milliseconds(500));  // The client sees the outage first.
+    return restarted.Start({"--listen=127.0.0.1:" + std::to_string(port)}, &error);
+  });
+  auto pushed = s.PushFrames({MakeObs(info, 1)});
+  ASSERT_TRUE(start.get()) << error;
+  ASSERT_TRUE(pushed.ok()) << pushed.status() << "\n" << restarted.log();
+  auto chunk = s.Act(MakeObs(info, 2));
+  ASSERT_TRUE(chunk.ok()) << chunk.status();
+  EXPECT_EQ(chunk->step(), 2);
+  EXPECT_EQ(chunk->actions_size(), info.action_horizon() * 7);
+  EXPECT_EQ(s.reopened(), 1);
+  EXPECT_NE(s.id(), old_id);
+  EXPECT_GT((*client)->retries(), 0);
+  EXPECT_EQ(restarted.grpc_port(), port);
+  EXPECT_EQ(restarted.Signal(SIGTERM, seconds(60)), 0);
 }
 
 }  // namespace

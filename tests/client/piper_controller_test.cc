@@ -1,5 +1,6 @@
 // The stwam-piper control loop against the simulated arm on the in-process bus, with a scripted
-// chunk source (no server): tracking, clamps, watchdog, faults, e-stop, dry run, confirmation.
+// chunk source (no server): tracking, clamps, watchdog, faults, e-stop, dry run, confirmation, in
+// the joint and the eef_delta action spaces.
 #include "client/piper/piper_controller.h"
 
 #include <gtest/gtest.h>
@@ -7,6 +8,8 @@
 #include <cmath>
 #include <filesystem>
 #include <future>
+#include <map>
+#include <mutex>
 #include <opencv2/videoio.hpp>
 #include <random>
 #include <thread>
@@ -47,10 +50,19 @@ class ScriptedSource : public client::ChunkSource {
   std::function<std::vector<float>(int64_t)> action = [](int64_t) { return std::vector<float>(7, 0.f); };
   int64_t stall_from = -1;
   milliseconds stall{0};
-  absl::Status PushFrames(const std::vector<v1::Observation>&) override { return absl::OkStatus(); }
+  absl::Status PushFrames(const std::vector<v1::Observation>& frames) override {
+    for (const auto& f : frames) Record(f);
+    return absl::OkStatus();
+  }
+  // The state of every observation (queries and history), by step.
+  std::map<int64_t, std::vector<float>> states() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return states_;
+  }
   std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& obs) override {
     const int64_t step = obs.step();
     EXPECT_EQ(obs.state_size(), 8);
+    Record(obs);
     return std::async(std::launch::async, [this, step]() -> absl::StatusOr<v1::ActionChunk> {
       if (stall_from >= 0 && step >= stall_from) {
         std::this_thread::sleep_for(stall);
@@ -65,6 +77,14 @@ class ScriptedSource : public client::ChunkSource {
       return c;
     });
   }
+
+ private:
+  void Record(const v1::Observation& obs) {
+    std::lock_guard<std::mutex> lock(mu_);
+    states_[obs.step()] = std::vector<float>(obs.state().begin(), obs.state().end());
+  }
+  mutable std::mutex mu_;
+  std::map<int64_t, std::vector<float>> states_;
 };
 
 struct Rig {
@@ -113,8 +133,20 @@ std::vector<Joints> SentJointTargets(const std::vector<RecordingBus::Sent>& sent
   return out;
 }
 
+// Every sent end-pose target triple (0x152..0x154), decoded.
+std::vector<EndPose> SentPoseTargets(const std::vector<RecordingBus::Sent>& sent) {
+  std::vector<EndPose> out;
+  EndPose p;
+  for (const auto& s : sent) {
+    if (s.frame.id < kIdEndPoseXY || s.frame.id > kIdEndPoseXY + 2) continue;
+    EXPECT_TRUE(DecodeEndPoseFrame(kIdEndPoseXY, s.frame, &p).ok());
+    if (s.frame.id == kIdEndPoseXY + 2) out.push_back(p);
+  }
+  return out;
+}
+
 bool IsMotionFrame(const CanFrame& f) {
-  return f.id == kIdMotionControl || (f.id >= kIdJointTarget12 && f.id <= kIdJointTarget12 + 2) ||
+  return f.id == kIdMotionControl || (f.id >= kIdEndPoseXY && f.id <= kIdJointTarget12 + 2) ||
          f.id == kIdGripperCommand || (f.id == kIdMotorEnable && f.data[1] == 0x02);
 }
 
@@ -268,6 +300,47 @@ TEST(PiperController, WatchdogHoldsThenDisables) {
   ExpectDisabledAtEnd(rig.rec->sent(), r, *rig.sim);
 }
 
+TEST(PiperController, PolicyErrorHoldsThenDisables) {
+  {  // The server fails at the third query (step 8): hold at once, disable after watchdog_disable.
+    Rig rig;
+    ScriptedSource src;
+    src.action = [](int64_t step) {
+      return std::vector<float>{0.05f * static_cast<float>(step), 0.6f, -0.5f, 0.f, 0.2f, 0.f, 0.f};
+    };
+    src.stall_from = 8;  // Fails at once.
+    ControllerOptions o = Fast();
+    o.watchdog_hold = milliseconds(200);
+    o.watchdog_disable = milliseconds(700);
+    std::vector<std::pair<Joints, bool>> ticks;
+    o.on_tick = [&](const Joints& q, double, bool holding) { ticks.emplace_back(q, holding); };
+    PiperController c(rig.rec.get(), rig.cameras(), TestInfo(), &src, o);
+    const RunResult r = c.Run();
+    EXPECT_EQ(r.reason, StopReason::kPolicyError) << r.message;
+    EXPECT_NE(r.message.find("server gone"), std::string::npos) << r.message;
+    EXPECT_NE(r.message.find("held"), std::string::npos) << r.message;
+    EXPECT_TRUE(r.watchdog_held);
+    EXPECT_EQ(r.steps, 8);
+    ASSERT_FALSE(ticks.empty());
+    ASSERT_TRUE(ticks.back().second);
+    size_t first = ticks.size() - 1;
+    while (first > 0 && ticks[first - 1].second) --first;
+    EXPECT_GT(ticks.size() - first, 20u);  // About 0.7 s minus a control period at 200 Hz.
+    for (size_t i = first; i < ticks.size(); ++i) EXPECT_EQ(ticks[i].first, ticks[first].first);
+    ExpectDisabledAtEnd(rig.rec->sent(), r, *rig.sim);
+  }
+  {  // Before the first target nothing moved: stop at once, nothing held.
+    Rig rig;
+    ScriptedSource src;
+    src.stall_from = 0;
+    PiperController c(rig.rec.get(), rig.cameras(), TestInfo(), &src, Fast());
+    const RunResult r = c.Run();
+    EXPECT_EQ(r.reason, StopReason::kPolicyError) << r.message;
+    EXPECT_EQ(r.steps, 0);
+    EXPECT_FALSE(r.watchdog_held);
+    ExpectDisabledAtEnd(rig.rec->sent(), r, *rig.sim);
+  }
+}
+
 TEST(PiperController, ArmFaultStopsTheRun) {
   for (int variant = 0; variant < 2; ++variant) {
     Rig rig;
@@ -379,6 +452,11 @@ TEST(PiperController, RejectsUnsupportedConfigurations) {
   ScriptedSource src;
   ControllerOptions o = Fast();
   o.action_space = ActionSpace::kEefDelta;
+  EXPECT_NO_THROW(PiperController(rig.rec.get(), rig.cameras(), TestInfo(), &src, o));
+  o.eef.max_delta_m = 0;
+  EXPECT_THROW(PiperController(rig.rec.get(), rig.cameras(), TestInfo(), &src, o), std::invalid_argument);
+  o.eef = EefLimits();
+  o.eef.workspace_lower[2] = o.eef.workspace_upper[2];
   EXPECT_THROW(PiperController(rig.rec.get(), rig.cameras(), TestInfo(), &src, o), std::invalid_argument);
   v1::PolicyInfo info = TestInfo();
   info.set_action_dim(6);
@@ -408,6 +486,192 @@ TEST(PiperController, StateAndActionMapping) {
   EXPECT_NEAR(g, 0.07, 1e-9);  // -1 = open.
   TargetsFromAction({0, 0, 0, 0, 0, 0, 1.f}, GripperUnits::kSigned, 0.07, &q, &g);
   EXPECT_NEAR(g, 0.0, 1e-9);
+
+  // eef_delta: the state is the end pose; deltas are limited, added per component and wrapped.
+  arm.pose = {0.2, -0.1, 0.3, 0.5, 1.4, 3.12};
+  const auto se = StateFromArm(arm, GripperUnits::kSigned, 0.07, 8, ActionSpace::kEefDelta);
+  EXPECT_FLOAT_EQ(se[0], 0.2f);
+  EXPECT_FLOAT_EQ(se[2], 0.3f);
+  EXPECT_FLOAT_EQ(se[5], 3.12f);
+  EXPECT_FLOAT_EQ(se[6], 0.5f);
+  EXPECT_EQ(se[7], 0.f);
+  EefLimits lim;
+  lim.max_delta_m = 0.01;
+  lim.max_delta_rad = 0.05;
+  EndPose t;
+  // Within the limits: plain sums; rz 3.12 + 0.04 wraps to 3.16 - 2 pi.
+  EXPECT_FALSE(EefTargetFromAction({0.001f, 0.002f, -0.003f, 0.01f, -0.02f, 0.04f, -1.f}, arm.pose, lim,
+                                   GripperUnits::kSigned, 0.07, &t, &g));
+  EXPECT_NEAR(t.x, 0.201, 1e-7);
+  EXPECT_NEAR(t.y, -0.098, 1e-7);
+  EXPECT_NEAR(t.z, 0.297, 1e-7);
+  EXPECT_NEAR(t.rx, 0.51, 1e-7);
+  EXPECT_NEAR(t.ry, 1.38, 1e-7);
+  EXPECT_NEAR(t.rz, 3.16 - 2 * 3.14159265358979, 1e-6);
+  EXPECT_NEAR(g, 0.07, 1e-9);
+  // (0.03, 0.04, 0) is 5 cm long: scaled to 1 cm, same direction; rotations (0.1, -0.05, 0.02)
+  // scaled by 0.5 so that the largest is 0.05.
+  EXPECT_TRUE(EefTargetFromAction({0.03f, 0.04f, 0.f, 0.1f, -0.05f, 0.02f, 1.f}, arm.pose, lim, GripperUnits::kSigned,
+                                  0.07, &t, &g));
+  EXPECT_NEAR(t.x, 0.206, 1e-7);
+  EXPECT_NEAR(t.y, -0.092, 1e-7);
+  EXPECT_NEAR(t.z, 0.3, 1e-7);
+  EXPECT_NEAR(t.rx, 0.55, 1e-7);
+  EXPECT_NEAR(t.ry, 1.375, 1e-7);
+  EXPECT_NEAR(t.rz, 3.13, 1e-7);
+  EXPECT_NEAR(g, 0.0, 1e-9);
+  EXPECT_NEAR(WrapAngle(3 * 3.14159265358979 / 2), -3.14159265358979 / 2, 1e-9);
+}
+
+// eef_delta: deltas added to the measured pose, sent through MOVE P and 0x152..0x154.
+SimPiperOptions EefSim() {
+  SimPiperOptions so = Rig::DefaultSim();
+  so.initial_pose = {0.25, 0.0, 0.30, 0.0, 1.4835, 3.1};  // rz near +pi: the run crosses it.
+  return so;
+}
+
+TEST(PiperControllerEef, AddsDeltasToTheMeasuredPoseAndSendsMoveP) {
+  Rig rig(EefSim());
+  ScriptedSource src;
+  const std::array<float, 6> d{0.004f, -0.002f, 0.003f, 0.01f, 0.f, 0.02f};
+  src.action = [&](int64_t) {
+    std::vector<float> a(d.begin(), d.end());
+    a.push_back(1.0f);  // Closed.
+    return a;
+  };
+  ControllerOptions o = Fast();
+  o.action_space = ActionSpace::kEefDelta;
+  o.max_steps = 30;
+  std::map<int64_t, Command> targets;
+  o.on_target = [&](int64_t step, const Command& target, double) { targets[step] = target; };
+  PiperController c(rig.rec.get(), rig.cameras(), TestInfo(), &src, o);
+  const RunResult r = c.Run();
+  EXPECT_EQ(r.reason, StopReason::kCompleted) << r.message;
+  EXPECT_EQ(r.steps, 30);
+  EXPECT_EQ(r.delta_clamps, 0);
+  // Each step's target is the pose its observation reported plus the delta.
+  const auto states = src.states();
+  ASSERT_EQ(states.size(), 30u);
+  ASSERT_EQ(targets.size(), 30u);
+  for (const auto& [step, target] : targets) {
+    const auto& st = states.at(step);
+    ASSERT_EQ(st.size(), 8u);
+    EXPECT_FLOAT_EQ(st[6], 1.0f) << "step " << step;  // Starts closed (stroke 0) and stays closed.
+    EXPECT_EQ(st[7], 0.f);
+    for (int k = 0; k < 6; ++k) {
+      EXPECT_NEAR(WrapAngle(target[k] - (static_cast<double>(st[k]) + d[k])), 0.0, 2e-6)
+          << "step " << step << " component " << k;
+    }
+  }
+  const auto snap = rig.sim->snapshot();
+  const EndPose p0 = EefSim().initial_pose;
+  // The arm moved along the delta: at most 30 deltas (each target is measured + delta), and a good
+  // part of that (the arm's lag is shorter than a control period).
+  const double dist = std::hypot(snap.pose.x - p0.x, snap.pose.y - p0.y, snap.pose.z - p0.z);
+  const double dlen = std::hypot(d[0], d[1], d[2]);
+  EXPECT_LE(dist, 30 * dlen + 1e-4);
+  EXPECT_GT(dist, 0.25 * 30 * dlen);
+  const double cosine =
+      ((snap.pose.x - p0.x) * d[0] + (snap.pose.y - p0.y) * d[1] + (snap.pose.z - p0.z) * d[2]) / (dist * dlen);
+  EXPECT_GT(cosine, 0.99);
+  // Yaw crossed +pi the short way: now negative, and moved forward.
+  EXPECT_LT(snap.pose.rz, 0.0);
+  EXPECT_GT(WrapAngle(snap.pose.rz - p0.rz), 0.25 * 30 * d[5]);
+  EXPECT_LE(WrapAngle(snap.pose.rz - p0.rz), 30 * d[5] + 1e-4);
+  // MOVE P only: no joint targets; the sim's joints did not move.
+  EXPECT_GT(snap.pose_commands, 100);
+  EXPECT_EQ(snap.joint_commands, 0);
+  EXPECT_EQ(snap.rejected_commands, 0);
+  for (int j = 0; j < 6; ++j) EXPECT_EQ(snap.q[j], Rig::DefaultSim().initial[j]);
+  const auto sent = rig.rec->sent();
+  EXPECT_TRUE(SentJointTargets(sent).empty());
+  int mc = 0;
+  for (const auto& s : sent) {
+    if (s.frame.id != kIdMotionControl) continue;
+    auto m = DecodeMotionControl(s.frame);
+    ASSERT_TRUE(m.ok());
+    EXPECT_EQ(m->move_mode, kMoveModeP);
+    ++mc;
+  }
+  EXPECT_EQ(mc, static_cast<int>(SentPoseTargets(sent).size()));
+  EXPECT_NEAR(snap.gripper_m, 0.0, 1e-4);
+  ExpectDisabledAtEnd(sent, r, *rig.sim);
+}
+
+TEST(PiperControllerEef, ClampsDeltasWorkspaceAndVelocity) {
+  Rig rig(EefSim());
+  ScriptedSource src;
+  src.action = [](int64_t step) {  // Wild deltas: up to 1 m and 1 rad per step.
+    std::mt19937 rng(static_cast<uint32_t>(step) + 100);
+    std::vector<float> a(7);
+    for (auto& v : a) v = std::uniform_real_distribution<float>(-1.f, 1.f)(rng);
+    return a;
+  };
+  ControllerOptions o = Fast();
+  o.action_space = ActionSpace::kEefDelta;
+  o.max_steps = 30;
+  o.eef.max_delta_m = 0.02;
+  o.eef.max_delta_rad = 0.1;
+  o.eef.max_linear_velocity = 0.2;
+  o.eef.max_angular_velocity = 1.0;
+  o.eef.workspace_lower = {0.22, -0.03, 0.28};
+  o.eef.workspace_upper = {0.28, 0.03, 0.33};
+  std::map<int64_t, Command> targets;
+  o.on_target = [&](int64_t step, const Command& target, double) { targets[step] = target; };
+  PiperController c(rig.rec.get(), rig.cameras(), TestInfo(), &src, o);
+  const RunResult r = c.Run();
+  EXPECT_EQ(r.reason, StopReason::kCompleted) << r.message;
+  EXPECT_EQ(r.delta_clamps, 30);
+  EXPECT_GT(r.position_clamps, 0);
+  EXPECT_GT(r.velocity_clamps, 0);
+  const auto states = src.states();
+  for (const auto& [step, target] : targets) {
+    const auto& st = states.at(step);
+    EXPECT_LE(std::hypot(target[0] - st[0], target[1] - st[1], target[2] - st[2]), o.eef.max_delta_m + 1e-6);
+    for (int k = 3; k < 6; ++k) EXPECT_LE(std::abs(WrapAngle(target[k] - st[k])), o.eef.max_delta_rad + 1e-6);
+  }
+  const auto poses = SentPoseTargets(rig.rec->sent());
+  ASSERT_GT(poses.size(), 100u);
+  const double um = 1e-6, mdeg = 1e-5;  // One count of each unit, with rounding to spare.
+  EndPose prev = EefSim().initial_pose;
+  double max_lin = 0, max_ang = 0;
+  for (const auto& p : poses) {
+    const Command v = PoseToCommand(p);
+    for (int k = 0; k < 3; ++k) {
+      EXPECT_GE(v[k], o.eef.workspace_lower[k] - um) << "axis " << k;
+      EXPECT_LE(v[k], o.eef.workspace_upper[k] + um) << "axis " << k;
+    }
+    max_lin = std::max(max_lin, std::hypot(p.x - prev.x, p.y - prev.y, p.z - prev.z));
+    const Command pv = PoseToCommand(prev);
+    for (int k = 3; k < 6; ++k) max_ang = std::max(max_ang, std::abs(WrapAngle(v[k] - pv[k])));
+    prev = p;
+  }
+  EXPECT_LE(max_lin, o.eef.max_linear_velocity / o.servo_hz + 2 * um);
+  EXPECT_GT(max_lin, 0.9 * o.eef.max_linear_velocity / o.servo_hz);
+  EXPECT_LE(max_ang, o.eef.max_angular_velocity / o.servo_hz + 2 * mdeg);
+  EXPECT_GT(max_ang, 0.9 * o.eef.max_angular_velocity / o.servo_hz);
+  EXPECT_EQ(rig.sim->snapshot().rejected_commands, 0);
+  ExpectDisabledAtEnd(rig.rec->sent(), r, *rig.sim);
+}
+
+TEST(PiperControllerEef, UnreachablePoseFaultStopsTheRun) {
+  SimPiperOptions so = EefSim();
+  so.initial_pose.x = 0.55;  // 0.63 m from the base; the sim refuses beyond 0.65 m.
+  Rig rig(so);
+  ScriptedSource src;
+  src.action = [](int64_t) { return std::vector<float>{0.01f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f}; };
+  ControllerOptions o = Fast();
+  o.action_space = ActionSpace::kEefDelta;
+  o.eef.max_linear_velocity = 0.5;
+  PiperController c(rig.rec.get(), rig.cameras(), TestInfo(), &src, o);
+  const RunResult r = c.Run();
+  EXPECT_EQ(r.reason, StopReason::kArmFault) << r.message;
+  EXPECT_NE(r.message.find("no IK solution"), std::string::npos) << r.message;
+  EXPECT_GT(r.steps, 0);
+  const auto snap = rig.sim->snapshot();
+  EXPECT_GT(snap.rejected_commands, 0);
+  EXPECT_LE(std::hypot(snap.pose.x, snap.pose.y, snap.pose.z), so.reach_m + 1e-6);
+  ExpectDisabledAtEnd(rig.rec->sent(), r, *rig.sim);
 }
 
 TEST(PiperCameras, SpecsVideoFileAndSynthetic) {

@@ -2,6 +2,8 @@
 
 #include <cstdio>
 #include <fstream>
+#include <string>
+#include <vector>
 
 #include "server/auth.h"
 #include "server/logging.h"
@@ -39,6 +41,44 @@ TEST(Auth, TokenFile) {
   EXPECT_EQ(TokenAuthenticator::FromFile(path).status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_EQ(TokenAuthenticator::FromFile(path + ".missing").status().code(), absl::StatusCode::kNotFound);
   std::remove(path.c_str());
+}
+
+TEST(Auth, IdentitiesFromTheTokenFile) {
+  const std::string path = ::testing::TempDir() + "/stwam_tokens_test";
+  {
+    std::ofstream(path) << "# lab tokens\n"
+                           "alice  tok-alice-0123456789\n"
+                           "\n"
+                           "bob\ttok-bob\n"
+                           "tok-anon-0123456789\n";
+  }
+  auto a = TokenAuthenticator::FromFile(path);
+  ASSERT_TRUE(a.ok()) << a.status();
+  EXPECT_EQ(a->size(), 3u);
+  EXPECT_EQ(*a->Authenticate("Bearer tok-alice-0123456789"), "alice");
+  EXPECT_EQ(*a->Authenticate("Bearer tok-bob"), "bob");
+  EXPECT_EQ(*a->Authenticate("Bearer tok-anon-0123456789"), "token5");  // Named after its line.
+  EXPECT_EQ(a->Authenticate("Bearer tok-alice").status().code(), absl::StatusCode::kUnauthenticated);
+  EXPECT_EQ(a->Authenticate("Bearer ").status().code(), absl::StatusCode::kUnauthenticated);
+  EXPECT_EQ(a->WeakIdentities(16), std::vector<std::string>{"bob"});
+  // Malformed and ambiguous files are refused with the line or the identity.
+  { std::ofstream(path) << "alice tok-1 extra\n"; }
+  EXPECT_NE(TokenAuthenticator::FromFile(path).status().message().find("line 1"), std::string::npos);
+  { std::ofstream(path) << "alice tok-1\nalice tok-2\n"; }
+  EXPECT_NE(TokenAuthenticator::FromFile(path).status().message().find("identity 'alice' is given twice"),
+            std::string::npos);
+  { std::ofstream(path) << "alice tok-1\nbob tok-1\n"; }
+  EXPECT_NE(TokenAuthenticator::FromFile(path).status().message().find("repeats the token"), std::string::npos);
+  { std::ofstream(path) << "# only a comment\n\n"; }
+  EXPECT_EQ(TokenAuthenticator::FromFile(path).status().code(), absl::StatusCode::kInvalidArgument);
+  std::remove(path.c_str());
+}
+
+TEST(Auth, DisabledMeansAnonymous) {
+  TokenAuthenticator off;
+  EXPECT_FALSE(off.enabled());
+  EXPECT_EQ(*off.Authenticate(std::nullopt), "");
+  EXPECT_EQ(*TokenAuthenticator("s3cret").Authenticate("Bearer s3cret"), "default");
 }
 
 TEST(Metrics, ExposesTheDocumentedSeries) {

@@ -54,6 +54,52 @@ TEST(SessionStore, CreateGetClose) {
   EXPECT_EQ(store.Close((*s)->id()).code(), absl::StatusCode::kNotFound);
 }
 
+TEST(SessionStore, SessionsBelongToTheIdentityThatCreatedThem) {
+  FakeClock clock;
+  SessionStore store(Options(&clock));
+  auto alice = store.Create({"a", nullptr}, "robot", "alice");
+  ASSERT_TRUE(alice.ok());
+  EXPECT_EQ((*alice)->owner(), "alice");
+  const std::string id = (*alice)->id();
+  ASSERT_TRUE(store.Get(id, "alice").ok());
+  // Another identity, or the anonymous one, gets exactly the unknown-id answer.
+  for (const char* other : {"bob", "", "alice "}) {
+    auto got = store.Get(id, other);
+    EXPECT_EQ(got.status().code(), absl::StatusCode::kNotFound) << other;
+    EXPECT_EQ(got.status().message(),
+              "unknown session id '" + id + "' (never created, closed, or evicted after the idle timeout)");
+    EXPECT_EQ(store.Close(id, other).code(), absl::StatusCode::kNotFound) << other;
+  }
+  EXPECT_TRUE(store.Get(id, "alice").ok());  // Still there after the refused closes.
+  EXPECT_TRUE(store.Close(id, "alice").ok());
+  EXPECT_EQ(store.CountOwnedBy("alice"), 0u);
+}
+
+TEST(SessionStore, PerIdentitySessionLimit) {
+  FakeClock clock;
+  SessionStoreOptions o = Options(&clock, 10);
+  o.max_sessions_per_identity = 2;
+  SessionStore store(o);
+  auto a1 = store.Create({"a", nullptr}, "", "alice");
+  ASSERT_TRUE(a1.ok());
+  ASSERT_TRUE(store.Create({"a", nullptr}, "", "alice").ok());
+  auto a3 = store.Create({"a", nullptr}, "", "alice");
+  EXPECT_EQ(a3.status().code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_NE(a3.status().message().find("identity 'alice' has 2 open sessions, the limit is 2"), std::string::npos)
+      << a3.status();
+  EXPECT_TRUE(store.Create({"b", nullptr}, "", "bob").ok());  // Others are not affected.
+  EXPECT_EQ(store.CountOwnedBy("alice"), 2u);
+  EXPECT_EQ(store.CountOwnedBy("bob"), 1u);
+  // Closing or evicting frees the identity's slots.
+  ASSERT_TRUE(store.Close((*a1)->id(), "alice").ok());
+  EXPECT_TRUE(store.Create({"a", nullptr}, "", "alice").ok());
+  clock.now += std::chrono::seconds(11);
+  EXPECT_EQ(store.EvictIdle().size(), 3u);  // alice x2, bob.
+  EXPECT_EQ(store.CountOwnedBy("alice"), 0u);
+  EXPECT_EQ(store.CountOwnedBy("bob"), 0u);
+  EXPECT_TRUE(store.Create({"a", nullptr}, "", "alice").ok());
+}
+
 TEST(SessionStore, SessionLimitIsResourceExhausted) {
   FakeClock clock;
   SessionStore store(Options(&clock, 2));
