@@ -23,6 +23,7 @@ if(CCACHE_PROGRAM)
 endif()
 
 include(cmake/warnings.cmake)
+include(cmake/sanitizers.cmake)
 
 list(APPEND CMAKE_PREFIX_PATH /usr/lib/x86_64-linux-gnu/cmake)
 find_package(Torch REQUIRED)
@@ -49,6 +50,24 @@ if(STWAM_BUILD_TESTS)
   enable_testing()
   find_package(GTest REQUIRED)
 endif()
+
+# ---- Fuzzing (issue 9) -------------------------------------------------------------------------------------
+# -DSTWAM_BUILD_FUZZERS=ON (clang only; scripts/ci-fuzz.sh) adds the libFuzzer targets of tests/fuzz and
+# compiles EVERY target of the build with coverage instrumentation, ASan and UBSan (UB aborts), so the
+# product code the fuzzers reach is checked as well. Use a build folder of its own (build/fuzz).
+option(STWAM_BUILD_FUZZERS "Build the libFuzzer targets of tests/fuzz (needs clang; instruments every target)" OFF)
+if(STWAM_BUILD_FUZZERS)
+  if(NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
+    message(FATAL_ERROR "STWAM_BUILD_FUZZERS needs clang (e.g. CXX=clang++-14), not ${CMAKE_CXX_COMPILER_ID}")
+  endif()
+  # Line tables are enough for file:line in reports and much cheaper to compile than full debug info.
+  add_compile_options(-fsanitize=fuzzer-no-link,address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
+                      -gline-tables-only)
+  add_link_options(-fsanitize=address,undefined)
+  enable_testing()
+  add_subdirectory(tests/fuzz)
+endif()
+# ---- end of fuzzing -----------------------------------------------------------------------------------------
 
 if(STWAM_BUILD_MODEL)
   add_subdirectory(model)

@@ -15,6 +15,8 @@ PACKAGES=(
   libsentencepiece-dev
   libpcre2-dev libicu-dev
   libmujoco-dev libqhull-dev libosmesa6-dev
+  # Fuzzing (scripts/ci-fuzz.sh, tests/fuzz): clang/clang++ 14 and its libFuzzer + sanitizer runtimes.
+  clang-14 libclang-rt-14-dev
   # Deployment checks (tests/deploy): promtool + a real Prometheus, nginx as the gRPC front proxy,
   # PyYAML for the manifest checks.
   prometheus nginx python3 python3-yaml

@@ -122,8 +122,10 @@ class SignalWaiter {
 };
 
 int Run() {
-  // Leaked on purpose: its thread may still sit in sigwait() while the process exits.
-  SignalWaiter& signals = *new SignalWaiter();
+  // Never destroyed: its thread may still sit in sigwait() while the process exits. The static
+  // pointer keeps it reachable, so LeakSanitizer does not report it once that thread has ended.
+  static SignalWaiter* const signal_waiter = new SignalWaiter();
+  SignalWaiter& signals = *signal_waiter;
   if (absl::Status st = ConfigureLogging(absl::GetFlag(FLAGS_log_format), absl::GetFlag(FLAGS_log_level)); !st.ok()) {
     std::fprintf(stderr, "stwam-server: %s\n", std::string(st.message()).c_str());
     return 2;

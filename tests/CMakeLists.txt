@@ -116,7 +116,33 @@ if(STWAM_BUILD_SERVER)
       set_tests_properties(deploy.${test} PROPERTIES LABELS "integration" TIMEOUT 240 SKIP_RETURN_CODE 77
                            ENVIRONMENT "${STWAM_DEPLOY_ENV}")
     endforeach()
+    # Soak (issue 9): 64 sessions through stwam-loadgen against the tiny preset; CI runs 30 s,
+    # scripts/soak.py --duration_s=N runs it longer. Checks errors, p99 and flat resident memory.
+    if(TARGET stwam-server)
+      add_test(NAME soak.short COMMAND ${STWAM_DEPLOY_PYTHON} ${PROJECT_SOURCE_DIR}/scripts/soak.py
+               --server_binary=$<TARGET_FILE:stwam-server> --loadgen_binary=$<TARGET_FILE:stwam-loadgen>
+               --sessions=64 --duration_s=30 --out=${CMAKE_CURRENT_BINARY_DIR}/soak-short)
+      set_tests_properties(soak.short PROPERTIES LABELS "integration" TIMEOUT 300 ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+    endif()
   else()
     message(STATUS "python3 not found: the deploy/ checks (tests/deploy) are not registered")
   endif()
+endif()
+
+# ThreadSanitizer tree (issue 9, preset `tsan`): only the concurrent server parts and their tests,
+# built from source without gRPC, OpenCV or the model, so the tsan build stays small and what TSan
+# sees is (nearly) all instrumented.
+if(STWAM_BUILD_SERVER AND STWAM_SANITIZE MATCHES "thread")
+  set(STWAM_CONCURRENCY_TEST_SOURCES dynamic_batcher_test.cc session_store_test.cc frame_history_test.cc
+                                     shared_cache_test.cc)
+  list(TRANSFORM STWAM_CONCURRENCY_TEST_SOURCES PREPEND ${CMAKE_CURRENT_SOURCE_DIR}/server/)
+  add_executable(stwam_concurrency_tests ${STWAM_CONCURRENCY_TEST_SOURCES}
+                 ${PROJECT_SOURCE_DIR}/server/batch_policy.cc ${PROJECT_SOURCE_DIR}/server/dynamic_batcher.cc
+                 ${PROJECT_SOURCE_DIR}/server/frame_history.cc ${PROJECT_SOURCE_DIR}/server/model_worker.cc
+                 ${PROJECT_SOURCE_DIR}/server/session_store.cc ${PROJECT_SOURCE_DIR}/model/config.cc)
+  target_include_directories(stwam_concurrency_tests PRIVATE ${PROJECT_SOURCE_DIR} ${CMAKE_CURRENT_SOURCE_DIR})
+  target_link_libraries(stwam_concurrency_tests PRIVATE absl::status absl::statusor nlohmann_json::nlohmann_json
+                        GTest::gtest GTest::gtest_main)
+  stwam_set_warnings(stwam_concurrency_tests)
+  gtest_discover_tests(stwam_concurrency_tests PROPERTIES LABELS "concurrency" DISCOVERY_TIMEOUT 60)
 endif()

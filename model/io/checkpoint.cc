@@ -1,6 +1,7 @@
 #include "model/io/checkpoint.h"
 
 #include <c10/util/Exception.h>
+#include <caffe2/serialize/file_adapter.h>
 #include <caffe2/serialize/inline_container.h>
 #include <caffe2/serialize/read_adapter_interface.h>
 #include <sys/stat.h>
@@ -955,11 +956,111 @@ std::string FirstLine(const std::string& s) {
   return nl == std::string::npos ? s : s.substr(0, nl);
 }
 
-CheckpointPayload LoadArchive(const std::function<std::unique_ptr<caffe2::serialize::PyTorchStreamReader>()>& open,
+// PyTorchStreamReader::getRecord (its constructor too, for the `version` record) allocates the size the zip
+// central directory CLAIMS for a record before inflating it, and miniz 2.1 (bundled with LibTorch) checks
+// that claim only for stored records with 32-bit sizes: a 4 KB archive claiming a 3.75 GB deflated data.pkl
+// made the reader allocate 3.75 GB (found by tests/fuzz/checkpoint_fuzz). So every central directory entry
+// is checked before the reader opens the archive, found and decoded the way miniz does it (the last
+// end-of-central-directory signature with a whole record after it, the zip64 records when present, zip64
+// extra fields for saturated sizes): no record may claim more bytes than it stores (stored) or than its
+// compressed bytes can inflate to (deflate expands at most 1032:1). Archives or entries that miniz refuses
+// anyway are left to it. Throws WeightError naming the record.
+void CheckClaimedRecordSizes(const caffe2::serialize::ReadAdapterInterface& in, const std::string& what) {
+  constexpr uint64_t kEocdSize = 22, kLocatorSize = 20, kZip64EocdSize = 56, kHeaderSize = 46;
+  constexpr uint64_t kMaxInflateRatio = 1032, kInflateSlack = 1024, kSaturated = 0xFFFFFFFF;
+  const uint64_t size = in.size();
+  auto read = [&](uint64_t pos, uint64_t n, std::string* out) {
+    if (pos > size || n > size - pos) return false;
+    out->assign(static_cast<size_t>(n), '\0');
+    return n == 0 || in.read(pos, out->data(), static_cast<size_t>(n), "zip central directory") == n;
+  };
+  auto le = [](const std::string& b, size_t at, int n) {
+    uint64_t v = 0;
+    for (int i = n; i-- > 0;) v = (v << 8) | static_cast<uint8_t>(b[at + static_cast<size_t>(i)]);
+    return v;
+  };
+  if (size < kEocdSize) return;
+  std::string tail;  // miniz looks back at most 64 KiB + 22 bytes (plus part of a 4 KiB read).
+  const uint64_t tail_start = size - std::min<uint64_t>(size, 0xFFFF + kEocdSize + 4096);
+  if (!read(tail_start, size - tail_start, &tail)) return;
+  size_t eocd = tail.size() - kEocdSize + 1;
+  do {
+    if (eocd-- == 0) return;
+  } while (le(tail, eocd, 4) != 0x06054b50);
+  uint64_t entries = le(tail, eocd + 10, 2), dir_size = le(tail, eocd + 12, 4), dir_ofs = le(tail, eocd + 16, 4);
+  std::string rec;
+  if (tail_start + eocd >= kLocatorSize + kZip64EocdSize &&
+      read(tail_start + eocd - kLocatorSize, kLocatorSize, &rec) && le(rec, 0, 4) == 0x07064b50) {
+    const uint64_t ofs = le(rec, 8, 8);
+    if (ofs > size - kZip64EocdSize) return;
+    if (read(ofs, kZip64EocdSize, &rec) && le(rec, 0, 4) == 0x06064b50) {
+      entries = le(rec, 32, 8);
+      dir_size = le(rec, 40, 8);
+      dir_ofs = le(rec, 48, 8);
+      if (entries > UINT32_MAX || dir_size > UINT32_MAX) return;
+    }
+  }
+  std::string dir;
+  if (entries == 0 || dir_size > size || dir_ofs > size - dir_size || !read(dir_ofs, dir_size, &dir)) return;
+  size_t p = 0;
+  for (uint64_t i = 0; i < entries; ++i) {
+    if (dir.size() - p < kHeaderSize || le(dir, p, 4) != 0x02014b50) return;
+    const size_t name_len = le(dir, p + 28, 2), extra_len = le(dir, p + 30, 2);
+    const size_t entry_len = kHeaderSize + name_len + extra_len + le(dir, p + 32, 2);
+    if (dir.size() - p < entry_len) return;
+    const uint64_t method = le(dir, p + 10, 2);
+    uint64_t comp = le(dir, p + 20, 4), uncomp = le(dir, p + 24, 4);
+    bool stat_ok = true;  // miniz's mz_zip_reader_file_stat succeeds (else getRecord fails before allocating).
+    if (std::max({comp, uncomp, le(dir, p + 42, 4)}) == kSaturated) {
+      size_t x = p + kHeaderSize + name_len, left = extra_len;
+      while (left > 0) {
+        const size_t field_len = left < 4 ? 0 : le(dir, x + 2, 2);
+        if (left < 4 || field_len + 4 > left) {
+          stat_ok = false;
+          break;
+        }
+        if (le(dir, x, 2) == 0x0001) {  // Zip64 extended information: the saturated sizes, in this order.
+          size_t f = x + 4, f_left = field_len;
+          for (uint64_t* v : {&uncomp, &comp}) {
+            if (*v != kSaturated) continue;
+            if (f_left < 8) {
+              stat_ok = false;
+              break;
+            }
+            *v = le(dir, f, 8);
+            f += 8;
+            f_left -= 8;
+          }
+          break;
+        }
+        x += 4 + field_len;
+        left -= 4 + field_len;
+      }
+    }
+    uint64_t cap = comp;
+    if (method != 0 &&
+        (__builtin_mul_overflow(comp, kMaxInflateRatio, &cap) || __builtin_add_overflow(cap, kInflateSlack, &cap))) {
+      cap = UINT64_MAX;
+    }
+    if (stat_ok && (comp > size || uncomp > cap)) {
+      throw WeightError(what + ": zip record '" + Printable(dir.substr(p + kHeaderSize, name_len)) + "' claims " +
+                        std::to_string(uncomp) + " bytes from " + std::to_string(comp) +
+                        (method == 0 ? " stored" : " compressed") + " bytes in a " + std::to_string(size) +
+                        "-byte archive (corrupt archive or zip bomb)");
+    }
+    p += entry_len;
+  }
+}
+
+CheckpointPayload LoadArchive(const std::function<std::shared_ptr<caffe2::serialize::ReadAdapterInterface>()>& open,
                               const std::string& what) {
   std::unique_ptr<caffe2::serialize::PyTorchStreamReader> reader;
   try {
-    reader = open();
+    std::shared_ptr<caffe2::serialize::ReadAdapterInterface> in = open();
+    CheckClaimedRecordSizes(*in, what);
+    reader = std::make_unique<caffe2::serialize::PyTorchStreamReader>(in);
+  } catch (const WeightError&) {
+    throw;
   } catch (const c10::Error& e) {
     throw WeightError(what + ": not a readable torch.save zip archive: " + FirstLine(e.msg()));
   } catch (const std::exception& e) {  // e.g. std::stoull on a corrupt `version` record.
@@ -1437,15 +1538,11 @@ CheckpointPayload ReadTorchCheckpoint(const std::string& path) {
   struct stat st {};
   if (::stat(path.c_str(), &st) != 0) throw WeightError(path + ": cannot open: " + std::strerror(errno));
   if (!S_ISREG(st.st_mode)) throw WeightError(path + ": not a regular file");
-  return LoadArchive([&] { return std::make_unique<caffe2::serialize::PyTorchStreamReader>(path); }, path);
+  return LoadArchive([&] { return std::make_shared<caffe2::serialize::FileAdapter>(path); }, path);
 }
 
 CheckpointPayload ParseTorchCheckpoint(const std::string& bytes, const std::string& what) {
-  return LoadArchive(
-      [&] {
-        return std::make_unique<caffe2::serialize::PyTorchStreamReader>(std::make_shared<StringReadAdapter>(bytes));
-      },
-      what);
+  return LoadArchive([&] { return std::make_shared<StringReadAdapter>(bytes); }, what);
 }
 
 TensorMap FlattenStateDicts(const CheckpointPayload& payload, const std::vector<std::string>& keys) {

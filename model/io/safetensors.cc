@@ -39,6 +39,24 @@ const DtypeInfo* FindDtype(torch::ScalarType type) {
   return nullptr;
 }
 
+// Non-string metadata values are kept as their JSON text, and nlohmann's dump() recurses once per nesting
+// level: a header of a few hundred kilobytes like {"__metadata__": {"a": [[[[...]]]]}} overflowed the stack
+// (found by tests/fuzz/safetensors_fuzz). Parsing does not recurse, so the depth is measured here, without
+// recursion either, before dumping.
+constexpr size_t kMaxMetadataDepth = 64;
+
+bool NestedDeeperThan(const nlohmann::json& root, size_t limit) {
+  std::vector<std::pair<const nlohmann::json*, size_t>> todo{{&root, 1}};
+  while (!todo.empty()) {
+    const auto [j, depth] = todo.back();
+    todo.pop_back();
+    if (depth > limit) return true;
+    if (j->is_structured())
+      for (const auto& child : *j) todo.emplace_back(&child, depth + 1);
+  }
+  return false;
+}
+
 // Read-only mapping of a whole file; unmapped when the last tensor referring to it goes away.
 class Mapping {
  public:
@@ -84,6 +102,10 @@ SafetensorsFile Parse(const uint8_t* bytes, size_t size, const std::string& what
     if (name == "__metadata__") {
       if (!entry.is_object()) throw fail("__metadata__ is not an object");
       for (auto m = entry.begin(); m != entry.end(); ++m) {
+        if (!m.value().is_string() && NestedDeeperThan(m.value(), kMaxMetadataDepth)) {
+          throw fail("__metadata__ entry '" + m.key() + "' is nested deeper than " + std::to_string(kMaxMetadataDepth) +
+                     " levels");
+        }
         out.metadata[m.key()] = m.value().is_string() ? m.value().get<std::string>() : m.value().dump();
       }
       continue;

@@ -12,6 +12,9 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <nlohmann/json.hpp>
+#include <set>
+#include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
@@ -37,6 +40,7 @@ struct Flags {
   int threads = 0, log_every = 10, max_episodes = 0;
   bool all_episodes = false;
   bool plot_only = false;
+  std::set<std::string> given;  // Flags set on the command line (a resume keeps the others).
 };
 
 [[noreturn]] void Usage(const std::string& error) {
@@ -50,7 +54,8 @@ struct Flags {
          "       stwam-train --plot_only --out=MODEL_DIR   (redraws loss_curve.png from MODEL_DIR/losses.csv)\n"
          "  --preset   start from random weights of a preset (demo, tiny, ...)\n"
          "  --init     fine-tune an existing model directory (its dataset stats are recomputed)\n"
-         "  --resume   continue a run: loads the model, optimizer.pt and trainer_state.json from DIR\n"
+         "  --resume   continue a run: loads the model, optimizer.pt and trainer_state.json from DIR; settings\n"
+         "             not given on the command line (lr, schedule, batch size, ...) are the run's own\n"
          "  --out      where checkpoints go (default: the --resume directory)\n";
   std::exit(error.empty() ? 0 : 2);
 }
@@ -85,6 +90,7 @@ Flags ParseFlags(int argc, char** argv) {
       }
     };
     auto& t = f.trainer;
+    f.given.insert(key);
     if (key == "data")
       f.data = value;
     else if (key == "preset")
@@ -225,6 +231,35 @@ void WriteCurves(const std::string& out_dir) {
 #endif
 }
 
+// A resumed run continues the schedule it was started with: every optimiser and schedule setting
+// not given on the command line comes from the run's trainer_state.json.
+void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
+  const fs::path path = fs::path(f.resume) / "trainer_state.json";
+  std::ifstream in(path);
+  if (!in) return;  // Trainer::RestoreOptimizer reports the missing file.
+  const auto state = nlohmann::json::parse(in);
+  std::string restored;
+  auto take = [&](const char* key, auto* field) {
+    if (f.given.count(key) || !state.contains(key)) return;
+    *field = state.at(key).get<std::decay_t<decltype(*field)>>();
+    std::ostringstream v;
+    v << *field;
+    restored += std::string(restored.empty() ? "" : ", ") + key + "=" + v.str();
+  };
+  take("steps", &o->steps);
+  take("batch_size", &o->batch_size);
+  take("lr", &o->lr);
+  take("weight_decay", &o->weight_decay);
+  take("grad_clip", &o->grad_clip);
+  take("warmup_steps", &o->warmup_steps);
+  take("final_lr_ratio", &o->final_lr_ratio);
+  take("video_frames", &o->video_frames);
+  take("video_stride", &o->video_stride);
+  take("checkpoint_every", &o->checkpoint_every);
+  take("seed", &o->seed);
+  if (!restored.empty()) std::cerr << "from " << path.string() << ": " << restored << "\n";
+}
+
 int Run(const Flags& f) {
   torch::set_num_threads(f.threads > 0 ? f.threads
                                        : static_cast<int>(std::max(1u, std::thread::hardware_concurrency())));
@@ -253,6 +288,7 @@ int Run(const Flags& f) {
   std::cerr << "model " << model->config().name << " (" << (source.empty() ? "preset " + f.preset : source)
             << "), trainable parameters: " << trainable << "\n";
 
+  if (!f.resume.empty()) ResumeSettings(f, &options);
   stwam::Trainer trainer(std::move(model), data, options);
   if (!f.resume.empty()) {
     trainer.RestoreOptimizer(f.resume);

@@ -225,6 +225,11 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
                                   {"lr", options_.lr},
                                   {"weight_decay", options_.weight_decay},
                                   {"grad_clip", options_.grad_clip},
+                                  {"warmup_steps", options_.warmup_steps},
+                                  {"final_lr_ratio", options_.final_lr_ratio},
+                                  {"video_frames", options_.video_frames},
+                                  {"video_stride", options_.video_stride},
+                                  {"checkpoint_every", options_.checkpoint_every},
                                   {"seed", options_.seed}};
   std::ofstream(staging / "trainer_state.json") << state.dump(2) << "\n";
   // Keep anything else the user put into the directory (loss curves, logs).

@@ -423,6 +423,78 @@ TEST(Checkpoint, StorageRecordProblemsAreClearErrors) {
   EXPECT_EQ(empty.root.Find("w")->AsTensor().numel(), 0);
 }
 
+uint64_t GetLE(const std::string& b, size_t at, int n) {
+  uint64_t v = 0;
+  for (int i = n; i-- > 0;) v = (v << 8) | static_cast<uint8_t>(b[at + static_cast<size_t>(i)]);
+  return v;
+}
+void PutLE(std::string* b, size_t at, uint64_t v, int n) {
+  for (int i = 0; i < n; ++i) (*b)[at + static_cast<size_t>(i)] = static_cast<char>((v >> (8 * i)) & 0xff);
+}
+
+// The offset of `name`'s central directory header in a PyTorchStreamWriter archive.
+size_t CentralHeader(const std::string& zip, const std::string& name) {
+  const size_t eocd = zip.rfind(std::string("PK\x05\x06", 4));
+  size_t p = GetLE(zip, eocd + 16, 4);
+  while (zip.compare(p, 4, std::string("PK\x01\x02", 4)) == 0) {
+    const size_t name_len = GetLE(zip, p + 28, 2);
+    if (zip.compare(p + 46, name_len, name) == 0) return p;
+    p += 46 + name_len + GetLE(zip, p + 30, 2) + GetLE(zip, p + 32, 2);
+  }
+  ADD_FAILURE() << "no central directory entry " << name;
+  return 0;
+}
+
+// Moves `name`'s sizes into a zip64 extra field (both 32-bit fields saturated), as zip writers do for large
+// records, and fixes up the directory sizes and the zip64 end-record locator (the writer always emits them).
+std::string WithZip64Sizes(std::string zip, const std::string& name, uint64_t uncomp, uint64_t comp) {
+  const size_t h = CentralHeader(zip, name);
+  std::string extra(20, '\0');
+  PutLE(&extra, 0, 0x0001, 2);
+  PutLE(&extra, 2, 16, 2);
+  PutLE(&extra, 4, uncomp, 8);
+  PutLE(&extra, 12, comp, 8);
+  PutLE(&zip, h + 20, 0xFFFFFFFF, 4);
+  PutLE(&zip, h + 24, 0xFFFFFFFF, 4);
+  PutLE(&zip, h + 30, GetLE(zip, h + 30, 2) + extra.size(), 2);
+  zip.insert(h + 46 + GetLE(zip, h + 28, 2), extra);
+  const size_t eocd = zip.rfind(std::string("PK\x05\x06", 4));
+  PutLE(&zip, eocd + 12, GetLE(zip, eocd + 12, 4) + extra.size(), 4);
+  const size_t zip64_eocd = zip.rfind(std::string("PK\x06\x06", 4));
+  PutLE(&zip, zip64_eocd + 40, GetLE(zip, zip64_eocd + 40, 8) + extra.size(), 8);
+  const size_t locator = zip.rfind(std::string("PK\x06\x07", 4));
+  PutLE(&zip, locator + 8, zip64_eocd, 8);
+  return zip;
+}
+
+// Found by tests/fuzz/checkpoint_fuzz (regressions/checkpoint/): the zip reader allocates the uncompressed
+// size a record claims before inflating it.
+TEST(Checkpoint, RecordsClaimingMoreBytesThanTheyHoldAreRefused) {
+  const std::string zip = TensorArchive(7, 1, {2, 3}, {3, 1}, 7);
+  {  // data.pkl "deflated" to 3.75 GiB.
+    std::string bomb = zip;
+    const size_t h = CentralHeader(bomb, "archive/data.pkl");
+    PutLE(&bomb, h + 10, 8, 2);
+    PutLE(&bomb, h + 24, 0xF0000000, 4);
+    ExpectParseError(bomb, "zip record 'archive/data.pkl' claims 4026531840 bytes from " +
+                               std::to_string(GetLE(zip, h + 20, 4)) + " compressed bytes in a " +
+                               std::to_string(zip.size()) + "-byte archive");
+  }
+  // Zip64 sizes: the true ones still parse (the check reads the directory as miniz does); a stored storage
+  // record claiming 1 TiB, or more stored bytes than the archive has, is refused.
+  const size_t storage_bytes = 7 * 4;
+  EXPECT_EQ(ParseTorchCheckpoint(WithZip64Sizes(zip, "archive/data/0", storage_bytes, storage_bytes), "crafted.pt")
+                .root.Find("w")
+                ->AsTensor()
+                .sizes()
+                .vec(),
+            (std::vector<int64_t>{2, 3}));
+  ExpectParseError(WithZip64Sizes(zip, "archive/data/0", uint64_t{1} << 40, storage_bytes),
+                   "zip record 'archive/data/0' claims 1099511627776 bytes from 28 stored bytes");
+  ExpectParseError(WithZip64Sizes(zip, "archive/data/0", uint64_t{1} << 40, uint64_t{1} << 40),
+                   "zip record 'archive/data/0' claims 1099511627776 bytes from 1099511627776 stored bytes");
+}
+
 TEST(Checkpoint, BadOpcodesAndTruncatedPicklesAreClearErrors) {
   ExpectPickleError(std::string("\x80\x02\xff.", 4), "data.pkl offset 2 (opcode 0xff): unsupported pickle opcode");
   ExpectPickleError(PickleBuilder().Op('}').b, "pickle ends without STOP");

@@ -75,6 +75,28 @@ TEST(Safetensors, CorruptHeaderIsAClearError) {
   EXPECT_THROW(ReadSafetensors(missing_dir), WeightError);
 }
 
+std::string WithHeader(const std::string& header) {
+  std::string bytes(8, '\0');
+  for (int i = 0; i < 8; ++i) bytes[i] = static_cast<char>((header.size() >> (8 * i)) & 0xff);
+  return bytes + header;
+}
+
+// Found by tests/fuzz/safetensors_fuzz (regressions/safetensors/): dumping a deeply nested metadata value
+// overflowed the stack.
+TEST(Safetensors, DeeplyNestedMetadataIsAClearError) {
+  const size_t depth = 100000;
+  const std::string deep = std::string(depth, '[') + std::string(depth, ']');
+  try {
+    ParseSafetensors(WithHeader(R"({"__metadata__":{"ok":"1","deep":)" + deep + "}}"), "mem");
+    FAIL() << "expected WeightError";
+  } catch (const WeightError& e) {
+    EXPECT_STREQ(e.what(), "mem: __metadata__ entry 'deep' is nested deeper than 64 levels");
+  }
+  // Shallow non-string values are still kept as their JSON text.
+  const std::string ok = std::string(63, '[') + "1" + std::string(63, ']');
+  EXPECT_EQ(ParseSafetensors(WithHeader(R"({"__metadata__":{"v":)" + ok + "}}"), "mem").metadata.at("v"), ok);
+}
+
 TEST(ParityFixtures, AllFixtureFilesParse) {
   STWAM_REQUIRE_PARITY();
   int files = 0;

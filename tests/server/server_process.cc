@@ -80,7 +80,7 @@ bool ServerProcess::Start(const std::vector<std::string>& extra_args, std::strin
     execv(bin.c_str(), argv.data());
     _exit(127);
   }
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(180);
   while (std::chrono::steady_clock::now() < deadline) {
     std::ifstream in(port_file);
     if (in) {
@@ -99,7 +99,7 @@ bool ServerProcess::Start(const std::vector<std::string>& extra_args, std::strin
     }
     std::this_thread::sleep_for(std::chrono::milliseconds(20));
   }
-  *error = "no port file after 60 s: " + log();
+  *error = "no port file after 180 s: " + log();
   return false;
 }
 

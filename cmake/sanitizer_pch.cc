@@ -1,0 +1,1 @@
+// The one (empty) source of the precompiled-header provider targets of cmake/sanitizers.cmake.
