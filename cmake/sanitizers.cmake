@@ -10,14 +10,13 @@
 # sanitized processes started by tests (stwam-server, stwam-sim, stwam-piper) behave the same.
 set(STWAM_SANITIZE "" CACHE STRING "Sanitizers for the torch-free targets (-fsanitize= list, e.g. address,undefined or thread); empty: none")
 option(STWAM_SANITIZE_TORCH "Instrument the LibTorch targets too (slow to build, no ccache sharing with the main build)" OFF)
-option(STWAM_SANITIZE_PCH "Precompile the gRPC (and GoogleTest) headers for the instrumented gRPC targets" ON)
 
 if(STWAM_SANITIZE)
   if(STWAM_SANITIZE MATCHES "thread" AND STWAM_SANITIZE MATCHES "address|leak")
     message(FATAL_ERROR "STWAM_SANITIZE=${STWAM_SANITIZE}: ThreadSanitizer cannot be combined with AddressSanitizer")
   endif()
   # AddressSanitizer at -O0: GCC's ASan instrumentation at -O1 doubles the compile time of the gRPC
-  # and test files (measured: 50 s vs 24 s CPU for server_integration_test.cc), and the tests wait
+  # and test files (measured: 57 s vs 28 s CPU for server_integration_test.cc), and the tests wait
   # on processes and sockets more than they compute. ThreadSanitizer keeps -O1 (its tree is small,
   # its run time is not). -g1: line numbers in reports. UB aborts (no recovery) so a test fails.
   if(STWAM_SANITIZE MATCHES "address")
@@ -44,42 +43,6 @@ if(STWAM_SANITIZE)
     set(${out} ${targets} PARENT_SCOPE)
   endfunction()
 
-  # The gRPC headers cost ~5 s of every instrumented translation unit that includes them, about a
-  # third of the sanitizer build. Two provider targets precompile them once, with the sanitizer
-  # flags; gRPC users reuse the one that fits (GoogleTest only for the test binaries, whose macros
-  # must not reach product code). Left out: position-independent targets (the proto libraries) and
-  # targets that link the model, whose LibTorch definitions (_GLIBCXX_USE_CXX11_ABI) GCC would
-  # rightly find inconsistent with the header.
-  function(_stwam_sanitize_pch_provider name)
-    add_library(${name} OBJECT ${PROJECT_SOURCE_DIR}/cmake/sanitizer_pch.cc)
-    target_compile_options(${name} PRIVATE ${STWAM_SANITIZE_COMPILE_OPTIONS})
-    target_link_libraries(${name} PRIVATE gRPC::grpc++ absl::status absl::statusor)
-    target_precompile_headers(${name} PRIVATE <grpcpp/grpcpp.h> <absl/status/statusor.h> ${ARGN} <functional> <map>
-                              <memory> <mutex> <string> <vector>)
-  endfunction()
-
-  function(_stwam_sanitize_reuse_pch target)
-    get_target_property(pic ${target} POSITION_INDEPENDENT_CODE)
-    get_target_property(libs ${target} LINK_LIBRARIES)
-    if(pic OR NOT libs OR "stwam_model" IN_LIST libs)
-      return()
-    endif()
-    set(uses_grpc OFF)
-    foreach(lib stwam_proto stwam_health_proto gRPC::grpc++ stwam_client stwam_server_core stwam_piper)
-      if(lib IN_LIST libs)
-        set(uses_grpc ON)
-      endif()
-    endforeach()
-    if(NOT uses_grpc)
-      return()
-    endif()
-    if("GTest::gtest" IN_LIST libs OR "GTest::gtest_main" IN_LIST libs)
-      target_precompile_headers(${target} REUSE_FROM stwam_sanitize_pch_grpc_gtest)
-    else()
-      target_precompile_headers(${target} REUSE_FROM stwam_sanitize_pch_grpc)
-    endif()
-  endfunction()
-
   # Runs once every directory is processed (deferred below), so it sees all targets.
   function(_stwam_sanitize_apply)
     _stwam_sanitize_collect_targets(${PROJECT_SOURCE_DIR} targets)
@@ -87,11 +50,6 @@ if(STWAM_SANITIZE)
     add_library(stwam_sanitizer_defaults OBJECT ${PROJECT_SOURCE_DIR}/cmake/sanitizer_defaults.cc)
     target_compile_definitions(stwam_sanitizer_defaults PRIVATE
                                STWAM_SANITIZER_SUPPRESSIONS="${PROJECT_SOURCE_DIR}/cmake/sanitizers")
-    if(STWAM_SANITIZE_PCH)
-      _stwam_sanitize_pch_provider(stwam_sanitize_pch_grpc)
-      _stwam_sanitize_pch_provider(stwam_sanitize_pch_grpc_gtest <gtest/gtest.h> <nlohmann/json.hpp>)
-      target_link_libraries(stwam_sanitize_pch_grpc_gtest PRIVATE GTest::gtest nlohmann_json::nlohmann_json)
-    endif()
     foreach(target ${targets})
       get_target_property(type ${target} TYPE)
       if(NOT type MATCHES "^(EXECUTABLE|STATIC_LIBRARY|SHARED_LIBRARY|MODULE_LIBRARY|OBJECT_LIBRARY)$")
@@ -101,9 +59,6 @@ if(STWAM_SANITIZE)
       get_target_property(pch_from ${target} PRECOMPILE_HEADERS_REUSE_FROM)
       if(STWAM_SANITIZE_TORCH OR (NOT pch AND NOT pch_from))
         target_compile_options(${target} PRIVATE ${STWAM_SANITIZE_COMPILE_OPTIONS})
-        if(STWAM_SANITIZE_PCH AND NOT pch AND NOT pch_from)
-          _stwam_sanitize_reuse_pch(${target})
-        endif()
       endif()
       if(type MATCHES "^(EXECUTABLE|SHARED_LIBRARY|MODULE_LIBRARY)$")
         target_link_options(${target} PRIVATE ${STWAM_SANITIZE_LINK_OPTIONS})

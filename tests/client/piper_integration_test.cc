@@ -220,6 +220,10 @@ std::vector<float> ServedAction(const std::map<int64_t, std::vector<float>>& chu
 
 // Runs a command with stdout+stderr into `log`; returns its pid.
 pid_t Spawn(const std::vector<std::string>& args, const std::string& log) {
+  // Built before fork: the child of a multi-threaded process may only make async-signal-safe calls.
+  std::vector<char*> argv;
+  for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
+  argv.push_back(nullptr);
   const pid_t pid = fork();
   if (pid == 0) {
     const int fd = open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
@@ -227,9 +231,6 @@ pid_t Spawn(const std::vector<std::string>& args, const std::string& log) {
       dup2(fd, 1);
       dup2(fd, 2);
     }
-    std::vector<char*> argv;
-    for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-    argv.push_back(nullptr);
     execv(args[0].c_str(), argv.data());
     _exit(127);
   }

@@ -285,8 +285,11 @@ TEST(ServerIntegrationFaults, SigtermUnderLoadFinishesInFlightWorkAndRefusesNewC
         grpc::Status st = client.Act(id, Obs(step, c), &chunk);
         ++codes[c][st.error_code()];
         if (st.ok() && !signalled.load()) ++ok_before;
-        if (st.ok()) EXPECT_EQ(chunk.actions_size(), 32 * 7);
-        if (!st.ok()) std::this_thread::sleep_for(milliseconds(50));
+        if (st.ok()) {
+          EXPECT_EQ(chunk.actions_size(), 32 * 7);
+        } else {
+          std::this_thread::sleep_for(milliseconds(50));
+        }
       }
     });
   }

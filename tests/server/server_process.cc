@@ -63,6 +63,11 @@ bool ServerProcess::Start(const std::vector<std::string>& extra_args, std::strin
                                    "--num_threads=1"};
   args.insert(args.end(), extra_args.begin(), extra_args.end());
   const std::string log_path = dir_.File("server.log");
+  // Built before fork: the child of a multi-threaded process may only make async-signal-safe calls
+  // (no malloc; another thread may hold the allocator lock, which deadlocks the child under ASan).
+  std::vector<char*> argv;
+  for (auto& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
   pid_ = fork();
   if (pid_ < 0) {
     *error = "fork failed";
@@ -74,9 +79,6 @@ bool ServerProcess::Start(const std::vector<std::string>& extra_args, std::strin
       dup2(fd, 1);
       dup2(fd, 2);
     }
-    std::vector<char*> argv;
-    for (auto& a : args) argv.push_back(a.data());
-    argv.push_back(nullptr);
     execv(bin.c_str(), argv.data());
     _exit(127);
   }

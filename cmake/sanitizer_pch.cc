@@ -1,1 +1,0 @@
-// The one (empty) source of the precompiled-header provider targets of cmake/sanitizers.cmake.
