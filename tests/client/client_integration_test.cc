@@ -41,20 +41,7 @@ std::string SimBinary() {
 
 // Runs a command to completion with stdout+stderr in `log`; returns its exit status (-1 on signal).
 int RunCommand(const std::vector<std::string>& args, const std::string& log) {
-  // Built before fork: the child of a multi-threaded process may only make async-signal-safe calls.
-  std::vector<char*> argv;
-  for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-  argv.push_back(nullptr);
-  const pid_t pid = fork();
-  if (pid == 0) {
-    const int fd = open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    if (fd >= 0) {
-      dup2(fd, 1);
-      dup2(fd, 2);
-    }
-    execv(args[0].c_str(), argv.data());
-    _exit(127);
-  }
+  const pid_t pid = server::testing::SpawnWithLog(args, log);
   int status = 0;
   waitpid(pid, &status, 0);
   return WIFEXITED(status) ? WEXITSTATUS(status) : -1;

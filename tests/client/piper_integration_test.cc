@@ -30,6 +30,7 @@ namespace stwam::piper {
 namespace {
 
 using server::testing::ServerProcess;
+using server::testing::SpawnWithLog;
 using server::testing::TempDir;
 using std::chrono::milliseconds;
 using std::chrono::seconds;
@@ -216,25 +217,6 @@ std::vector<float> ServedAction(const std::map<int64_t, std::vector<float>>& chu
   const auto it = chunks.find(q);
   if (it == chunks.end()) return {};
   return std::vector<float>(it->second.begin() + (step - q) * 7, it->second.begin() + (step - q + 1) * 7);
-}
-
-// Runs a command with stdout+stderr into `log`; returns its pid.
-pid_t Spawn(const std::vector<std::string>& args, const std::string& log) {
-  // Built before fork: the child of a multi-threaded process may only make async-signal-safe calls.
-  std::vector<char*> argv;
-  for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-  argv.push_back(nullptr);
-  const pid_t pid = fork();
-  if (pid == 0) {
-    const int fd = open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    if (fd >= 0) {
-      dup2(fd, 1);
-      dup2(fd, 2);
-    }
-    execv(args[0].c_str(), argv.data());
-    _exit(127);
-  }
-  return pid;
 }
 
 // Waits for `pid` at most `timeout` (then SIGKILLs it); its exit code, -1 after a signal or kill.
@@ -719,7 +701,8 @@ TEST_F(ClientIntegrationPiper, BinaryRunsStopsOnSigtermAndTripsTheWatchdog) {
     return a;
   };
   {
-    const pid_t pid = Spawn(args({"--max_steps=15", "--act_seed=3", "--replan_steps=10"}), dir.File("joint.log"));
+    const pid_t pid =
+        SpawnWithLog(args({"--max_steps=15", "--act_seed=3", "--replan_steps=10"}), dir.File("joint.log"));
     EXPECT_EQ(Wait(pid, seconds(120)), 0) << Slurp(dir.File("joint.log"));
     const std::string out = Slurp(dir.File("joint.log"));
     EXPECT_NE(out.find("model stwam-tiny, action_dim 7, state_dim 8"), std::string::npos) << out;
@@ -728,8 +711,8 @@ TEST_F(ClientIntegrationPiper, BinaryRunsStopsOnSigtermAndTripsTheWatchdog) {
     EXPECT_NE(out.find("motors_disabled=1"), std::string::npos) << out;
   }
   {
-    const pid_t pid =
-        Spawn(args({"--max_steps=12", "--action_space=eef_delta", "--max_eef_delta_m=0.005"}), dir.File("eef.log"));
+    const pid_t pid = SpawnWithLog(args({"--max_steps=12", "--action_space=eef_delta", "--max_eef_delta_m=0.005"}),
+                                   dir.File("eef.log"));
     EXPECT_EQ(Wait(pid, seconds(120)), 0) << Slurp(dir.File("eef.log"));
     const std::string out = Slurp(dir.File("eef.log"));
     EXPECT_NE(out.find("stopped: completed (12 control steps)"), std::string::npos) << out;
@@ -737,7 +720,7 @@ TEST_F(ClientIntegrationPiper, BinaryRunsStopsOnSigtermAndTripsTheWatchdog) {
   }
   {  // SIGTERM while it runs: an operator stop.
     const double acts = ActsOk(server_);
-    const pid_t pid = Spawn(args({}), dir.File("term.log"));
+    const pid_t pid = SpawnWithLog(args({}), dir.File("term.log"));
     const auto deadline = Clock::now() + seconds(120);
     while (ActsOk(server_) < acts + 2 && Clock::now() < deadline) std::this_thread::sleep_for(milliseconds(20));
     kill(pid, SIGTERM);
@@ -748,7 +731,7 @@ TEST_F(ClientIntegrationPiper, BinaryRunsStopsOnSigtermAndTripsTheWatchdog) {
   }
   {  // The server killed under it: hold, then disable (exit 1).
     const double acts = ActsOk(server_);
-    const pid_t pid = Spawn(args({"--watchdog_hold_ms=200", "--watchdog_disable_ms=600"}), dir.File("kill.log"));
+    const pid_t pid = SpawnWithLog(args({"--watchdog_hold_ms=200", "--watchdog_disable_ms=600"}), dir.File("kill.log"));
     const auto deadline = Clock::now() + seconds(120);
     while (ActsOk(server_) < acts + 2 && Clock::now() < deadline) std::this_thread::sleep_for(milliseconds(20));
     server_.Signal(SIGKILL, seconds(30));

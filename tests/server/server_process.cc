@@ -52,6 +52,23 @@ ServerProcess::~ServerProcess() {
   }
 }
 
+pid_t SpawnWithLog(const std::vector<std::string>& args, const std::string& log) {
+  std::vector<char*> argv;
+  for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
+  argv.push_back(nullptr);
+  const pid_t pid = fork();
+  if (pid == 0) {
+    const int fd = open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    if (fd >= 0) {
+      dup2(fd, 1);
+      dup2(fd, 2);
+    }
+    execv(argv[0], argv.data());
+    _exit(127);
+  }
+  return pid;
+}
+
 bool ServerProcess::Start(const std::vector<std::string>& extra_args, std::string* error) {
   const std::string bin = ServerBinary();
   const std::string port_file = dir_.File("ports.json");
@@ -63,24 +80,10 @@ bool ServerProcess::Start(const std::vector<std::string>& extra_args, std::strin
                                    "--num_threads=1"};
   args.insert(args.end(), extra_args.begin(), extra_args.end());
   const std::string log_path = dir_.File("server.log");
-  // Built before fork: the child of a multi-threaded process may only make async-signal-safe calls
-  // (no malloc; another thread may hold the allocator lock, which deadlocks the child under ASan).
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  pid_ = fork();
+  pid_ = SpawnWithLog(args, log_path);
   if (pid_ < 0) {
     *error = "fork failed";
     return false;
-  }
-  if (pid_ == 0) {
-    int fd = open(log_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    if (fd >= 0) {
-      dup2(fd, 1);
-      dup2(fd, 2);
-    }
-    execv(bin.c_str(), argv.data());
-    _exit(127);
   }
   const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(180);
   while (std::chrono::steady_clock::now() < deadline) {

@@ -2,6 +2,7 @@
 #pragma once
 
 #include <grpcpp/grpcpp.h>
+#include <sys/types.h>
 
 #include <chrono>
 #include <map>
@@ -25,6 +26,11 @@ class TempDir {
  private:
   std::string path_;
 };
+
+// Starts `args[0]` with `args` and stdout+stderr into the file `log`; returns its pid, -1 if fork
+// failed. The argv array is built before fork (the child of a multi-threaded process may only make
+// async-signal-safe calls: no malloc, another thread may hold the allocator lock).
+pid_t SpawnWithLog(const std::vector<std::string>& args, const std::string& log);
 
 // Path of the stwam-server binary, or empty when this build has none (tests skip).
 std::string ServerBinary();
