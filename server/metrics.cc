@@ -100,6 +100,11 @@ Metrics::Metrics() : registry_(std::make_shared<prometheus::Registry>()) {
                       .Help("1 once the model is loaded and warmed up, 0 before and while draining")
                       .Register(reg)
                       .Add({});
+  stream_queued_ = &prometheus::BuildGauge()
+                        .Name("stwam_stream_queued_responses")
+                        .Help("StreamSession answers queued for clients that have not read them yet (all streams)")
+                        .Register(reg)
+                        .Add({});
   // Pre-create the per-stage series so a scrape before the first query already lists them.
   for (const char* stage : {"vae", "dino", "vlm", "cair", "prefill", "denoise", "total"}) {
     inference_duration_->Add({{"stage", stage}}, DurationBuckets());
@@ -117,6 +122,7 @@ void Metrics::ObserveRequest(const std::string& rpc, absl::StatusCode code, doub
 void Metrics::AddFrames(int count) { frames_total_->Increment(count); }
 void Metrics::SetSessionsActive(size_t count) { sessions_active_->Set(static_cast<double>(count)); }
 void Metrics::SetModelReady(bool ready) { model_ready_->Set(ready ? 1 : 0); }
+void Metrics::AddStreamQueued(int delta) { stream_queued_->Increment(delta); }
 void Metrics::OnQueueDepth(size_t depth) { queue_depth_->Set(static_cast<double>(depth)); }
 void Metrics::OnQueueWait(double seconds) { queue_duration_->Observe(seconds); }
 void Metrics::OnFramesEncoded(int count, double seconds) { history_duration_->Observe(seconds); }

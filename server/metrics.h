@@ -4,6 +4,7 @@
 //   stwam_inference_duration_seconds{stage}   histogram   stwam_sessions_active           gauge
 //   stwam_batch_size                          histogram   stwam_queue_depth               gauge
 //   stwam_history_encode_duration_seconds     histogram   stwam_model_ready               gauge
+//   stwam_stream_queued_responses             gauge (answers waiting for StreamSession clients to read them)
 // Duration buckets span 1 ms to 10 s. The exposer (HTTP /metrics) is created by the binary.
 #pragma once
 
@@ -37,6 +38,8 @@ class Metrics final : public SchedulerObserver {
   void AddFrames(int count);
   void SetSessionsActive(size_t count);
   void SetModelReady(bool ready);
+  // `delta` responses were queued for (+) or handed to (-) a StreamSession writer.
+  void AddStreamQueued(int delta);
 
   // SchedulerObserver.
   void OnQueueDepth(size_t depth) override;
@@ -59,6 +62,7 @@ class Metrics final : public SchedulerObserver {
   prometheus::Gauge* sessions_active_;
   prometheus::Gauge* queue_depth_;
   prometheus::Gauge* model_ready_;
+  prometheus::Gauge* stream_queued_;
 };
 
 // "OK", "INVALID_ARGUMENT", ... (the gRPC spelling).

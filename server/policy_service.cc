@@ -54,12 +54,14 @@ struct PolicyServiceImpl::StreamState {
   int outstanding = 0;  // Acts queued but not answered yet.
   bool reading_done = false;
   bool draining = false;
+  Metrics* metrics = nullptr;  // Counts the queued answers (stwam_stream_queued_responses); may be null.
 
   void Push(v1::StreamResponse r) {
     {
       std::lock_guard<std::mutex> lock(mu);
       outbox.push_back(std::move(r));
     }
+    if (metrics) metrics->AddStreamQueued(1);
     cv.notify_all();
   }
 
@@ -402,6 +404,7 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
   }
   const std::string identity = std::move(*admitted);
   StreamState state;
+  state.metrics = metrics_;
   {
     std::lock_guard<std::mutex> lock(streams_mu_);
     state.draining = phase_.load() == Phase::kDraining;
@@ -419,6 +422,7 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
         v1::StreamResponse r = std::move(state.outbox.front());
         state.outbox.pop_front();
         lock.unlock();
+        if (metrics_) metrics_->AddStreamQueued(-1);
         state.cv.notify_all();  // Room for the reader (WaitForRoom).
         stream->Write(r);
         lock.lock();
@@ -468,11 +472,12 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
                           r.mutable_error()->set_message(std::string(result.message()));
                         }
                         Record("StreamSession/Act", result, start);
-                        {
-                          std::lock_guard<std::mutex> lock(state.mu);
-                          state.outbox.push_back(std::move(r));
-                          --state.outstanding;
-                        }
+                        // Notified under the lock: once `outstanding` reaches 0 the handler may return
+                        // and destroy `state`, which it can only do after this unlock.
+                        std::lock_guard<std::mutex> lock(state.mu);
+                        state.outbox.push_back(std::move(r));
+                        --state.outstanding;
+                        if (metrics_) metrics_->AddStreamQueued(1);
                         state.cv.notify_all();
                       });
         if (!st.ok()) {
@@ -499,6 +504,8 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
     // A query accepted just as the drain began may outlive the writer; its callback uses `state`.
     std::unique_lock<std::mutex> lock(state.mu);
     state.cv.wait(lock, [&] { return state.outstanding == 0; });
+    // Answers of such late queries are never written; they leave the queued-responses gauge here.
+    if (metrics_) metrics_->AddStreamQueued(-static_cast<int>(state.outbox.size()));
   }
   {
     std::lock_guard<std::mutex> lock(streams_mu_);

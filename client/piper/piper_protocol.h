@@ -60,9 +60,9 @@ CanFrame EncodeMotorEnable(const MotorEnable& m);
 absl::StatusOr<MotorEnable> DecodeMotorEnable(const CanFrame& f);
 
 // 0x151: b0 ctrl mode (0x00 standby, 0x01 CAN, 0x03 ethernet, 0x04 wifi, 0x07 offline), b1 move
-// mode (0x00 P, 0x01 J, 0x02 L, 0x03 C, 0x04 M), b2 speed 0..100 %, b3 mit mode (0x00 position-
-// velocity, 0xAD MIT), b4 dwell time, b5 install position (0x00 invalid, 0x01 horizontal, 0x02
-// left, 0x03 right).
+// mode (0x00 P, 0x01 J, 0x02 L, 0x03 C, 0x04 M from firmware V1.5-2, 0x05 CPV from V1.8-1), b2 speed
+// 0..100 %, b3 mit mode (0x00 position-velocity, 0xAD MIT), b4 dwell time, b5 install position (0x00
+// invalid, 0x01 horizontal, 0x02 left, 0x03 right). This client only sends P and J.
 constexpr uint8_t kCtrlModeCan = 0x01;
 constexpr uint8_t kMoveModeP = 0x00;
 constexpr uint8_t kMoveModeJ = 0x01;

@@ -294,6 +294,9 @@ TEST(PiperProtocol, RejectsMalformedFrames) {
   EXPECT_TRUE(bad(DecodeMotionControl(F(0x151, {0x01, 0x01, 0x65, 0, 0, 0, 0, 0})).status(), "speed"));
   EXPECT_TRUE(bad(DecodeMotionControl(F(0x151, {0x01, 0x01, 0x32, 0x12, 0, 0, 0, 0})).status(), "mit mode"));
   EXPECT_TRUE(bad(DecodeMotionControl(F(0x151, {0x02, 0x01, 0x32, 0x00, 0, 0, 0, 0})).status(), "ctrl mode"));
+  EXPECT_TRUE(bad(DecodeMotionControl(F(0x151, {0x01, 0x06, 0x32, 0x00, 0, 0, 0, 0})).status(), "move mode"));
+  EXPECT_TRUE(DecodeMotionControl(F(0x151, {0x01, 0x05, 0x32, 0x00, 0, 0, 0, 0})).ok());  // MOVE CPV (V1.8-1).
+  EXPECT_TRUE(bad(DecodeMotionControl(F(0x151, {0x01, 0x01, 0x32, 0x00, 0, 0x04, 0, 0})).status(), "install"));
   EXPECT_TRUE(bad(DecodeEmergency(F(0x150, {0x03, 0, 0, 0, 0, 0, 0, 0})).status(), "emergency code"));
   EXPECT_TRUE(bad(DecodeGripperCommand(F(0x159, {0, 0, 0, 0, 0x03, 0xe8, 0x01, 0x55})).status(), "set-zero"));
   EXPECT_TRUE(bad(DecodeGripperCommand(F(0x159, {0, 0, 0, 0, 0x03, 0xe8, 0x04, 0x00})).status(), "gripper code"));

@@ -104,6 +104,58 @@ TEST(ServerIntegrationSecurity, SizeLimitsNameTheFieldAndTheLimit) {
   EXPECT_EQ(server->Signal(SIGTERM, seconds(60)), 0);
 }
 
+// Every open StreamSession holds one handler thread; --max_threads bounds them. Beyond the quota the
+// server answers new calls at once with RESOURCE_EXHAUSTED instead of starting more threads, and it
+// serves again as soon as streams close.
+TEST(ServerIntegrationSecurity, ThreadQuotaRefusesCallsBeyondItAndRecovers) {
+  REQUIRE_SERVER_BINARY();
+  auto server = StartServer({"--max_threads=6"});
+  ASSERT_NE(server, nullptr);
+  Client client(server->Channel());
+  const std::string id = client.MustCreate();
+  struct OpenStream {
+    grpc::ClientContext ctx;
+    std::unique_ptr<grpc::ClientReaderWriter<v1::StreamRequest, v1::StreamResponse>> stream;
+  };
+  std::vector<std::unique_ptr<OpenStream>> open;
+  grpc::Status refused;
+  for (int i = 0; i < 16 && refused.ok(); ++i) {
+    auto s = std::make_unique<OpenStream>();
+    s->ctx.set_deadline(std::chrono::system_clock::now() + seconds(30));
+    s->stream = client.stub()->StreamSession(&s->ctx);
+    v1::StreamRequest req;
+    req.set_request_id(1);
+    req.mutable_frames()->set_session_id(id);
+    v1::StreamResponse resp;
+    if (s->stream->Write(req) && s->stream->Read(&resp)) {
+      open.push_back(std::move(s));  // Served: its handler thread stays in Read until we close it.
+    } else {
+      refused = s->stream->Finish();
+    }
+  }
+  std::printf("thread quota 6: %zu streams held open, the next one got %d (%s)\n", open.size(),
+              static_cast<int>(refused.error_code()), refused.error_message().c_str());
+  EXPECT_GE(open.size(), 1u);
+  EXPECT_LT(open.size(), 6u);  // Fewer than the quota: gRPC's own pollers count against it too.
+  EXPECT_EQ(refused.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  // A unary call is refused the same way while the threads are taken.
+  v1::ActionChunk chunk;
+  EXPECT_EQ(client.Act(id, Obs(0, 1), &chunk).error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  for (auto& s : open) {
+    s->stream->WritesDone();
+    EXPECT_TRUE(s->stream->Finish().ok());
+  }
+  // Threads are back: calls succeed again (the quota is released as the handlers return).
+  grpc::Status st;
+  for (int i = 0; i < 50; ++i) {
+    st = client.Act(id, Obs(1, 1), &chunk);
+    if (st.ok()) break;
+    std::this_thread::sleep_for(milliseconds(100));
+  }
+  EXPECT_TRUE(st.ok()) << st.error_message();
+  EXPECT_EQ(server->Signal(SIGTERM, seconds(60)), 0);
+}
+
 TEST(ServerIntegrationSecurity, MutualTlsIdentityExpiredAndForeignCertificates) {
   REQUIRE_SERVER_BINARY();
   auto pki = MakePki();
@@ -217,11 +269,17 @@ TEST(ServerIntegrationFaults, ClientVanishingMidStreamKeepsItsSessionUntilIdleEv
   EXPECT_EQ(server->Signal(SIGTERM, seconds(60)), 0);
 }
 
-TEST(ServerIntegrationFaults, SlowStreamConsumerDoesNotBlockOtherSessions) {
+TEST(ServerIntegrationFaults, SlowStreamConsumerHoldsABoundedBacklogAndDoesNotBlockOthers) {
   REQUIRE_SERVER_BINARY();
   auto server = StartServer({"--max_queue_delay_ms=1"});
   ASSERT_NE(server, nullptr);
-  Client slow(server->Channel()), other(server->Channel());
+  // The slow robot's channel announces a small receive window (no BDP growth), so HTTP/2 flow control
+  // stops the server's writes after a few kilobytes instead of megabytes of transport buffering.
+  grpc::ChannelArguments args;
+  args.SetInt(GRPC_ARG_HTTP2_BDP_PROBE, 0);
+  args.SetInt(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 1024);
+  Client slow(grpc::CreateCustomChannel(server->address(), grpc::InsecureChannelCredentials(), args));
+  Client other(server->Channel());
   const std::string slow_id = slow.MustCreate(), other_id = other.MustCreate();
   // The slow client writes many requests and reads nothing for a while.
   constexpr int kRequests = 20000;
@@ -238,19 +296,26 @@ TEST(ServerIntegrationFaults, SlowStreamConsumerDoesNotBlockOtherSessions) {
     }
     stream->WritesDone();
   });
+  // Wait until the writer is stuck (flow control pushed back through the server) or done.
+  int last = -1;
+  for (int i = 0; i < 100 && sent.load() != last; ++i) {
+    last = sent.load();
+    std::this_thread::sleep_for(milliseconds(300));
+  }
+  const int written_before_reading = sent.load();
+  const double queued = ParsePrometheus(HttpGet(server->metrics_port(), "/metrics"))["stwam_stream_queued_responses"];
+  std::printf("slow consumer: %d of %d requests written before reading anything; %.0f answers queued in the server\n",
+              written_before_reading, kRequests, queued);
+  // The server's writer is stalled by flow control and its reader stopped at the backlog bound: exactly
+  // 64 answers wait. (The client's small requests themselves fit the server transport's receive window,
+  // so the client's writes need not block.)
+  EXPECT_EQ(queued, 64);
   // Meanwhile another robot is served normally.
   for (int i = 0; i < 3; ++i) {
     v1::ActionChunk chunk;
     grpc::Status st = other.Act(other_id, Obs(i, i), &chunk);
     EXPECT_TRUE(st.ok()) << st.error_message();
   }
-  // Wait until the writer is stuck (flow control pushed back) or done.
-  int last = -1;
-  for (int i = 0; i < 100 && sent.load() != last; ++i) {
-    last = sent.load();
-    std::this_thread::sleep_for(milliseconds(300));
-  }
-  std::printf("slow consumer: %d of %d requests written before reading anything\n", sent.load(), kRequests);
   // Now it reads: every answer arrives, in order, none lost.
   v1::StreamResponse resp;
   uint64_t expected = 1;
@@ -262,6 +327,7 @@ TEST(ServerIntegrationFaults, SlowStreamConsumerDoesNotBlockOtherSessions) {
   writer.join();
   EXPECT_EQ(expected - 1, static_cast<uint64_t>(kRequests));
   EXPECT_TRUE(stream->Finish().ok());
+  EXPECT_EQ(ParsePrometheus(HttpGet(server->metrics_port(), "/metrics"))["stwam_stream_queued_responses"], 0);
   EXPECT_EQ(server->Signal(SIGTERM, seconds(60)), 0);
 }
 
