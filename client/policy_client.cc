@@ -17,7 +17,11 @@ absl::StatusOr<std::string> ReadFile(const std::string& path, const std::string&
   return ss.str();
 }
 
-bool Retryable(const grpc::Status& st) { return st.error_code() == grpc::StatusCode::UNAVAILABLE; }
+// CANCELLED too: the library never cancels its own unary calls, so a CANCELLED one was cut off by a
+// server shutting down (gRPC cancels calls still pending at the end of its drain).
+bool Retryable(const grpc::Status& st) {
+  return st.error_code() == grpc::StatusCode::UNAVAILABLE || st.error_code() == grpc::StatusCode::CANCELLED;
+}
 
 void SleepWithJitter(std::chrono::milliseconds base) {
   thread_local std::mt19937 rng(std::random_device{}());

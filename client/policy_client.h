@@ -10,7 +10,8 @@
 //
 // Every call carries a deadline (ClientOptions), the bearer token when one is set, and is retried
 // with exponential backoff while the server answers UNAVAILABLE (connection lost, model still
-// loading, draining). Retrying is safe for every RPC of this API: frames and queries at a step the
+// loading, draining) or CANCELLED (this library never cancels its own calls, so that comes from a
+// server shutting down under the call). Retrying is safe for every RPC of this API: frames and queries at a step the
 // session already holds replace it. A session the server no longer knows (NOT_FOUND: evicted after
 // its idle timeout, or the server restarted) is re-created with the same instruction when
 // `reopen_lost_sessions` is set; its history then starts afresh.
@@ -63,7 +64,7 @@ struct ClientOptions {
   // Connect keeps retrying GetPolicyInfo (server starting, model loading) for this long.
   std::chrono::milliseconds connect_timeout{60000};
 
-  // Retries on UNAVAILABLE: at most max_attempts tries per call, sleeping initial_backoff,
+  // Retries on UNAVAILABLE / CANCELLED: at most max_attempts tries per call, sleeping initial_backoff,
   // multiplied by backoff_multiplier up to max_backoff, with +-20% jitter.
   int max_attempts = 5;
   std::chrono::milliseconds initial_backoff{100};
@@ -109,7 +110,7 @@ class PolicyClient {
   // Opens a session (episode 0) for `instruction`.
   absl::StatusOr<std::unique_ptr<Session>> CreateSession(const std::string& instruction);
 
-  // Calls retried after UNAVAILABLE so far (all sessions).
+  // Calls retried after UNAVAILABLE or CANCELLED so far (all sessions).
   int64_t retries() const { return retries_.load(); }
 
  private:

@@ -438,9 +438,9 @@ TEST_F(ClientIntegrationPiper, JointTargetsFollowTheServedChunksWithinClamps) {
 
 // The server process dies mid-run (SIGKILL: gone at once; SIGTERM: drains and exits 0): no more
 // targets, the command freezes (hold) and the arm settles there, then the motors are disabled.
-// After SIGKILL the client retries UNAVAILABLE longer than the watchdog waits: the watchdog stops
-// the run. After SIGTERM calls reaching the shutting-down server may fail with CANCELLED, which the
-// client does not retry: the run then stops as a policy error, after the same hold.
+// The client retries UNAVAILABLE (and CANCELLED, which a draining server gives calls it cuts off)
+// longer than the watchdog waits: the watchdog stops the run. A call failing another way during the
+// SIGTERM drain would stop it as a policy error, after the same hold; both are accepted.
 void WatchdogAfterServerStops(ServerProcess* server, int sig, std::unique_ptr<client::PolicyClient> client) {
   ASSERT_TRUE(client);
   auto session = client->CreateSession("open the drawer");
