@@ -56,12 +56,27 @@ struct PolicyServiceImpl::StreamState {
   bool draining = false;
   Metrics* metrics = nullptr;  // Counts the queued answers (stwam_stream_queued_responses); may be null.
 
+  // The outbox changes only through these, so the gauge always matches it. *Locked: `mu` is held.
+  void QueueLocked(v1::StreamResponse r) {
+    outbox.push_back(std::move(r));
+    if (metrics) metrics->AddStreamQueued(1);
+  }
+  v1::StreamResponse PopLocked() {
+    v1::StreamResponse r = std::move(outbox.front());
+    outbox.pop_front();
+    if (metrics) metrics->AddStreamQueued(-1);
+    return r;
+  }
+  void DropAllLocked() {
+    if (metrics) metrics->AddStreamQueued(-static_cast<int>(outbox.size()));
+    outbox.clear();
+  }
+
   void Push(v1::StreamResponse r) {
     {
       std::lock_guard<std::mutex> lock(mu);
-      outbox.push_back(std::move(r));
+      QueueLocked(std::move(r));
     }
-    if (metrics) metrics->AddStreamQueued(1);
     cv.notify_all();
   }
 
@@ -419,10 +434,8 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
         return !state.outbox.empty() || ((state.reading_done || state.draining) && state.outstanding == 0);
       });
       if (!state.outbox.empty()) {
-        v1::StreamResponse r = std::move(state.outbox.front());
-        state.outbox.pop_front();
+        v1::StreamResponse r = state.PopLocked();
         lock.unlock();
-        if (metrics_) metrics_->AddStreamQueued(-1);
         state.cv.notify_all();  // Room for the reader (WaitForRoom).
         stream->Write(r);
         lock.lock();
@@ -475,9 +488,8 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
                         // Notified under the lock: once `outstanding` reaches 0 the handler may return
                         // and destroy `state`, which it can only do after this unlock.
                         std::lock_guard<std::mutex> lock(state.mu);
-                        state.outbox.push_back(std::move(r));
+                        state.QueueLocked(std::move(r));
                         --state.outstanding;
-                        if (metrics_) metrics_->AddStreamQueued(1);
                         state.cv.notify_all();
                       });
         if (!st.ok()) {
@@ -505,7 +517,7 @@ grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
     std::unique_lock<std::mutex> lock(state.mu);
     state.cv.wait(lock, [&] { return state.outstanding == 0; });
     // Answers of such late queries are never written; they leave the queued-responses gauge here.
-    if (metrics_) metrics_->AddStreamQueued(-static_cast<int>(state.outbox.size()));
+    state.DropAllLocked();
   }
   {
     std::lock_guard<std::mutex> lock(streams_mu_);
