@@ -105,16 +105,27 @@ class DinoBlockImpl : public torch::nn::Module {
 
     // Rotate q and k together, writing them straight into head-major [2, N, H, S, hd] storage,
     // which attention wants anyway. rotate_half(x) * sin == swap_halves(x) * sin_signed.
-    auto qk_heads = torch::empty({2, n, num_heads_, s, head_dim_}, qkv.options());
-    auto qk_out = qk_heads.permute({1, 3, 0, 2, 4});  // View as [N, S, 2, H, hd].
+    // A trainer fine-tuning the encoder needs autograd, which out= kernels and oneDNN tensors lack:
+    // then the same arithmetic runs out of place.
+    const bool with_grad = qkv.requires_grad();
     auto qk = qkv.narrow(2, 0, 2);
-    at::mul_out(qk_out, qk, rope_cos);
-    qk_out.addcmul_(qk.unflatten(-1, {2, head_dim_ / 2}).flip(-2).flatten(-2), rope_sin);
-    auto q = qk_heads[0], k = qk_heads[1];  // [N, H, S, hd], contiguous.
+    auto swapped = qk.unflatten(-1, {2, head_dim_ / 2}).flip(-2).flatten(-2);
+    torch::Tensor qk_heads;
+    if (with_grad) {
+      qk_heads = (qk * rope_cos + swapped * rope_sin).permute({2, 0, 3, 1, 4});
+    } else {
+      qk_heads = torch::empty({2, n, num_heads_, s, head_dim_}, qkv.options());
+      auto qk_out = qk_heads.permute({1, 3, 0, 2, 4});  // View as [N, S, 2, H, hd].
+      at::mul_out(qk_out, qk, rope_cos);
+      qk_out.addcmul_(swapped, rope_sin);
+    }
+    auto q = qk_heads[0], k = qk_heads[1];  // [N, H, S, hd], contiguous without grad.
     auto v = qkv.select(2, 2);              // [N, S, H, hd], strided.
 
     torch::Tensor attn;  // [N, S, H, hd]
-    switch (ChooseAttention(x)) {
+    auto path = ChooseAttention(x);
+    if (with_grad && path == AttentionPath::kOneDnn) path = AttentionPath::kMatmul;  // Both fold the scale into q.
+    switch (path) {
       case AttentionPath::kSdpa:
 #if TORCH_VERSION_MAJOR >= 2
         attn = at::scaled_dot_product_attention(q, k, v.transpose(1, 2)).transpose(1, 2);
@@ -230,6 +241,10 @@ DinoEncoderImpl::DinoEncoderImpl(const DinoConfig& config) : config_(config) {
 
 DinoEncoderImpl::~DinoEncoderImpl() = default;
 
+bool DinoEncoderImpl::RecordsGradients() const {
+  return torch::GradMode::is_enabled() && patch_embeddings_->weight.requires_grad();
+}
+
 DinoEncoderImpl::Rope DinoEncoderImpl::RopeFor(int64_t grid_h, int64_t grid_w, const torch::Tensor& like) const {
   const auto device = like.device();
   RopeKey key{grid_h, grid_w, static_cast<int>(like.scalar_type()), static_cast<int>(device.type()),
@@ -271,7 +286,7 @@ void DinoEncoderImpl::CheckFrames(const torch::Tensor& images, const char* what)
 torch::Tensor DinoEncoderImpl::ForwardFeatures(const torch::Tensor& images,
                                                std::vector<torch::Tensor>* per_layer_hidden) const {
   CheckFrames(images, "DinoEncoder::ForwardFeatures");
-  torch::NoGradGuard no_grad;
+  torch::AutoGradMode grad_mode(RecordsGradients());
   const auto& w = patch_embeddings_->weight;
   const int64_t n = images.size(0), p = config_.patch_size, d = config_.embed_dim;
   const int64_t gh = images.size(2) / p, gw = images.size(3) / p;
@@ -308,7 +323,7 @@ torch::Tensor DinoEncoderImpl::EncodeFrames(const torch::Tensor& images,
   Require(images.defined() && images.dim() == 4 && images.size(1) == 3,
           "DinoEncoder::EncodeFrames: images must be [N, 3, H, W], got " +
               (images.defined() ? ShapeString(images.sizes()) : std::string("undefined")));
-  torch::NoGradGuard no_grad;
+  torch::AutoGradMode grad_mode(RecordsGradients());
   torch::Tensor frames = images;
   if (resize_to && ((*resize_to)[0] != images.size(2) || (*resize_to)[1] != images.size(3))) {
     Require((*resize_to)[0] > 0 && (*resize_to)[1] > 0, "DinoEncoder::EncodeFrames: resize_to must be positive");
@@ -335,7 +350,7 @@ torch::Tensor DinoEncoderImpl::EncodeVideo(const torch::Tensor& video) const {
   Require(video.defined() && video.dim() == 5 && video.size(1) == 3,
           "DinoEncoder::EncodeVideo: video must be [B, 3, T, H, W], got " +
               (video.defined() ? ShapeString(video.sizes()) : std::string("undefined")));
-  torch::NoGradGuard no_grad;
+  torch::AutoGradMode grad_mode(RecordsGradients());
   const int64_t b = video.size(0), t = video.size(2), p = config_.patch_size;
   auto frames = video.permute({0, 2, 1, 3, 4}).reshape({b * t, 3, video.size(3), video.size(4)});
   CheckFrames(frames, "DinoEncoder::EncodeVideo");

@@ -44,6 +44,11 @@ class DinoEncoderImpl : public torch::nn::Module {
   explicit DinoEncoderImpl(const DinoConfig& config);
   ~DinoEncoderImpl() override;
 
+  // The encoder is frozen by default: the Encode* and ForwardFeatures calls record no autograd graph.
+  // A trainer that sets requires_grad on its parameters (the demo preset trains its encoder) gets
+  // gradients from calls made with grad mode on. True when the next call would record them.
+  bool RecordsGradients() const;
+
   // images [N, 3, H, W] with values in [-1, 1] (any floating dtype, any device); H and W must be
   // multiples of patch_size. Returns the final-norm patch tokens as latents [N, D, H/p, W/p]
   // (contiguous, parameter dtype/device). If `resize_to` = {h, w} is given and differs from the frame

@@ -50,13 +50,15 @@ struct Flags {
          "                   [--steps=N] [--batch_size=N] [--lr=X] [--weight_decay=X] [--grad_clip=X]\n"
          "                   [--warmup_steps=N] [--final_lr_ratio=X] [--seed=N] [--checkpoint_every=N]\n"
          "                   [--device=cpu|cuda[:N]] [--threads=N] [--video_frames=9] [--video_stride=4]\n"
-         "                   [--max_episodes=N] [--all_episodes] [--log_every=N]\n"
+         "                   [--max_episodes=N] [--all_episodes] [--log_every=N] [--train_dino]\n"
          "       stwam-train --plot_only --out=MODEL_DIR   (redraws loss_curve.png from MODEL_DIR/losses.csv)\n"
          "  --preset   start from random weights of a preset (demo, tiny, ...)\n"
          "  --init     fine-tune an existing model directory (its dataset stats are recomputed)\n"
          "  --resume   continue a run: loads the model, optimizer.pt and trainer_state.json from DIR; settings\n"
          "             not given on the command line (lr, schedule, batch size, ...) are the run's own\n"
-         "  --out      where checkpoints go (default: the --resume directory)\n";
+         "  --out      where checkpoints go (default: the --resume directory)\n"
+         "  --train_dino  train the DINO encoder with the policy (for presets whose encoder starts random, such as\n"
+         "             demo); without it every encoder is frozen, as in the paper\n";
   std::exit(error.empty() ? 0 : 2);
 }
 
@@ -133,6 +135,8 @@ Flags ParseFlags(int argc, char** argv) {
       f.max_episodes = static_cast<int>(as_int(0));
     else if (key == "all_episodes")
       f.all_episodes = true;
+    else if (key == "train_dino")
+      t.train_dino = value.empty() || value == "true" || value == "1";
     else if (key == "plot_only")
       f.plot_only = true;
     else
@@ -257,6 +261,7 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   take("video_stride", &o->video_stride);
   take("checkpoint_every", &o->checkpoint_every);
   take("seed", &o->seed);
+  take("train_dino", &o->train_dino);
   if (!restored.empty()) std::cerr << "from " << path.string() << ": " << restored << "\n";
 }
 
@@ -289,6 +294,11 @@ int Run(const Flags& f) {
             << "), trainable parameters: " << trainable << "\n";
 
   if (!f.resume.empty()) ResumeSettings(f, &options);
+  if (options.train_dino) {
+    int64_t dino = 0;
+    for (const auto& p : model->dino->parameters()) dino += p.numel();
+    std::cerr << "the DINO encoder is trained too: " << dino << " more parameters\n";
+  }
   stwam::Trainer trainer(std::move(model), data, options);
   if (!f.resume.empty()) {
     trainer.RestoreOptimizer(f.resume);

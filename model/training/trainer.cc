@@ -52,7 +52,9 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
   if (!model_->text) throw std::invalid_argument("the model has no text encoder to encode the instructions");
   model_->To(options_.device, torch::kFloat32);
   for (auto* m : model_->AllModules()) m->eval();  // No dropout anywhere; eval keeps the encoders frozen.
-  for (auto* m : model_->TrainableModules()) {
+  auto modules = model_->TrainableModules();
+  if (options_.train_dino) modules.push_back(model_->dino.get());
+  for (auto* m : modules) {
     m->train();
     for (auto& p : m->parameters()) {
       p.set_requires_grad(true);
@@ -93,10 +95,14 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
     for (int64_t t = 0; t < steps; ++t) all[t] = t;
     auto images = ComposeModelImages(config, ep, all).to(options_.device);  // [T, 3, H, W]
     std::vector<torch::Tensor> dino, vae;
-    for (int64_t s = 0; s < steps; s += kEncodeBatch) {
-      dino.push_back(model_->dino->EncodeFrames(images.slice(0, s, std::min(steps, s + kEncodeBatch))));
+    if (options_.train_dino) {
+      enc.images = images.to(torch::kHalf);  // Encoded per batch: the weights change every step.
+    } else {
+      for (int64_t s = 0; s < steps; s += kEncodeBatch) {
+        dino.push_back(model_->dino->EncodeFrames(images.slice(0, s, std::min(steps, s + kEncodeBatch))));
+      }
+      enc.dino = torch::cat(dino);
     }
-    enc.dino = torch::cat(dino);
     // Every step's clip: frames t, t + stride, ... clamped to the last frame (padding is masked in the loss).
     for (int64_t s = 0; s < steps; s += kEncodeBatch) {
       std::vector<torch::Tensor> clips;
@@ -122,7 +128,7 @@ TrainingBatch Trainer::SampleBatch() {
   if (encoded_.empty()) throw std::logic_error("Trainer::Prepare must run before sampling");
   const auto& config = model_->config();
   const int64_t horizon = config.action_horizon, frames = options_.video_frames;
-  std::vector<torch::Tensor> vae, dino, actions, action_pad, image_pad, states, texts;
+  std::vector<torch::Tensor> vae, dino, frames_for_dino, actions, action_pad, image_pad, states, texts;
   auto picks = torch::randint(cumulative_steps_.back(), {options_.batch_size}, generator_, torch::kLong);
   for (int64_t i = 0; i < options_.batch_size; ++i) {
     const int64_t flat = picks[i].item<int64_t>();
@@ -144,7 +150,12 @@ TrainingBatch Trainer::SampleBatch() {
     }
     const auto device = options_.device;
     vae.push_back(enc.vae_clips[t]);
-    dino.push_back(enc.dino.index_select(0, torch::tensor(frame_idx, torch::kLong).to(device)).transpose(0, 1));
+    const auto frame_index = torch::tensor(frame_idx, torch::kLong).to(device);
+    if (options_.train_dino) {
+      frames_for_dino.push_back(enc.images.index_select(0, frame_index));
+    } else {
+      dino.push_back(enc.dino.index_select(0, frame_index).transpose(0, 1));
+    }
     actions.push_back(enc.actions.index_select(0, torch::tensor(action_idx, torch::kLong).to(device)));
     image_pad.push_back(torch::tensor(std::vector<int64_t>(frame_is_pad.begin(), frame_is_pad.end())).to(torch::kBool));
     action_pad.push_back(torch::tensor(std::vector<int64_t>(step_is_pad.begin(), step_is_pad.end())).to(torch::kBool));
@@ -153,7 +164,7 @@ TrainingBatch Trainer::SampleBatch() {
   }
   TrainingBatch b;
   b.vae_latents = torch::stack(vae);
-  b.dino_latents = torch::stack(dino);
+  b.dino_latents = options_.train_dino ? EncodeDinoClips(torch::stack(frames_for_dino)) : torch::stack(dino);
   b.actions = torch::stack(actions);
   b.image_is_pad = torch::stack(image_pad).to(options_.device);
   b.action_is_pad = torch::stack(action_pad).to(options_.device);
@@ -161,6 +172,22 @@ TrainingBatch Trainer::SampleBatch() {
   b.context_video_dino = model_->VideoDinoContext(torch::stack(texts), torch::stack(states));
   b.context_action = b.context_video_dino;
   return b;
+}
+
+torch::Tensor Trainer::EncodeDinoClips(const torch::Tensor& frames) {
+  const int64_t b = frames.size(0), t = frames.size(1);
+  auto pixels = frames.to(torch::kFloat32);
+  // The current frame conditions the policy: the encoder learns from it. The future frames are the
+  // DINO stream's targets; gradients through them would reward features that are easy to predict
+  // (collapse), so they are detached.
+  auto current = model_->dino->EncodeFrames(pixels.select(1, 0)).unsqueeze(2);  // [B, D, 1, h, w]
+  torch::Tensor future;
+  {
+    torch::NoGradGuard no_grad;
+    future = model_->dino->EncodeFrames(pixels.slice(1, 1).flatten(0, 1));  // [B*(T-1), D, h, w]
+  }
+  future = future.unflatten(0, {b, t - 1}).transpose(1, 2);  // [B, D, T-1, h, w]
+  return torch::cat({current, future}, 2);
 }
 
 double Trainer::LearningRate(int64_t step) const {
@@ -230,6 +257,7 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
                                   {"video_frames", options_.video_frames},
                                   {"video_stride", options_.video_stride},
                                   {"checkpoint_every", options_.checkpoint_every},
+                                  {"train_dino", options_.train_dino},
                                   {"seed", options_.seed}};
   std::ofstream(staging / "trainer_state.json") << state.dump(2) << "\n";
   // Keep anything else the user put into the directory (loss curves, logs).

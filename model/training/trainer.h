@@ -1,7 +1,8 @@
 // Trains an ST-WAM model on recorded episodes with the joint flow-matching objective: AdamW,
 // cosine learning-rate decay, gradient clipping, periodic checkpoints in the official payload
 // layout, and resumption. The frozen encoders (VAE, DINO, text) run once over the dataset; their
-// latents are cached in memory.
+// latents are cached in memory. With TrainerOptions::train_dino the DINO encoder is trained too and
+// runs on every batch instead (the composed frames are kept in memory, float16).
 #pragma once
 
 #include <torch/torch.h>
@@ -30,7 +31,11 @@ struct TrainerOptions {
   int64_t video_stride = 4;  // Control steps between clip frames (the official action_video_freq_ratio).
   uint64_t seed = 0;
   int64_t checkpoint_every = 0;  // Steps between checkpoints into out_dir (0 = only at the end).
-  std::string out_dir;           // Model directory written by SaveCheckpoint.
+  // Train the DINO encoder with the policy (the demo preset's encoder starts random): the current
+  // frame's latents carry gradients, the future frames' latents (targets) are encoded with the same
+  // weights without them. Costs a DINO pass per step instead of a one-off cache.
+  bool train_dino = false;
+  std::string out_dir;  // Model directory written by SaveCheckpoint.
   torch::Device device = torch::kCPU;
 };
 
@@ -73,8 +78,13 @@ class Trainer {
   TrainingBatch SampleBatch();
 
  private:
+  // DINO latents [B, D, T, h, w] of `frames` [B, T, 3, H, W]: frame 0 with autograd, the rest without.
+  torch::Tensor EncodeDinoClips(const torch::Tensor& frames);
+
+ private:
   struct EncodedEpisode {
-    torch::Tensor dino;       // [T, D, h, w] on the device.
+    torch::Tensor dino;       // [T, D, h, w] on the device (frozen DINO only).
+    torch::Tensor images;     // [T, 3, H, W] float16 composed frames (trained DINO only).
     torch::Tensor vae_clips;  // [T, z, F, h, w]: the VAE latents of the clip starting at each step.
     torch::Tensor actions;    // [T, A] normalised.
     torch::Tensor states;     // [T, S] normalised.

@@ -230,6 +230,35 @@ TEST(DinoEncoder, BatchedFramesEqualPerFrameResults) {
   EXPECT_FALSE(testing::AllClose(other[0], batched[0], 1e-3, 0));
 }
 
+// The trainable path (out-of-place RoPE, matmul attention on 1.x) computes what the frozen fast path does,
+// and its gradients reach every parameter; a frozen encoder records nothing.
+TEST(DinoEncoder, TrainablePathMatchesFrozenPathAndHasGradients) {
+  DinoEncoder model(TinyConfig());
+  Randomize(*model, 4);
+  torch::manual_seed(5);
+  auto images = torch::rand({3, 3, 32, 48}) * 2 - 1;
+  auto frozen = model->EncodeFrames(images);
+  EXPECT_FALSE(model->RecordsGradients());
+  EXPECT_FALSE(frozen.requires_grad());
+
+  for (auto& p : model->parameters()) p.set_requires_grad(true);
+  EXPECT_TRUE(model->RecordsGradients());
+  auto trained = model->EncodeFrames(images);
+  ASSERT_TRUE(trained.requires_grad());
+  EXPECT_LT(MaxAbsDiff(trained.detach(), frozen), 1e-4);
+  {
+    torch::NoGradGuard no_grad;  // Grad mode off wins over trainable parameters.
+    EXPECT_FALSE(model->RecordsGradients());
+    EXPECT_FALSE(model->EncodeFrames(images).requires_grad());
+  }
+  trained.pow(2).mean().backward();
+  for (const auto& item : model->named_parameters()) {
+    if (item.key() == "embeddings.mask_token") continue;  // Only used for masked-image modelling.
+    ASSERT_TRUE(item.value().grad().defined()) << item.key();
+    EXPECT_GT(item.value().grad().abs().sum().item<double>(), 0.0) << item.key();
+  }
+}
+
 TEST(DinoEncoder, VideoLayoutMatchesFrames) {
   DinoEncoder model(TinyConfig());
   Randomize(*model, 3);

@@ -171,6 +171,49 @@ TEST(Trainer, CheckpointLoadsAsAModelAndResumes) {
   EXPECT_EQ(resumed.Train(nullptr).size(), 2u);
 }
 
+// --train_dino: the encoder learns from the current frame (its latent carries gradients, the future
+// targets do not), its weights change, and the checkpoint carries them; without it DINO stays frozen.
+TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {
+  const auto dir = WriteDataset("episodes_dino", 2, 16, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  auto options = SmallRun(4);
+  options.video_frames = 5;
+
+  Trainer frozen(StwamModel::Random(PresetConfig("tiny"), 6), data, options);
+  frozen.Prepare(false, nullptr);
+  auto initial = StateDict(*frozen.model().dino);
+  for (auto& [name, t] : initial) t = t.clone();
+  frozen.Train(nullptr);
+  for (const auto& [name, t] : StateDict(*frozen.model().dino)) EXPECT_TRUE(t.equal(initial.at(name))) << name;
+
+  const auto out = testing::MakeTempDir("trained_dino");
+  options.train_dino = true;
+  options.out_dir = out;
+  Trainer trainer(StwamModel::Random(PresetConfig("tiny"), 6), data, options);
+  trainer.Prepare(false, nullptr);
+  auto batch = trainer.SampleBatch();
+  ASSERT_EQ(batch.dino_latents.size(2), 5);
+  EXPECT_TRUE(batch.dino_latents.requires_grad());
+  // Only the current frame (latent frame 0) carries gradients into the encoder; the targets do not.
+  const auto patch_weight = trainer.model().dino->named_parameters()["embeddings.patch_embeddings.weight"];
+  batch.dino_latents.slice(2, 1).sum().backward({}, /*retain_graph=*/true);
+  EXPECT_FALSE(patch_weight.grad().defined() && patch_weight.grad().abs().sum().item<double>() > 0);
+  batch.dino_latents.slice(2, 0, 1).pow(2).sum().backward();
+  ASSERT_TRUE(patch_weight.grad().defined());
+  EXPECT_GT(patch_weight.grad().abs().sum().item<double>(), 0.0);
+  trainer.Train(nullptr);
+  double changed = 0;
+  for (const auto& [name, t] : StateDict(*trainer.model().dino))
+    changed += (t - initial.at(name)).abs().sum().item<double>();
+  EXPECT_GT(changed, 0.0);
+  auto loaded = StwamModel::Load(out);
+  for (const auto& [name, t] : StateDict(*trainer.model().dino)) {
+    EXPECT_TRUE(t.equal(StateDict(*loaded->dino).at(name))) << name;
+  }
+  std::ifstream state_file(fs::path(out) / "trainer_state.json");
+  EXPECT_TRUE(nlohmann::json::parse(state_file).at("train_dino").get<bool>());
+}
+
 TEST(Trainer, RejectsADatasetThatDoesNotFit) {
   const auto dir = WriteDataset("episodes_misfit", 1, 8, 64, 48);
   const auto data = EpisodeDataset::Load(dir);
