@@ -15,6 +15,7 @@
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
 #include <optional>
+#include <random>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -57,6 +58,9 @@ ABSL_FLAG(double, average_decay, 0.0, "with --aggregation=average: weight exp(-d
 ABSL_FLAG(int, max_steps, 300, "control steps per episode before it counts as a failure");
 ABSL_FLAG(std::string, action_mode, "eef_delta", "eef_delta or joint_position");
 ABSL_FLAG(int, camera_size, 96, "with --policy=expert: width and height of each camera");
+ABSL_FLAG(double, expert_noise, 0.0,
+          "with --policy=expert: std (m) of Gaussian noise added to the executed position deltas; the recorded "
+          "action stays the expert's, so a dataset shows how to recover from small errors (DART)");
 ABSL_FLAG(std::string, gl, "osmesa", "headless GL: osmesa or egl (surfaceless)");
 ABSL_FLAG(std::string, shift, "none",
           "visual shift: none, background, lighting, object_color, camera, noise, compound");
@@ -189,6 +193,13 @@ int main(int argc, char** argv) {
   shift.seed = absl::GetFlag(FLAGS_shift_seed);
   const int episodes = absl::GetFlag(FLAGS_episodes), max_steps = absl::GetFlag(FLAGS_max_steps);
   if (episodes < 1 || max_steps < 1) Die("--episodes and --max_steps must be >= 1");
+  const double expert_noise = absl::GetFlag(FLAGS_expert_noise);
+  if (!(expert_noise >= 0 && expert_noise <= sim::kMaxDeltaPos)) {
+    Die("--expert_noise must be in [0, " + std::to_string(sim::kMaxDeltaPos) + "] m");
+  }
+  if (expert_noise > 0 && (policy != "expert" || action_mode != sim::ActionMode::kEefDelta)) {
+    Die("--expert_noise needs --policy=expert and --action_mode=eef_delta");
+  }
 
   if (!absl::GetFlag(FLAGS_dump_xml).empty()) {
     auto task = sim::MakeTask(tasks[0]);
@@ -297,6 +308,8 @@ int main(int argc, char** argv) {
       env->Reset(r.seed);
       shifter.Apply(r.seed, env->mutable_model(), env->mutable_data());
       std::unique_ptr<sim::Expert> expert;
+      std::mt19937_64 noise_rng(r.seed ^ 0x9e3779b97f4a7c15ULL);  // Per episode: recordings are reproducible.
+      std::normal_distribution<double> noise(0.0, expert_noise > 0 ? expert_noise : 1.0);
       std::unique_ptr<client::SessionStream> stream;
       std::unique_ptr<client::ChunkSource> source;
       std::unique_ptr<client::ChunkExecutor> executor;
@@ -379,7 +392,13 @@ int main(int argc, char** argv) {
           writer->AddStep(state, action, ptrs);
         }
         if (vw.isOpened()) vw.write(VideoFrame(cams, images, video_scale));
-        env->Step(action);
+        if (expert && expert_noise > 0) {
+          std::vector<float> executed = action;  // The recorded label stays the expert's action.
+          for (int i = 0; i < 3; ++i) executed[i] += static_cast<float>(noise(noise_rng));
+          env->Step(executed);
+        } else {
+          env->Step(action);
+        }
         r.steps = t + 1;
         if (env->Success()) {
           r.success = true;

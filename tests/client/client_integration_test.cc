@@ -6,6 +6,7 @@
 
 #include <cmath>
 #include <csignal>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <future>
@@ -265,6 +266,52 @@ TEST_F(ClientIntegrationSim, StreamTransportWithPrefetchAndJpeg) {
   EXPECT_EQ(ep["frames_pushed"], 9);
   EXPECT_EQ(Metric(server_, "stwam_frames_total") - frames_before, 12.0);
   EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}), 3.0);
+}
+
+// --expert_noise perturbs the executed position deltas, not the recorded labels: the noisy recording
+// still succeeds, its states leave the clean run's path, and every recorded action is the expert's
+// own (position steps at most the expert's 2 cm; executed ones with 6 mm noise would exceed it).
+TEST(ClientIntegrationSimExpert, NoisyExpertRecordsCleanLabelsAndStillSucceeds) {
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  TempDir dir;
+  auto record = [&](const std::string& name, const std::string& noise) {
+    const int rc = RunCommand(
+        {SimBinary(), "--policy=expert", "--task=push", "--episodes=1", "--seed=3", "--camera_size=32",
+         "--expert_noise=" + noise, "--record=" + dir.File(name), "--summary_json=" + dir.File(name + ".json")},
+        dir.File(name + ".log"));
+    EXPECT_EQ(rc, 0) << Slurp(dir.File(name + ".log"));
+    std::ifstream in(dir.File(name + ".json"));
+    const auto summary = nlohmann::json::parse(in, nullptr, /*allow_exceptions=*/false);
+    EXPECT_TRUE(summary.is_object() && summary["episodes"][0]["success"].get<bool>()) << name;
+    auto floats = [&](const std::string& file) {
+      std::ifstream f(dir.File(name + "/episode_000000/" + file), std::ios::binary);
+      std::vector<char> bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+      std::vector<float> out(bytes.size() / sizeof(float));
+      std::memcpy(out.data(), bytes.data(), out.size() * sizeof(float));
+      return out;
+    };
+    return std::make_pair(floats("states.f32"), floats("actions.f32"));
+  };
+  const auto [clean_states, clean_actions] = record("clean", "0");
+  const auto [noisy_states, noisy_actions] = record("noisy", "0.006");
+  ASSERT_GE(clean_states.size(), 8u * 10);
+  ASSERT_GE(noisy_states.size(), 8u * 10);
+  ASSERT_EQ(noisy_actions.size() / 7, noisy_states.size() / 8);
+  for (int i = 0; i < 8; ++i) EXPECT_EQ(noisy_states[i], clean_states[i]) << "the first state is the same scene";
+  double max_state_gap = 0, max_step = 0;
+  for (size_t t = 1; t < std::min(clean_states.size(), noisy_states.size()) / 8; ++t) {
+    for (int i = 0; i < 3; ++i) {
+      max_state_gap = std::max<double>(max_state_gap, std::abs(noisy_states[8 * t + i] - clean_states[8 * t + i]));
+    }
+  }
+  for (size_t t = 0; t < noisy_actions.size() / 7; ++t) {
+    const double n =
+        std::sqrt(noisy_actions[7 * t] * noisy_actions[7 * t] + noisy_actions[7 * t + 1] * noisy_actions[7 * t + 1] +
+                  noisy_actions[7 * t + 2] * noisy_actions[7 * t + 2]);
+    max_step = std::max(max_step, n);
+  }
+  EXPECT_GT(max_state_gap, 1e-3);
+  EXPECT_LE(max_step, 0.02 + 1e-5);
 }
 
 // Fault injection: the server crashes (SIGKILL) and a new one starts on the same port while the
