@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # Reproduces models/default: records scripted-expert demonstrations of every simulator task and
-# trains the `demo` preset on them with stwam-train (CPU). The bundled model was made with these same
-# two commands and settings (run by hand, stopped after the step-1500 checkpoint); see the README for the
-# time it took on a 2-core machine.
+# trains the `demo` preset on them with stwam-train (CPU), its DINO encoder included (--train_dino).
+# The bundled model was made with these same two commands and settings (run by hand); see the README
+# for the time it took on a 2-core machine.
 #   DEMOS      expert episodes per task (default 80)
-#   STEPS      optimisation steps of the cosine schedule (default 2500; the bundled weights are the
-#              step-1500 checkpoint of such a run, stopped early to fit the session)
+#   NOISE      --expert_noise of the recording, metres (default 0: the bundled model; 0.006 measured, not better)
+#   STEPS      optimisation steps of the cosine schedule (default 1500)
 #   BATCH      batch size (default 16)
 #   LR         peak learning rate (default 5e-4)
-#   TRAIN_ENV  environment for stwam-train, e.g. LD_LIBRARY_PATH=/usr/lib/x86_64-linux-gnu/openblas-pthread
+#   TRAIN_ENV  environment for stwam-train, e.g. "OPENBLAS_NUM_THREADS=1 LD_LIBRARY_PATH=/usr/lib/x86_64-linux-gnu/openblas-pthread"
 #              (README, Performance notes: ~10x faster training)
 #   OUT        model directory to write (default models/default)
 #   DATA       where the episodes are recorded (default out/demos)
@@ -17,7 +17,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR=${BUILD_DIR:-build/release}
 DEMOS=${DEMOS:-80}
-STEPS=${STEPS:-2500}
+STEPS=${STEPS:-1500}
+NOISE=${NOISE:-0}
 BATCH=${BATCH:-16}
 LR=${LR:-5e-4}
 OUT=${OUT:-models/default}
@@ -28,9 +29,9 @@ start=$(date +%s)
 rm -rf "$DATA"
 # 64x64 cameras: the demo preset's camera layout (front | wrist).
 "$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size=64 \
-  --record="$DATA" | grep -E "^task|^all|^(pick|push|open)"
+  --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^all|^(pick|push|open)"
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
 env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$OUT" --steps="$STEPS" --batch_size="$BATCH" \
-  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads=2
+  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads=1 --train_dino
 rm -f "$OUT/optimizer.pt"  # Only needed to resume; not shipped.
 echo "[train-default] total $(( $(date +%s) - start )) s"
