@@ -81,7 +81,6 @@ class Trainer {
   // DINO latents [B, D, T, h, w] of `frames` [B, T, 3, H, W]: frame 0 with autograd, the rest without.
   torch::Tensor EncodeDinoClips(const torch::Tensor& frames);
 
- private:
   struct EncodedEpisode {
     torch::Tensor dino;       // [T, D, h, w] on the device (frozen DINO only).
     torch::Tensor images;     // [T, 3, H, W] float16 composed frames (trained DINO only).
