@@ -206,10 +206,8 @@ TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {
   for (const auto& [name, t] : StateDict(*trainer.model().dino))
     changed += (t - initial.at(name)).abs().sum().item<double>();
   EXPECT_GT(changed, 0.0);
-  auto loaded = StwamModel::Load(out);
-  for (const auto& [name, t] : StateDict(*trainer.model().dino)) {
-    EXPECT_TRUE(t.equal(StateDict(*loaded->dino).at(name))) << name;
-  }
+  const auto reloaded = StateDict(*StwamModel::Load(out)->dino);
+  for (const auto& [name, t] : StateDict(*trainer.model().dino)) EXPECT_TRUE(t.equal(reloaded.at(name))) << name;
   std::ifstream state_file(fs::path(out) / "trainer_state.json");
   EXPECT_TRUE(nlohmann::json::parse(state_file).at("train_dino").get<bool>());
 }
