@@ -3,7 +3,7 @@
 # trains the `demo` preset on them with stwam-train (CPU), its DINO encoder included (--train_dino).
 # The bundled model was made with these same two commands and settings (run by hand); see the README
 # for the time it took on a 2-core machine.
-#   DEMOS      expert episodes per task (default 80)
+#   DEMOS      expert episodes per task (default 120)
 #   NOISE      --expert_noise of the recording, metres (default 0: the bundled model; 0.006 measured, not better)
 #   STEPS      optimisation steps of the cosine schedule (default 1500)
 #   BATCH      batch size (default 16)
@@ -16,7 +16,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR=${BUILD_DIR:-build/release}
-DEMOS=${DEMOS:-80}
+DEMOS=${DEMOS:-120}
 STEPS=${STEPS:-1500}
 NOISE=${NOISE:-0}
 BATCH=${BATCH:-16}
@@ -32,6 +32,6 @@ rm -rf "$DATA"
   --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^all|^(pick|push|open)"
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
 env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$OUT" --steps="$STEPS" --batch_size="$BATCH" \
-  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads=1 --train_dino
+  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads=2 --train_dino
 rm -f "$OUT/optimizer.pt"  # Only needed to resume; not shipped.
 echo "[train-default] total $(( $(date +%s) - start )) s"

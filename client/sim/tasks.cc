@@ -282,15 +282,12 @@ class PushExpert : public Expert {
         return mv.action;
       }
       case kApproach: {
+        // The same funnel as the drawer's: lower as the horizontal error closes (no hover phase).
         auto pre = behind(0.045);
-        pre[2] = kHigh;
-        const Move mv = MoveTo(env, pre, 0, 1);
-        if (mv.pos_error < 0.01) phase_ = kLower;
-        return mv.action;
-      }
-      case kLower: {
-        const Move mv = MoveTo(env, behind(0.045), 0, 1, 0.015);
-        if (mv.pos_error < 0.006) phase_ = kPush;
+        const double xy = Dist2(eef, pre);
+        pre[2] = kPushZ + (kHigh - kPushZ) * std::clamp((xy - 0.004) / 0.03, 0.0, 1.0);
+        const Move mv = MoveTo(env, pre, 0, 1, pre[2] > kPushZ + 0.02 ? 0.02 : 0.015);
+        if (std::hypot(xy, eef[2] - kPushZ) < 0.006) phase_ = kPush;
         return mv.action;
       }
       case kPush: {
@@ -318,7 +315,7 @@ class PushExpert : public Expert {
   }
 
  private:
-  enum Phase { kUp, kApproach, kLower, kPush, kDone };
+  enum Phase { kUp, kApproach, kPush, kDone };
   const PushTask& t_;
   Phase phase_ = kUp;
 };
@@ -399,13 +396,14 @@ class DrawerExpert : public Expert {
     const std::array<double, 3> hook = {h[0] + 0.025, h[1], h[2] - 0.002};
     switch (phase_) {
       case kApproach: {
-        const Move mv = MoveTo(env, {hook[0], hook[1], hook[2] + 0.09}, 0, 1);
-        if (mv.pos_error < 0.008) phase_ = kLower;
-        return mv.action;
-      }
-      case kLower: {
-        const Move mv = MoveTo(env, hook, 0, 1, 0.015);
-        if (mv.pos_error < 0.006) phase_ = kPull;
+        // A funnel rather than "hover, then descend": the height above the hook shrinks with the
+        // horizontal error, so the commanded motion is a continuous function of where the gripper
+        // is. A learned policy then has no hard mode switch to detect from 64-pixel images (with the
+        // old two-phase approach it hovered over the handle and never committed to the descent).
+        const double xy = Dist2(eef, hook);
+        const double above = 0.09 * std::clamp((xy - 0.004) / 0.03, 0.0, 1.0);
+        const Move mv = MoveTo(env, {hook[0], hook[1], hook[2] + above}, 0, 1, above > 0.02 ? 0.02 : 0.015);
+        if (std::hypot(xy, eef[2] - hook[2]) < 0.006) phase_ = kPull;
         return mv.action;
       }
       case kPull: {
@@ -421,7 +419,7 @@ class DrawerExpert : public Expert {
   }
 
  private:
-  enum Phase { kApproach, kLower, kPull, kRetreat };
+  enum Phase { kApproach, kPull, kRetreat };
   const DrawerTask& t_;
   Phase phase_ = kApproach;
 };
