@@ -76,6 +76,12 @@ Move MoveTo(const SimEnv& env, const std::array<double, 3>& target, double yaw, 
   return mv;
 }
 
+// Share of the full approach height to keep above a point the gripper is `xy_error` metres from
+// horizontally: 1 from 3.4 cm away, 0 within 4 mm, linear between. Descending as the error closes
+// (a funnel) makes the demonstrated motion continuous in the gripper position, with no hover-then-
+// descend switch for a learned policy to detect.
+double FunnelFraction(double xy_error) { return std::clamp((xy_error - 0.004) / 0.03, 0.0, 1.0); }
+
 // ---------------------------------------------------------------------------------------------
 // pick_place
 
@@ -282,10 +288,10 @@ class PushExpert : public Expert {
         return mv.action;
       }
       case kApproach: {
-        // The same funnel as the drawer's: lower as the horizontal error closes (no hover phase).
+        // Funnel down onto the push point (FunnelFraction).
         auto pre = behind(0.045);
         const double xy = Dist2(eef, pre);
-        pre[2] = kPushZ + (kHigh - kPushZ) * std::clamp((xy - 0.004) / 0.03, 0.0, 1.0);
+        pre[2] = kPushZ + (kHigh - kPushZ) * FunnelFraction(xy);
         const Move mv = MoveTo(env, pre, 0, 1, pre[2] > kPushZ + 0.02 ? 0.02 : 0.015);
         if (std::hypot(xy, eef[2] - kPushZ) < 0.006) phase_ = kPush;
         return mv.action;
@@ -396,12 +402,10 @@ class DrawerExpert : public Expert {
     const std::array<double, 3> hook = {h[0] + 0.025, h[1], h[2] - 0.002};
     switch (phase_) {
       case kApproach: {
-        // A funnel rather than "hover, then descend": the height above the hook shrinks with the
-        // horizontal error, so the commanded motion is a continuous function of where the gripper
-        // is. A learned policy then has no hard mode switch to detect from 64-pixel images (with the
-        // old two-phase approach it hovered over the handle and never committed to the descent).
+        // Funnel down onto the hook point (FunnelFraction): with the old hover-then-descend approach
+        // the learned policy hovered over the handle and never committed to the descent.
         const double xy = Dist2(eef, hook);
-        const double above = 0.09 * std::clamp((xy - 0.004) / 0.03, 0.0, 1.0);
+        const double above = 0.09 * FunnelFraction(xy);
         const Move mv = MoveTo(env, {hook[0], hook[1], hook[2] + above}, 0, 1, above > 0.02 ? 0.02 : 0.015);
         if (std::hypot(xy, eef[2] - hook[2]) < 0.006) phase_ = kPull;
         return mv.action;
