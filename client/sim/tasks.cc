@@ -76,11 +76,18 @@ Move MoveTo(const SimEnv& env, const std::array<double, 3>& target, double yaw, 
   return mv;
 }
 
-// Share of the full approach height to keep above a point the gripper is `xy_error` metres from
-// horizontally: 1 from 3.4 cm away, 0 within 4 mm, linear between. Descending as the error closes
-// (a funnel) makes the demonstrated motion continuous in the gripper position, with no hover-then-
-// descend switch for a learned policy to detect.
-double FunnelFraction(double xy_error) { return std::clamp((xy_error - 0.004) / 0.03, 0.0, 1.0); }
+// Approach of `point` (gripper down, yaw 0) through a funnel: the height kept above it shrinks from
+// `height` (3.4 cm or more away horizontally) to 0 (within 4 mm), linearly between, so the
+// demonstrated motion is continuous in the gripper position, with no hover-then-descend switch for
+// a learned policy to detect. Sets `*arrived` once within 6 mm of the point.
+Move FunnelTo(const SimEnv& env, const std::array<double, 3>& point, double height, double gripper, bool* arrived) {
+  const auto eef = env.EefPose().pos;
+  const double xy = Dist2(eef, point);
+  const double above = height * std::clamp((xy - 0.004) / 0.03, 0.0, 1.0);
+  const Move mv = MoveTo(env, {point[0], point[1], point[2] + above}, 0, gripper, above > 0.02 ? 0.02 : 0.015);
+  *arrived = std::hypot(xy, eef[2] - point[2]) < 0.006;
+  return mv;
+}
 
 // ---------------------------------------------------------------------------------------------
 // pick_place
@@ -288,12 +295,9 @@ class PushExpert : public Expert {
         return mv.action;
       }
       case kApproach: {
-        // Funnel down onto the push point (FunnelFraction).
-        auto pre = behind(0.045);
-        const double xy = Dist2(eef, pre);
-        pre[2] = kPushZ + (kHigh - kPushZ) * FunnelFraction(xy);
-        const Move mv = MoveTo(env, pre, 0, 1, pre[2] > kPushZ + 0.02 ? 0.02 : 0.015);
-        if (std::hypot(xy, eef[2] - kPushZ) < 0.006) phase_ = kPush;
+        bool arrived = false;
+        const Move mv = FunnelTo(env, behind(0.045), kHigh - kPushZ, 1, &arrived);
+        if (arrived) phase_ = kPush;
         return mv.action;
       }
       case kPush: {
@@ -402,12 +406,11 @@ class DrawerExpert : public Expert {
     const std::array<double, 3> hook = {h[0] + 0.025, h[1], h[2] - 0.002};
     switch (phase_) {
       case kApproach: {
-        // Funnel down onto the hook point (FunnelFraction): with the old hover-then-descend approach
-        // the learned policy hovered over the handle and never committed to the descent.
-        const double xy = Dist2(eef, hook);
-        const double above = 0.09 * FunnelFraction(xy);
-        const Move mv = MoveTo(env, {hook[0], hook[1], hook[2] + above}, 0, 1, above > 0.02 ? 0.02 : 0.015);
-        if (std::hypot(xy, eef[2] - hook[2]) < 0.006) phase_ = kPull;
+        // A funnel: with the old hover-then-descend approach the learned policy hovered over the
+        // handle and never committed to the descent.
+        bool arrived = false;
+        const Move mv = FunnelTo(env, hook, 0.09, 1, &arrived);
+        if (arrived) phase_ = kPull;
         return mv.action;
       }
       case kPull: {
