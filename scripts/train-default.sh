@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
 # Reproduces models/default: records scripted-expert demonstrations of every simulator task and
 # trains the `demo` preset on them with stwam-train (CPU), its DINO encoder included (--train_dino).
-# The bundled model was made with these same two commands and settings (run by hand); see the README
+# The bundled model was made with these same commands and settings (run by hand); see the README
 # for the time it took on a 2-core machine.
-#   DEMOS      expert episodes per task (default 120)
+#   DEMOS      expert episodes per task (default 120, seeds 0..DEMOS-1)
+#   DETOUR_DEMOS  extra open_drawer episodes with a detour, recovered by the expert (default 120, seeds 1000..)
+#   DETOUR     --expert_detour of those episodes, metres (default 0.06)
 #   NOISE      --expert_noise of the recording, metres (default 0: the bundled model; 0.006 measured, not better)
+#   THREADS    stwam-train --threads (default 1, as the bundled model was trained; 2 is faster on an idle
+#              2-core machine but not bit-identical)
 #   STEPS      optimisation steps of the cosine schedule (default 1500)
 #   BATCH      batch size (default 16)
 #   LR         peak learning rate (default 5e-4)
@@ -17,6 +21,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR=${BUILD_DIR:-build/release}
 DEMOS=${DEMOS:-120}
+DETOUR_DEMOS=${DETOUR_DEMOS:-120}
+DETOUR=${DETOUR:-0.06}
+THREADS=${THREADS:-1}
 STEPS=${STEPS:-1500}
 NOISE=${NOISE:-0}
 BATCH=${BATCH:-16}
@@ -30,8 +37,14 @@ rm -rf "$DATA"
 # 64x64 cameras: the demo preset's camera layout (front | wrist).
 "$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size=64 \
   --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^all|^(pick|push|open)"
+if [ "$DETOUR_DEMOS" -gt 0 ]; then
+  # Appended to the same dataset: drawer episodes where the arm is pushed DETOUR metres off the path once and
+  # the expert recovers (the learned policy's typical failure was overshooting the handle).
+  "$BUILD_DIR/client/stwam-sim" --policy=expert --task=open_drawer --episodes="$DETOUR_DEMOS" --seed=1000 \
+    --camera_size=64 --expert_noise="$NOISE" --expert_detour="$DETOUR" --record="$DATA" | grep -E "^task|^open"
+fi
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
 env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$OUT" --steps="$STEPS" --batch_size="$BATCH" \
-  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads=2 --train_dino
+  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads="$THREADS" --train_dino
 rm -f "$OUT/optimizer.pt"  # Only needed to resume; not shipped.
 echo "[train-default] total $(( $(date +%s) - start )) s"

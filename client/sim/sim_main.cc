@@ -4,6 +4,7 @@
 //   stwam-sim --server=127.0.0.1:50051 --task=all --episodes=20
 //   stwam-sim --policy=expert --task=pick_place --episodes=50 --record=/data/piper_pick
 //   stwam-sim --server=... --shift=lighting --shift_strength=0.8 --video=/tmp/videos
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -61,6 +62,10 @@ ABSL_FLAG(int, camera_size, 96, "with --policy=expert: width and height of each 
 ABSL_FLAG(double, expert_noise, 0.0,
           "with --policy=expert: std (m) of Gaussian noise added to the executed position deltas; the recorded "
           "action stays the expert's, so a dataset shows how to recover from small errors (DART)");
+ABSL_FLAG(double, expert_detour, 0.0,
+          "with --policy=expert: once per episode, at a random step in [5, 40), the arm leaves the expert's path "
+          "and moves this many metres in a random direction (1 cm per step) while the recorded actions stay the "
+          "expert's, so a dataset shows how to recover from large errors");
 ABSL_FLAG(std::string, gl, "osmesa", "headless GL: osmesa or egl (surfaceless)");
 ABSL_FLAG(std::string, shift, "none",
           "visual shift: none, background, lighting, object_color, camera, noise, compound");
@@ -200,6 +205,11 @@ int main(int argc, char** argv) {
   if (expert_noise > 0 && (policy != "expert" || action_mode != sim::ActionMode::kEefDelta)) {
     Die("--expert_noise needs --policy=expert and --action_mode=eef_delta");
   }
+  const double expert_detour = absl::GetFlag(FLAGS_expert_detour);
+  if (!(expert_detour >= 0 && expert_detour <= 0.2)) Die("--expert_detour must be in [0, 0.2] m");
+  if (expert_detour > 0 && (policy != "expert" || action_mode != sim::ActionMode::kEefDelta)) {
+    Die("--expert_detour needs --policy=expert and --action_mode=eef_delta");
+  }
 
   if (!absl::GetFlag(FLAGS_dump_xml).empty()) {
     auto task = sim::MakeTask(tasks[0]);
@@ -310,6 +320,21 @@ int main(int argc, char** argv) {
       std::unique_ptr<sim::Expert> expert;
       std::mt19937_64 noise_rng(r.seed ^ 0x9e3779b97f4a7c15ULL);  // Per episode: recordings are reproducible.
       std::normal_distribution<double> noise(0.0, expert_noise > 0 ? expert_noise : 1.0);
+      // The detour: its own seeded stream, so adding it leaves the noise of a recording unchanged.
+      constexpr double kDetourStep = 0.01;  // m per control step, half the experts' approach speed.
+      std::mt19937_64 detour_rng(r.seed ^ 0xd1b54a32d192ed03ULL);
+      const int64_t detour_start = std::uniform_int_distribution<int64_t>(5, 39)(detour_rng);
+      const int64_t detour_end = detour_start + static_cast<int64_t>(std::ceil(expert_detour / kDetourStep - 1e-9));
+      std::array<double, 3> detour_dir{};
+      {
+        std::normal_distribution<double> g(0.0, 1.0);
+        double n = 0;
+        while (n < 1e-6) {
+          for (auto& v : detour_dir) v = g(detour_rng);
+          n = std::hypot(detour_dir[0], detour_dir[1], detour_dir[2]);
+        }
+        for (auto& v : detour_dir) v *= kDetourStep / n;
+      }
       std::unique_ptr<client::SessionStream> stream;
       std::unique_ptr<client::ChunkSource> source;
       std::unique_ptr<client::ChunkExecutor> executor;
@@ -392,9 +417,15 @@ int main(int argc, char** argv) {
           writer->AddStep(state, action, ptrs);
         }
         if (vw.isOpened()) vw.write(VideoFrame(cams, images, video_scale));
-        if (expert && expert_noise > 0) {
+        const bool detouring = expert && expert_detour > 0 && t >= detour_start && t < detour_end;
+        if (expert && (expert_noise > 0 || detouring)) {
           std::vector<float> executed = action;  // The recorded label stays the expert's action.
-          for (int i = 0; i < 3; ++i) executed[i] += static_cast<float>(noise(noise_rng));
+          if (detouring) {
+            for (int i = 0; i < 3; ++i) executed[i] = static_cast<float>(detour_dir[i]);
+          }
+          if (expert_noise > 0) {
+            for (int i = 0; i < 3; ++i) executed[i] += static_cast<float>(noise(noise_rng));
+          }
           env->Step(executed);
         } else {
           env->Step(action);

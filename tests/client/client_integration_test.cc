@@ -268,50 +268,97 @@ TEST_F(ClientIntegrationSim, StreamTransportWithPrefetchAndJpeg) {
   EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}), 3.0);
 }
 
+// One scripted-expert episode recorded by stwam-sim with `flag` (e.g. --expert_noise=0.006): its
+// success, and the recorded states (8 floats per step) and actions (7 per step).
+struct ExpertRecording {
+  bool success = false;
+  std::vector<float> states, actions;
+};
+
+ExpertRecording RecordExpert(const TempDir& dir, const std::string& name, const std::string& task,
+                             const std::string& flag) {
+  const int rc =
+      RunCommand({SimBinary(), "--policy=expert", "--task=" + task, "--episodes=1", "--seed=3", "--camera_size=32",
+                  flag, "--record=" + dir.File(name), "--summary_json=" + dir.File(name + ".json")},
+                 dir.File(name + ".log"));
+  EXPECT_EQ(rc, 0) << Slurp(dir.File(name + ".log"));
+  ExpertRecording r;
+  std::ifstream in(dir.File(name + ".json"));
+  const auto summary = nlohmann::json::parse(in, nullptr, /*allow_exceptions=*/false);
+  r.success = summary.is_object() && summary["episodes"][0]["success"].get<bool>();
+  auto floats = [&](const std::string& file) {
+    std::ifstream f(dir.File(name + "/episode_000000/" + file), std::ios::binary);
+    std::vector<char> bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    std::vector<float> out(bytes.size() / sizeof(float));
+    std::memcpy(out.data(), bytes.data(), out.size() * sizeof(float));
+    return out;
+  };
+  r.states = floats("states.f32");
+  r.actions = floats("actions.f32");
+  return r;
+}
+
+// Largest end-effector position gap (m) between two recordings over their common steps, and the
+// number of leading steps whose states are identical.
+std::pair<double, size_t> PathGap(const ExpertRecording& a, const ExpertRecording& b) {
+  double gap = 0;
+  size_t same = 0;
+  const size_t steps = std::min(a.states.size(), b.states.size()) / 8;
+  for (size_t t = 0; t < steps; ++t) {
+    double g = 0;
+    for (int i = 0; i < 3; ++i) g = std::max<double>(g, std::abs(a.states[8 * t + i] - b.states[8 * t + i]));
+    if (g == 0 && same == t) ++same;
+    gap = std::max(gap, g);
+  }
+  return {gap, same};
+}
+
+// Largest recorded position step (m): the experts never command more than 2 cm.
+double MaxLabelStep(const ExpertRecording& r) {
+  double m = 0;
+  for (size_t t = 0; t < r.actions.size() / 7; ++t) {
+    const float* a = &r.actions[7 * t];
+    m = std::max<double>(m, std::sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]));
+  }
+  return m;
+}
+
 // --expert_noise perturbs the executed position deltas, not the recorded labels: the noisy recording
 // still succeeds, its states leave the clean run's path, and every recorded action is the expert's
 // own (position steps at most the expert's 2 cm; executed ones with 6 mm noise would exceed it).
 TEST(ClientIntegrationSimExpert, NoisyExpertRecordsCleanLabelsAndStillSucceeds) {
   if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
   TempDir dir;
-  auto record = [&](const std::string& name, const std::string& noise) {
-    const int rc = RunCommand(
-        {SimBinary(), "--policy=expert", "--task=push", "--episodes=1", "--seed=3", "--camera_size=32",
-         "--expert_noise=" + noise, "--record=" + dir.File(name), "--summary_json=" + dir.File(name + ".json")},
-        dir.File(name + ".log"));
-    EXPECT_EQ(rc, 0) << Slurp(dir.File(name + ".log"));
-    std::ifstream in(dir.File(name + ".json"));
-    const auto summary = nlohmann::json::parse(in, nullptr, /*allow_exceptions=*/false);
-    EXPECT_TRUE(summary.is_object() && summary["episodes"][0]["success"].get<bool>()) << name;
-    auto floats = [&](const std::string& file) {
-      std::ifstream f(dir.File(name + "/episode_000000/" + file), std::ios::binary);
-      std::vector<char> bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-      std::vector<float> out(bytes.size() / sizeof(float));
-      std::memcpy(out.data(), bytes.data(), out.size() * sizeof(float));
-      return out;
-    };
-    return std::make_pair(floats("states.f32"), floats("actions.f32"));
-  };
-  const auto [clean_states, clean_actions] = record("clean", "0");
-  const auto [noisy_states, noisy_actions] = record("noisy", "0.006");
-  ASSERT_GE(clean_states.size(), 8u * 10);
-  ASSERT_GE(noisy_states.size(), 8u * 10);
-  ASSERT_EQ(noisy_actions.size() / 7, noisy_states.size() / 8);
-  for (int i = 0; i < 8; ++i) EXPECT_EQ(noisy_states[i], clean_states[i]) << "the first state is the same scene";
-  double max_state_gap = 0, max_step = 0;
-  for (size_t t = 1; t < std::min(clean_states.size(), noisy_states.size()) / 8; ++t) {
-    for (int i = 0; i < 3; ++i) {
-      max_state_gap = std::max<double>(max_state_gap, std::abs(noisy_states[8 * t + i] - clean_states[8 * t + i]));
-    }
-  }
-  for (size_t t = 0; t < noisy_actions.size() / 7; ++t) {
-    const double n =
-        std::sqrt(noisy_actions[7 * t] * noisy_actions[7 * t] + noisy_actions[7 * t + 1] * noisy_actions[7 * t + 1] +
-                  noisy_actions[7 * t + 2] * noisy_actions[7 * t + 2]);
-    max_step = std::max(max_step, n);
-  }
-  EXPECT_GT(max_state_gap, 1e-3);
-  EXPECT_LE(max_step, 0.02 + 1e-5);
+  const ExpertRecording clean = RecordExpert(dir, "clean", "push", "--expert_noise=0");
+  const ExpertRecording noisy = RecordExpert(dir, "noisy", "push", "--expert_noise=0.006");
+  EXPECT_TRUE(clean.success);
+  EXPECT_TRUE(noisy.success);
+  ASSERT_GE(clean.states.size(), 8u * 10);
+  ASSERT_GE(noisy.states.size(), 8u * 10);
+  ASSERT_EQ(noisy.actions.size() / 7, noisy.states.size() / 8);
+  const auto [gap, same] = PathGap(clean, noisy);
+  EXPECT_GE(same, 1u) << "the first state is the same scene";
+  EXPECT_GT(gap, 1e-3);
+  EXPECT_LE(MaxLabelStep(noisy), 0.02 + 1e-5);
+}
+
+// --expert_detour moves the arm 6 cm off the expert's path (from step 5 or later) while the labels
+// stay the expert's: the paths agree for at least 5 steps, then part by centimetres, the labels
+// never exceed the expert's 2 cm step, and the expert still opens the drawer from where it was left.
+TEST(ClientIntegrationSimExpert, DetourRecordsTheExpertsRecoveryAndStillSucceeds) {
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  TempDir dir;
+  const ExpertRecording clean = RecordExpert(dir, "clean", "open_drawer", "--expert_detour=0");
+  const ExpertRecording detour = RecordExpert(dir, "detour", "open_drawer", "--expert_detour=0.06");
+  EXPECT_TRUE(clean.success);
+  EXPECT_TRUE(detour.success);
+  ASSERT_GE(detour.states.size(), 8u * 20);
+  ASSERT_EQ(detour.actions.size() / 7, detour.states.size() / 8);
+  const auto [gap, same] = PathGap(clean, detour);
+  EXPECT_GE(same, 5u);
+  EXPECT_LE(same, 41u) << "the detour starts at step 5..39";
+  EXPECT_GT(gap, 0.01);
+  EXPECT_LE(MaxLabelStep(detour), 0.02 + 1e-5);
 }
 
 // Fault injection: the server crashes (SIGKILL) and a new one starts on the same port while the
