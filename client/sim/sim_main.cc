@@ -168,6 +168,32 @@ std::vector<float> ToJointAction(const sim::SimEnv& env, const std::array<float,
   return a;
 }
 
+// --expert_detour of one episode: from step `start` to `end` (exclusive) the arm moves by `step` (m)
+// per control step instead of the expert's position delta. Drawn from its own stream seeded by the
+// episode seed, so a recording is reproducible and adding a detour leaves --expert_noise's draws as
+// they were.
+struct ExpertDetour {
+  static constexpr double kSpeed = 0.01;  // m per control step, half the experts' approach speed.
+  int64_t start = 0, end = 0;
+  std::array<double, 3> step{};
+
+  static ExpertDetour Draw(uint64_t episode_seed, double length) {
+    std::mt19937_64 rng(episode_seed ^ 0xd1b54a32d192ed03ULL);
+    ExpertDetour d;
+    d.start = std::uniform_int_distribution<int64_t>(5, 39)(rng);
+    d.end = length > 0 ? d.start + static_cast<int64_t>(std::ceil(length / kSpeed - 1e-9)) : d.start;
+    std::normal_distribution<double> g(0.0, 1.0);
+    double n = 0;
+    while (n < 1e-6) {  // A uniformly random direction.
+      for (auto& v : d.step) v = g(rng);
+      n = std::hypot(d.step[0], d.step[1], d.step[2]);
+    }
+    for (auto& v : d.step) v *= kSpeed / n;
+    return d;
+  }
+  bool Active(int64_t t) const { return t >= start && t < end; }
+};
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -320,21 +346,7 @@ int main(int argc, char** argv) {
       std::unique_ptr<sim::Expert> expert;
       std::mt19937_64 noise_rng(r.seed ^ 0x9e3779b97f4a7c15ULL);  // Per episode: recordings are reproducible.
       std::normal_distribution<double> noise(0.0, expert_noise > 0 ? expert_noise : 1.0);
-      // The detour: its own seeded stream, so adding it leaves the noise of a recording unchanged.
-      constexpr double kDetourStep = 0.01;  // m per control step, half the experts' approach speed.
-      std::mt19937_64 detour_rng(r.seed ^ 0xd1b54a32d192ed03ULL);
-      const int64_t detour_start = std::uniform_int_distribution<int64_t>(5, 39)(detour_rng);
-      const int64_t detour_end = detour_start + static_cast<int64_t>(std::ceil(expert_detour / kDetourStep - 1e-9));
-      std::array<double, 3> detour_dir{};
-      {
-        std::normal_distribution<double> g(0.0, 1.0);
-        double n = 0;
-        while (n < 1e-6) {
-          for (auto& v : detour_dir) v = g(detour_rng);
-          n = std::hypot(detour_dir[0], detour_dir[1], detour_dir[2]);
-        }
-        for (auto& v : detour_dir) v *= kDetourStep / n;
-      }
+      const ExpertDetour detour = ExpertDetour::Draw(r.seed, expert_detour);
       std::unique_ptr<client::SessionStream> stream;
       std::unique_ptr<client::ChunkSource> source;
       std::unique_ptr<client::ChunkExecutor> executor;
@@ -417,11 +429,11 @@ int main(int argc, char** argv) {
           writer->AddStep(state, action, ptrs);
         }
         if (vw.isOpened()) vw.write(VideoFrame(cams, images, video_scale));
-        const bool detouring = expert && expert_detour > 0 && t >= detour_start && t < detour_end;
+        const bool detouring = expert && detour.Active(t);
         if (expert && (expert_noise > 0 || detouring)) {
           std::vector<float> executed = action;  // The recorded label stays the expert's action.
           if (detouring) {
-            for (int i = 0; i < 3; ++i) executed[i] = static_cast<float>(detour_dir[i]);
+            for (int i = 0; i < 3; ++i) executed[i] = static_cast<float>(detour.step[i]);
           }
           if (expert_noise > 0) {
             for (int i = 0; i < 3; ++i) executed[i] += static_cast<float>(noise(noise_rng));
