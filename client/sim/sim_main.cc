@@ -181,7 +181,7 @@ struct ExpertDetour {
     std::mt19937_64 rng(episode_seed ^ 0xd1b54a32d192ed03ULL);
     ExpertDetour d;
     d.start = std::uniform_int_distribution<int64_t>(5, 39)(rng);
-    d.end = length > 0 ? d.start + static_cast<int64_t>(std::ceil(length / kSpeed - 1e-9)) : d.start;
+    d.end = d.start + static_cast<int64_t>(std::ceil(length / kSpeed - 1e-9));  // length 0: no step.
     std::normal_distribution<double> g(0.0, 1.0);
     double n = 0;
     while (n < 1e-6) {  // A uniformly random direction.

@@ -336,8 +336,8 @@ TEST(ClientIntegrationSimExpert, NoisyExpertRecordsCleanLabelsAndStillSucceeds) 
   ASSERT_GE(clean.states.size(), 8u * 10);
   ASSERT_GE(noisy.states.size(), 8u * 10);
   ASSERT_EQ(noisy.actions.size() / 7, noisy.states.size() / 8);
+  for (int i = 0; i < 8; ++i) EXPECT_EQ(noisy.states[i], clean.states[i]) << "the first state is the same scene";
   const auto [gap, same] = PathGap(clean, noisy);
-  EXPECT_GE(same, 1u) << "the first state is the same scene";
   EXPECT_GT(gap, 1e-3);
   EXPECT_LE(MaxLabelStep(noisy), 0.02 + 1e-5);
 }
