@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <condition_variable>
 #include <mutex>
 #include <stdexcept>
 #include <thread>
@@ -320,6 +321,9 @@ RunResult PiperController::Run() {
   };
   std::mutex mu;
   Target slot;                       // Guarded by mu.
+  int64_t taken_seq = 0;             // Guarded by mu: the last seq the servo loop took.
+  std::condition_variable taken_cv;  // Signalled when taken_seq changes.
+  constexpr auto kTakeWait = std::chrono::seconds(1);
   ArmState shared_arm = arm;         // Guarded by mu: the servo loop's view, for observations.
   bool policy_done = false;          // Guarded by mu.
   absl::Status policy_status;        // Guarded by mu.
@@ -389,7 +393,14 @@ RunResult PiperController::Run() {
         break;
       }
       {
-        std::lock_guard<std::mutex> lock(mu);
+        // A servo loop starved of CPU may not have taken the previous target yet: wait for it (a
+        // bounded while, so a stalled servo loop cannot stall the policy) rather than overwrite it,
+        // which would lose a step (in eef_delta a lost delta).
+        std::unique_lock<std::mutex> lock(mu);
+        const auto give_up = Clock::now() + kTakeWait;
+        while (taken_seq != slot.seq && !policy_stop && Clock::now() < give_up) {
+          taken_cv.wait_for(lock, std::chrono::milliseconds(5));
+        }
         tg.seq = slot.seq + 1;
         slot = tg;
         exec_stats = executor->stats();
@@ -460,7 +471,8 @@ RunResult PiperController::Run() {
       result.delta_clamps = delta_clamps;
       taken.seq = 0;
       if (slot.seq != seen_seq) {
-        seen_seq = slot.seq;
+        seen_seq = taken_seq = slot.seq;
+        taken_cv.notify_one();
         taken = slot;
         result.steps++;
         if (eef) {

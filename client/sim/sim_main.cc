@@ -24,6 +24,7 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "client/chunk_executor.h"
@@ -63,9 +64,11 @@ ABSL_FLAG(double, expert_noise, 0.0,
           "with --policy=expert: std (m) of Gaussian noise added to the executed position deltas; the recorded "
           "action stays the expert's, so a dataset shows how to recover from small errors (DART)");
 ABSL_FLAG(double, expert_detour, 0.0,
-          "with --policy=expert: once per episode, at a random step in [5, 40), the arm leaves the expert's path "
-          "and moves this many metres in a random direction (1 cm per step) while the recorded actions stay the "
-          "expert's, so a dataset shows how to recover from large errors");
+          "with --policy=expert: once per episode, at a random step in --expert_detour_start, the arm leaves the "
+          "expert's path and moves this many metres in a random direction (1 cm per step) while the recorded "
+          "actions stay the expert's, so a dataset shows how to recover from large errors");
+ABSL_FLAG(std::string, expert_detour_start, "5:40",
+          "with --expert_detour: FIRST:END, the detour starts at a uniformly random control step in [FIRST, END)");
 ABSL_FLAG(std::string, gl, "osmesa", "headless GL: osmesa or egl (surfaceless)");
 ABSL_FLAG(std::string, shift, "none",
           "visual shift: none, background, lighting, object_color, camera, noise, compound");
@@ -177,10 +180,10 @@ struct ExpertDetour {
   int64_t start = 0, end = 0;
   std::array<double, 3> step{};
 
-  static ExpertDetour Draw(uint64_t episode_seed, double length) {
+  static ExpertDetour Draw(uint64_t episode_seed, double length, int64_t first_start, int64_t end_start) {
     std::mt19937_64 rng(episode_seed ^ 0xd1b54a32d192ed03ULL);
     ExpertDetour d;
-    d.start = std::uniform_int_distribution<int64_t>(5, 39)(rng);
+    d.start = std::uniform_int_distribution<int64_t>(first_start, end_start - 1)(rng);
     d.end = d.start + static_cast<int64_t>(std::ceil(length / kSpeed - 1e-9));  // length 0: no step.
     std::normal_distribution<double> g(0.0, 1.0);
     double n = 0;
@@ -235,6 +238,15 @@ int main(int argc, char** argv) {
   if (!(expert_detour >= 0 && expert_detour <= 0.2)) Die("--expert_detour must be in [0, 0.2] m");
   if (expert_detour > 0 && (policy != "expert" || action_mode != sim::ActionMode::kEefDelta)) {
     Die("--expert_detour needs --policy=expert and --action_mode=eef_delta");
+  }
+  int64_t detour_first = 0, detour_end = 0;
+  {
+    const std::vector<std::string> w = absl::StrSplit(absl::GetFlag(FLAGS_expert_detour_start), ':');
+    if (w.size() != 2 || !absl::SimpleAtoi(w[0], &detour_first) || !absl::SimpleAtoi(w[1], &detour_end) ||
+        detour_first < 0 || detour_end <= detour_first || detour_end > 100000) {
+      Die("--expert_detour_start must be FIRST:END with 0 <= FIRST < END <= 100000, got \"" +
+          absl::GetFlag(FLAGS_expert_detour_start) + "\"");
+    }
   }
 
   if (!absl::GetFlag(FLAGS_dump_xml).empty()) {
@@ -346,7 +358,7 @@ int main(int argc, char** argv) {
       std::unique_ptr<sim::Expert> expert;
       std::mt19937_64 noise_rng(r.seed ^ 0x9e3779b97f4a7c15ULL);  // Per episode: recordings are reproducible.
       std::normal_distribution<double> noise(0.0, expert_noise > 0 ? expert_noise : 1.0);
-      const ExpertDetour detour = ExpertDetour::Draw(r.seed, expert_detour);
+      const ExpertDetour detour = ExpertDetour::Draw(r.seed, expert_detour, detour_first, detour_end);
       std::unique_ptr<client::SessionStream> stream;
       std::unique_ptr<client::ChunkSource> source;
       std::unique_ptr<client::ChunkExecutor> executor;

@@ -208,6 +208,28 @@ TEST(PiperController, TracksTargetsAndDisablesAtTheEnd) {
   EXPECT_EQ(mc, static_cast<int>(SentJointTargets(rig.rec->sent()).size()));
 }
 
+// A servo loop starved of CPU (here: stalled 150 ms, three control periods, in on_target, which
+// runs on the servo thread) still takes every target in order: none is overwritten before it
+// was taken, so no step is lost.
+TEST(PiperController, StalledServoLoopLosesNoStep) {
+  Rig rig;
+  ScriptedSource src;
+  src.action = [&](int64_t) { return std::vector<float>{0.1f, 0.2f, -0.1f, 0.f, 0.1f, 0.f, 0.f}; };
+  ControllerOptions o = Fast();
+  o.max_steps = 20;
+  std::vector<int64_t> steps;  // Only touched by the servo thread until Run returns.
+  o.on_target = [&](int64_t step, const Command&, double) {
+    steps.push_back(step);
+    if (step == 5 || step == 12) std::this_thread::sleep_for(milliseconds(150));
+  };
+  PiperController c(rig.rec.get(), rig.cameras(), TestInfo(), &src, o);
+  const RunResult r = c.Run();
+  EXPECT_EQ(r.reason, StopReason::kCompleted) << r.message;
+  EXPECT_EQ(r.steps, 20);
+  ASSERT_EQ(steps.size(), 20u);
+  for (int64_t i = 0; i < 20; ++i) EXPECT_EQ(steps[i], i);
+}
+
 TEST(PiperController, ClampsJointLimitsAndVelocity) {
   Rig rig;
   ScriptedSource src;
