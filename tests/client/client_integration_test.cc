@@ -276,11 +276,17 @@ struct ExpertRecording {
 };
 
 ExpertRecording RecordExpert(const TempDir& dir, const std::string& name, const std::string& task,
-                             const std::string& flag) {
-  const int rc =
-      RunCommand({SimBinary(), "--policy=expert", "--task=" + task, "--episodes=1", "--seed=3", "--camera_size=32",
-                  flag, "--record=" + dir.File(name), "--summary_json=" + dir.File(name + ".json")},
-                 dir.File(name + ".log"));
+                             const std::vector<std::string>& flags) {
+  std::vector<std::string> args = {SimBinary(),
+                                   "--policy=expert",
+                                   "--task=" + task,
+                                   "--episodes=1",
+                                   "--seed=3",
+                                   "--camera_size=32",
+                                   "--record=" + dir.File(name),
+                                   "--summary_json=" + dir.File(name + ".json")};
+  args.insert(args.end(), flags.begin(), flags.end());
+  const int rc = RunCommand(args, dir.File(name + ".log"));
   EXPECT_EQ(rc, 0) << Slurp(dir.File(name + ".log"));
   ExpertRecording r;
   std::ifstream in(dir.File(name + ".json"));
@@ -329,8 +335,8 @@ double MaxLabelStep(const ExpertRecording& r) {
 TEST(ClientIntegrationSimExpert, NoisyExpertRecordsCleanLabelsAndStillSucceeds) {
   if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
   TempDir dir;
-  const ExpertRecording clean = RecordExpert(dir, "clean", "push", "--expert_noise=0");
-  const ExpertRecording noisy = RecordExpert(dir, "noisy", "push", "--expert_noise=0.006");
+  const ExpertRecording clean = RecordExpert(dir, "clean", "push", {"--expert_noise=0"});
+  const ExpertRecording noisy = RecordExpert(dir, "noisy", "push", {"--expert_noise=0.006"});
   EXPECT_TRUE(clean.success);
   EXPECT_TRUE(noisy.success);
   ASSERT_GE(clean.states.size(), 8u * 10);
@@ -348,8 +354,8 @@ TEST(ClientIntegrationSimExpert, NoisyExpertRecordsCleanLabelsAndStillSucceeds) 
 TEST(ClientIntegrationSimExpert, DetourRecordsTheExpertsRecoveryAndStillSucceeds) {
   if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
   TempDir dir;
-  const ExpertRecording clean = RecordExpert(dir, "clean", "open_drawer", "--expert_detour=0");
-  const ExpertRecording detour = RecordExpert(dir, "detour", "open_drawer", "--expert_detour=0.06");
+  const ExpertRecording clean = RecordExpert(dir, "clean", "open_drawer", {"--expert_detour=0"});
+  const ExpertRecording detour = RecordExpert(dir, "detour", "open_drawer", {"--expert_detour=0.06"});
   EXPECT_TRUE(clean.success);
   EXPECT_TRUE(detour.success);
   ASSERT_GE(detour.states.size(), 8u * 20);
@@ -359,6 +365,23 @@ TEST(ClientIntegrationSimExpert, DetourRecordsTheExpertsRecoveryAndStillSucceeds
   EXPECT_LE(same, 41u) << "the detour starts at step 5..39";
   EXPECT_GT(gap, 0.01);
   EXPECT_LE(MaxLabelStep(detour), 0.02 + 1e-5);
+
+  // --expert_detour_start picks the window: a detour at step 30 exactly leaves the first 30 or 31
+  // states as they were (step 30's state is recorded before its action), and still succeeds.
+  const ExpertRecording late =
+      RecordExpert(dir, "late", "open_drawer", {"--expert_detour=0.06", "--expert_detour_start=30:31"});
+  EXPECT_TRUE(late.success);
+  const auto [late_gap, late_same] = PathGap(clean, late);
+  EXPECT_GE(late_same, 30u);
+  EXPECT_LE(late_same, 31u);
+  EXPECT_GT(late_gap, 0.01);
+  EXPECT_LE(MaxLabelStep(late), 0.02 + 1e-5);
+  EXPECT_NE(RunCommand({SimBinary(), "--policy=expert", "--task=open_drawer", "--episodes=1", "--expert_detour=0.06",
+                        "--expert_detour_start=9:9"},
+                       dir.File("bad.log")),
+            0);
+  EXPECT_NE(Slurp(dir.File("bad.log")).find("--expert_detour_start must be FIRST:END"), std::string::npos)
+      << Slurp(dir.File("bad.log"));
 }
 
 // Fault injection: the server crashes (SIGKILL) and a new one starts on the same port while the
