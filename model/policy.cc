@@ -135,11 +135,10 @@ class StwamPolicy final : public Policy {
   torch::Tensor InitialNoise(const std::optional<uint64_t>& seed) const {
     // Same draw as the official torch.randn((1, H, A), generator=Generator("cpu").manual_seed(seed)).
     const std::vector<int64_t> shape = {1, config_.action_horizon, config_.action_dim};
-    if (seed) {
-      auto gen = at::detail::createCPUGenerator(*seed);
-      return torch::randn(shape, gen, torch::kFloat32);
-    }
-    return torch::randn(shape, torch::kFloat32);
+    auto noise = seed ? torch::randn(shape, at::detail::createCPUGenerator(*seed), torch::kFloat32)
+                      : torch::randn(shape, torch::kFloat32);
+    if (config_.action_noise_scale != 1.0) noise.mul_(config_.action_noise_scale);
+    return noise;
   }
 
   void CheckImages(const torch::Tensor& images, const std::string& what) const {

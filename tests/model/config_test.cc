@@ -29,6 +29,9 @@ TEST(ModelConfig, RejectsUnknownFieldsAndBadValues) {
   EXPECT_THROW(ConfigFromJson(R"({"mot": {"num_layer": 2}})"), std::invalid_argument);
   EXPECT_THROW(ConfigFromJson(R"({"image_height": 100})"), std::invalid_argument);
   EXPECT_THROW(ConfigFromJson(R"({"normalization": "minmax"})"), std::invalid_argument);
+  EXPECT_THROW(ConfigFromJson(R"({"action_noise_scale": -0.1})"), std::invalid_argument);
+  EXPECT_THROW(ConfigFromJson(R"({"action_noise_scale": 2.5})"), std::invalid_argument);
+  EXPECT_EQ(ConfigFromJson(R"({"action_noise_scale": 0.5})").action_noise_scale, 0.5);
   EXPECT_THROW(ConfigFromJson("not json"), std::invalid_argument);
   EXPECT_THROW(PresetConfig("huge"), std::invalid_argument);
 }
@@ -38,6 +41,7 @@ TEST(ModelConfig, MissingFieldsKeepDefaults) {
   EXPECT_EQ(c.name, "x");
   EXPECT_EQ(c.action_horizon, 32);
   EXPECT_EQ(c.mot.num_layers, 30);
+  EXPECT_EQ(c.action_noise_scale, 1.0);  // The official sampler.
 }
 
 }  // namespace

@@ -98,6 +98,25 @@ TEST(Policy, BatchedEqualsOneByOneAndSeedsAreDeterministic) {
   EXPECT_GT((policy->Act({other_seed}).actions[0] - again.actions[0]).abs().max().item<float>(), 1e-4);
 }
 
+// action_noise_scale scales the flow's starting noise: at 0 the chunk no longer depends on the
+// noise seed; in between it differs from both ends.
+TEST(Policy, ActionNoiseScaleScalesTheStartingNoise) {
+  auto chunk = [](double scale, uint64_t seed) {
+    ModelConfig c = PresetConfig("tiny");
+    c.action_noise_scale = scale;
+    auto policy = Policy::FromConfig(c, 42);
+    auto q = RandomQuery(*policy, policy->EncodeInstruction("open the drawer"), 1);
+    q.noise_seed = seed;
+    return policy->Act({q}).actions[0];
+  };
+  const auto zero_a = chunk(0.0, 5), zero_b = chunk(0.0, 6);
+  EXPECT_TRUE(torch::equal(zero_a, zero_b));
+  const auto half = chunk(0.5, 5), full = chunk(1.0, 5);
+  EXPECT_GT((half - zero_a).abs().max().item<float>(), 1e-4);
+  EXPECT_GT((half - full).abs().max().item<float>(), 1e-4);
+  EXPECT_GT((chunk(1.0, 6) - full).abs().max().item<float>(), 1e-4);
+}
+
 TEST(Policy, SavedDirectoryLoadsBackToTheSameModel) {
   for (const char* checkpoint : {"model.safetensors", "model.pt"}) {
     SCOPED_TRACE(checkpoint);
