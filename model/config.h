@@ -148,8 +148,8 @@ struct ModelConfig {
   int num_inference_steps = 10;
   double sigma_shift = 5.0;
   // Scale of the Gaussian noise the action flow starts from at inference (1 = the official
-  // sampler). Below 1 the sampler leans toward the conditional mean: less diverse chunks, less
-  // jitter between replans. Not used in training.
+  // sampler). Below 1 the sampler leans toward the conditional mean (at 0 a chunk no longer
+  // depends on the noise seed). Not used in training.
   double action_noise_scale = 1.0;
   int num_train_timesteps = 1000;
 

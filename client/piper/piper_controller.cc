@@ -321,7 +321,7 @@ RunResult PiperController::Run() {
   };
   std::mutex mu;
   Target slot;                       // Guarded by mu.
-  int64_t taken_seq = 0;             // Guarded by mu: the last seq the servo loop took.
+  int64_t taken_seq = 0;             // The last seq the servo loop took: it writes it under mu.
   std::condition_variable taken_cv;  // Signalled when taken_seq changes.
   constexpr auto kTakeWait = std::chrono::seconds(1);
   ArmState shared_arm = arm;         // Guarded by mu: the servo loop's view, for observations.
@@ -445,7 +445,6 @@ RunResult PiperController::Run() {
   Command cmd = eef ? PoseToCommand(arm.pose) : arm.q;
   Command seg_start = cmd, seg_target = cmd;
   double grip = std::clamp(arm.gripper_m, 0.0, o.limits.gripper_max_m), grip_start = grip, grip_target = grip;
-  int64_t seen_seq = 0;
   const auto run_start = Clock::now();
   auto seg_t0 = run_start, last_target = run_start;
   bool holding = false;
@@ -470,8 +469,8 @@ RunResult PiperController::Run() {
       result.executor = exec_stats;
       result.delta_clamps = delta_clamps;
       taken.seq = 0;
-      if (slot.seq != seen_seq) {
-        seen_seq = taken_seq = slot.seq;
+      if (slot.seq != taken_seq) {
+        taken_seq = slot.seq;
         taken_cv.notify_one();
         taken = slot;
         result.steps++;
@@ -522,7 +521,7 @@ RunResult PiperController::Run() {
       break;
     }
     const auto since = now - last_target;
-    if (done && seen_seq == slot.seq) {
+    if (done && taken_seq == slot.seq) {
       if (pst.ok()) {
         reason = StopReason::kCompleted;
         message = absl::StrCat(result.steps, " control steps");
@@ -530,9 +529,9 @@ RunResult PiperController::Run() {
       }
       // The policy failed (e.g. the server went away): no target will come. Hold as the watchdog
       // would and disable no sooner than it would: a disabled Piper drops.
-      if (seen_seq == 0 || since > o.watchdog_disable) {
+      if (taken_seq == 0 || since > o.watchdog_disable) {
         reason = StopReason::kPolicyError;
-        message = absl::StrCat(pst.ToString(), seen_seq == 0 ? "" : absl::StrCat(" (held ", Seconds(since), " s)"));
+        message = absl::StrCat(pst.ToString(), taken_seq == 0 ? "" : absl::StrCat(" (held ", Seconds(since), " s)"));
         break;
       }
       if (!holding) {
@@ -543,7 +542,7 @@ RunResult PiperController::Run() {
       }
     }
     // Watchdog.
-    if (seen_seq == 0) {
+    if (taken_seq == 0) {
       if (since > o.first_chunk_timeout) {
         reason = StopReason::kWatchdog;
         message = absl::StrCat("no first action within ", o.first_chunk_timeout.count(), " ms");
