@@ -51,6 +51,7 @@ struct Flags {
          "                   [--warmup_steps=N] [--final_lr_ratio=X] [--seed=N] [--checkpoint_every=N]\n"
          "                   [--device=cpu|cuda[:N]] [--threads=N] [--video_frames=9] [--video_stride=4]\n"
          "                   [--max_episodes=N] [--all_episodes] [--log_every=N] [--train_dino]\n"
+         "                   [--ema_decay=X]\n"
          "       stwam-train --plot_only --out=MODEL_DIR   (redraws loss_curve.png from MODEL_DIR/losses.csv)\n"
          "  --preset   start from random weights of a preset (demo, tiny, ...)\n"
          "  --init     fine-tune an existing model directory (its dataset stats are recomputed)\n"
@@ -58,7 +59,9 @@ struct Flags {
          "             not given on the command line (lr, schedule, batch size, ...) are the run's own\n"
          "  --out      where checkpoints go (default: the --resume directory)\n"
          "  --train_dino  train the DINO encoder with the policy (for presets whose encoder starts random, such as\n"
-         "             demo); without it every encoder is frozen, as in the paper\n";
+         "             demo); without it every encoder is frozen, as in the paper\n"
+         "  --ema_decay  keep an exponential moving average of the weights with this decay (e.g. 0.998) and\n"
+         "             save the average as the model; 0 (default) saves the last step's weights\n";
   std::exit(error.empty() ? 0 : 2);
 }
 
@@ -137,7 +140,10 @@ Flags ParseFlags(int argc, char** argv) {
       f.all_episodes = true;
     else if (key == "train_dino")
       t.train_dino = value.empty() || value == "true" || value == "1";
-    else if (key == "plot_only")
+    else if (key == "ema_decay") {
+      t.ema_decay = as_double(0);
+      if (t.ema_decay >= 1) Usage("--ema_decay must be below 1 (0 = off), got '" + value + "'");
+    } else if (key == "plot_only")
       f.plot_only = true;
     else
       Usage("unknown flag --" + key);
@@ -262,6 +268,7 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   take("checkpoint_every", &o->checkpoint_every);
   take("seed", &o->seed);
   take("train_dino", &o->train_dino);
+  take("ema_decay", &o->ema_decay);
   if (!restored.empty()) std::cerr << "from " << path.string() << ": " << restored << "\n";
 }
 
@@ -355,6 +362,10 @@ int Run(const Flags& f) {
   std::cerr << "\n== summary ==\n"
             << "steps           " << first << " -> " << trainer.step() << " (batch " << options.batch_size << ")\n"
             << "time            " << Duration(train_s) << " training, " << Duration(prep_s) << " encoding\n";
+  if (options.ema_decay > 0) {
+    std::fprintf(stderr, "weights saved   moving average, decay %g (about the last %.0f steps)\n", options.ema_decay,
+                 1.0 / (1.0 - options.ema_decay));
+  }
   if (n > 0) {
     std::fprintf(stderr, "loss            %.4f (mean of first %zu steps) -> %.4f (mean of last %zu)\n",
                  MeanTotal(logs, 0, k), k, MeanTotal(logs, n - k, n), k);

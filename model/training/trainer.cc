@@ -65,6 +65,10 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
       model_->mot, FlowMatchScheduler(config.num_train_timesteps, config.sigma_shift), options_.loss_weights);
   optimizer_ = std::make_unique<torch::optim::AdamW>(
       parameters_, torch::optim::AdamWOptions(options_.lr).weight_decay(options_.weight_decay));
+  if (options_.ema_decay < 0 || options_.ema_decay >= 1) {
+    throw std::invalid_argument("ema_decay must be 0 (off) or in (0, 1), got " + std::to_string(options_.ema_decay));
+  }
+  if (options_.ema_decay > 0) ema_ = std::make_unique<ParameterEma>(parameters_, options_.ema_decay);
 }
 
 void Trainer::Prepare(bool keep_stats, const std::function<void(const std::string&, int64_t, int64_t)>& progress) {
@@ -211,6 +215,7 @@ TrainStepLog Trainer::Step() {
   loss.total.backward();
   const double grad_norm = torch::nn::utils::clip_grad_norm_(parameters_, options_.grad_clip);
   optimizer_->step();
+  if (ema_) ema_->Update();
   ++step_;
   TrainStepLog log;
   log.step = step_;
@@ -244,7 +249,22 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
   const fs::path target(dir);
   const fs::path staging = target.string() + ".saving";
   fs::remove_all(staging);
-  model_->Save(staging.string());
+  if (ema_) {
+    // Serve the average: swap it in for the save, then back (logically const).
+    ema_->Swap();
+    try {
+      model_->Save(staging.string());
+    } catch (...) {
+      ema_->Swap();
+      throw;
+    }
+    ema_->Swap();
+    std::vector<torch::Tensor> live;
+    for (const auto& p : parameters_) live.push_back(p.detach().cpu());
+    torch::save(live, (staging / "training_weights.pt").string());
+  } else {
+    model_->Save(staging.string());
+  }
   torch::save(*optimizer_, (staging / "optimizer.pt").string());
   nlohmann::ordered_json state = {{"step", step_},
                                   {"steps", options_.steps},
@@ -258,6 +278,8 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
                                   {"video_stride", options_.video_stride},
                                   {"checkpoint_every", options_.checkpoint_every},
                                   {"train_dino", options_.train_dino},
+                                  {"ema_decay", options_.ema_decay},
+                                  {"ema_updates", ema_ ? ema_->updates() : 0},
                                   {"seed", options_.seed}};
   std::ofstream(staging / "trainer_state.json") << state.dump(2) << "\n";
   // Keep anything else the user put into the directory (loss curves, logs).
@@ -282,6 +304,34 @@ void Trainer::RestoreOptimizer(const std::string& dir) {
   const auto state = nlohmann::json::parse(in);
   torch::load(*optimizer_, optimizer_path.string());
   step_ = state.at("step").get<int64_t>();
+  // A run with an EMA saved the average as the model (now loaded) and its live weights beside it.
+  const auto live_path = root / "training_weights.pt";
+  const bool saved_average = fs::exists(live_path);
+  std::vector<torch::Tensor> average;
+  if (saved_average) {
+    torch::NoGradGuard no_grad;
+    std::vector<torch::Tensor> live;
+    torch::load(live, live_path.string());
+    if (live.size() != parameters_.size()) {
+      throw std::runtime_error(live_path.string() + " has " + std::to_string(live.size()) +
+                               " tensors but the run trains " + std::to_string(parameters_.size()) +
+                               " (was it saved with another --train_dino setting?)");
+    }
+    for (size_t i = 0; i < live.size(); ++i) {
+      if (!live[i].sizes().equals(parameters_[i].sizes())) {
+        throw std::runtime_error(live_path.string() + ": tensor " + std::to_string(i) + " does not fit the model");
+      }
+      average.push_back(parameters_[i].detach().clone());
+      parameters_[i].copy_(live[i]);
+    }
+  }
+  if (ema_) {
+    if (saved_average) {
+      ema_->Restore(average, state.value("ema_updates", int64_t{0}));
+    } else {
+      ema_->Restore(std::vector<torch::Tensor>(parameters_.begin(), parameters_.end()), 0);
+    }
+  }
 }
 
 }  // namespace stwam

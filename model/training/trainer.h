@@ -15,6 +15,7 @@
 #include "model/stwam_model.h"
 #include "model/training/episode_dataset.h"
 #include "model/training/joint_flow_loss.h"
+#include "model/training/parameter_ema.h"
 
 namespace stwam {
 
@@ -35,6 +36,10 @@ struct TrainerOptions {
   // frame's latents carry gradients, the future frames' latents (targets) are encoded with the same
   // weights without them. Costs a DINO pass per step instead of a one-off cache.
   bool train_dino = false;
+  // Decay of an exponential moving average of the trained weights (0 = none). With it the model
+  // directory holds the average (what gets served) and training_weights.pt the optimiser's own
+  // weights, from which --resume continues.
+  double ema_decay = 0.0;
   std::string out_dir;  // Model directory written by SaveCheckpoint.
   torch::Device device = torch::kCPU;
 };
@@ -65,15 +70,21 @@ class Trainer {
   // One optimisation step on a random batch; returns its log. Prepare must have run.
   TrainStepLog Step();
 
-  // Writes the model directory (weights, stats, config) plus optimizer.pt and trainer_state.json.
+  // Writes the model directory (weights, stats, config) plus optimizer.pt and trainer_state.json;
+  // with an EMA the weights written are the average, and training_weights.pt the live ones. The
+  // model's weights are unchanged when it returns.
   void SaveCheckpoint(const std::string& dir) const;
-  // Restores the optimizer moments and the step counter written by SaveCheckpoint (the model itself
-  // is loaded by the caller with StwamModel::Load). Throws std::runtime_error if the files are missing.
+  // Restores the optimizer moments, the step counter and (with an EMA) the live weights and the
+  // average written by SaveCheckpoint; the model itself is loaded by the caller with
+  // StwamModel::Load. Throws std::runtime_error if the files are missing.
   void RestoreOptimizer(const std::string& dir);
 
   int64_t step() const { return step_; }
   double LearningRate(int64_t step) const;
+  // The model with its live (not averaged) weights.
   StwamModel& model() { return *model_; }
+  // The weight average, or null without options.ema_decay.
+  const ParameterEma* ema() const { return ema_.get(); }
   // Draws a batch (exposed for tests).
   TrainingBatch SampleBatch();
 
@@ -96,6 +107,7 @@ class Trainer {
   std::unique_ptr<JointFlowLoss> loss_;
   std::unique_ptr<torch::optim::AdamW> optimizer_;
   std::vector<torch::Tensor> parameters_;
+  std::unique_ptr<ParameterEma> ema_;
   std::vector<EncodedEpisode> encoded_;
   std::vector<torch::Tensor> text_contexts_;  // [L, text_dim] per distinct instruction.
   std::vector<int64_t> cumulative_steps_;     // For uniform sampling over all steps.

@@ -212,6 +212,88 @@ TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {
   EXPECT_TRUE(nlohmann::json::parse(state_file).at("train_dino").get<bool>());
 }
 
+TEST(ParameterEma, IsTheBiasCorrectedAverageAndSwapsBack) {
+  auto p = torch::zeros({2});
+  ParameterEma ema({p}, 0.5);
+  for (double v : {1.0, 2.0, 3.0}) {
+    p.fill_(v);
+    ema.Update();
+  }
+  // (0.25 * 1 + 0.5 * 2 + 1 * 3) / (0.25 + 0.5 + 1): the first value is not pulled towards zero.
+  EXPECT_NEAR(ema.average()[0][1].item<double>(), 4.25 / 1.75, 1e-6);
+  EXPECT_EQ(ema.updates(), 3);
+  ema.Swap();
+  EXPECT_NEAR(p[0].item<double>(), 4.25 / 1.75, 1e-6);
+  EXPECT_NEAR(ema.average()[0][0].item<double>(), 3.0, 1e-6);
+  ema.Swap();
+  EXPECT_NEAR(p[0].item<double>(), 3.0, 1e-6);
+
+  // A restored average continues exactly as the original would.
+  ParameterEma restored({p}, 0.5);
+  restored.Restore(ema.average(), ema.updates());
+  p.fill_(4.0);
+  ema.Update();
+  restored.Update();
+  EXPECT_NEAR(restored.average()[0][0].item<double>(), (0.125 + 0.5 + 1.5 + 4) / 1.875, 1e-6);
+  EXPECT_TRUE(restored.average()[0].allclose(ema.average()[0]));
+  EXPECT_THROW(ParameterEma({p}, 1.0), std::invalid_argument);
+  EXPECT_THROW(restored.Restore({p, p}, 1), std::invalid_argument);
+}
+
+std::vector<torch::Tensor> TrainedParameters(StwamModel& model) {
+  std::vector<torch::Tensor> out;
+  for (auto* m : model.TrainableModules())
+    for (const auto& p : m->parameters()) out.push_back(p.detach().clone());
+  return out;
+}
+
+// With ema_decay the model directory holds the average of the steps' weights (what gets served) and
+// training_weights.pt the live ones, from which a resumed run continues.
+TEST(Trainer, EmaSavesTheAverageAndResumesFromTheLiveWeights) {
+  const auto dir = WriteDataset("episodes_ema", 2, 16, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  const auto out = testing::MakeTempDir("trained_ema");
+  auto options = SmallRun(3);
+  options.out_dir = out;
+  options.ema_decay = 0.5;
+  Trainer trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options);
+  trainer.Prepare(false, nullptr);
+  std::vector<std::vector<torch::Tensor>> history;  // Live weights after each step.
+  trainer.Train([&](const TrainStepLog&) { history.push_back(TrainedParameters(trainer.model())); });
+  ASSERT_EQ(history.size(), 3u);
+  ASSERT_TRUE(fs::exists(fs::path(out) / "training_weights.pt"));
+
+  auto saved = TrainedParameters(*StwamModel::Load(out));
+  const auto live = TrainedParameters(trainer.model());
+  ASSERT_EQ(saved.size(), live.size());
+  double moved = 0;
+  for (size_t i = 0; i < saved.size(); ++i) {
+    auto expected = (0.25 * history[0][i] + 0.5 * history[1][i] + history[2][i]) / 1.75;
+    EXPECT_TRUE(saved[i].allclose(expected, 1e-5, 1e-6)) << "parameter " << i;
+    EXPECT_TRUE(live[i].equal(history[2][i])) << "the save left the live weights changed, parameter " << i;
+    moved += (saved[i] - live[i]).abs().sum().item<double>();
+  }
+  EXPECT_GT(moved, 0.0);
+  std::ifstream state_file(fs::path(out) / "trainer_state.json");
+  const auto state = nlohmann::json::parse(state_file);
+  EXPECT_DOUBLE_EQ(state.at("ema_decay").get<double>(), 0.5);
+  EXPECT_EQ(state.at("ema_updates").get<int64_t>(), 3);
+
+  auto resume_options = options;
+  resume_options.steps = 4;
+  Trainer resumed(StwamModel::Load(out), data, resume_options);
+  resumed.RestoreOptimizer(out);
+  const auto resumed_live = TrainedParameters(resumed.model());
+  ASSERT_NE(resumed.ema(), nullptr);
+  EXPECT_EQ(resumed.ema()->updates(), 3);
+  for (size_t i = 0; i < live.size(); ++i) {
+    EXPECT_TRUE(resumed_live[i].equal(live[i])) << "parameter " << i;
+    EXPECT_TRUE(resumed.ema()->average()[i].equal(saved[i])) << "parameter " << i;
+  }
+  resumed.Prepare(true, nullptr);
+  EXPECT_EQ(resumed.Train(nullptr).size(), 1u);
+}
+
 TEST(Trainer, RejectsADatasetThatDoesNotFit) {
   const auto dir = WriteDataset("episodes_misfit", 1, 8, 64, 48);
   const auto data = EpisodeDataset::Load(dir);
