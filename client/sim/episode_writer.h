@@ -3,7 +3,8 @@
 //   DIR/dataset.json   {"format":"stwam-episodes-v1","control_hz":20,"action_mode":"eef_delta",
 //                       "state_dim":8,"action_dim":7,
 //                       "cameras":[{"name":"front","height":H,"width":W},...],"episodes":N}
-//   DIR/episode_000000/meta.json    {"task":..,"instruction":..,"seed":S,"success":b,"num_steps":T,"shift":..}
+//   DIR/episode_000000/meta.json    {"task":..,"instruction":..,"seed":S,"success":b,"num_steps":T,"shift":..,
+//                                   "labels":"executed"|"expert"}
 //   DIR/episode_000000/states.f32   T*8 float32 little-endian (state observed at step t)
 //   DIR/episode_000000/actions.f32  T*7 float32 (action applied after observing step t)
 //   DIR/episode_000000/<camera>.rgb T*H*W*3 uint8, RGB, top row first, upright (as sent to a server)
@@ -33,6 +34,7 @@ struct EpisodeInfo {
   std::string instruction;
   uint64_t seed = 0;
   std::string shift = "none";
+  std::string labels = "executed";  // Whose actions are recorded: executed, or expert (DAgger relabelling).
 };
 
 class EpisodeWriter {

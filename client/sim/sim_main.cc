@@ -69,6 +69,9 @@ ABSL_FLAG(double, expert_detour, 0.0,
           "actions stay the expert's, so a dataset shows how to recover from large errors");
 ABSL_FLAG(std::string, expert_detour_start, "5:40",
           "with --expert_detour: FIRST:END, the detour starts at a uniformly random control step in [FIRST, END)");
+ABSL_FLAG(std::string, record_labels, "executed",
+          "with --record: the action recorded per step, executed (what ran) or expert (with --policy=server: the "
+          "scripted expert's action for the state the policy reached, while the policy's action runs; DAgger)");
 ABSL_FLAG(std::string, gl, "osmesa", "headless GL: osmesa or egl (surfaceless)");
 ABSL_FLAG(std::string, shift, "none",
           "visual shift: none, background, lighting, object_color, camera, noise, compound");
@@ -239,6 +242,15 @@ int main(int argc, char** argv) {
   if (expert_detour > 0 && (policy != "expert" || action_mode != sim::ActionMode::kEefDelta)) {
     Die("--expert_detour needs --policy=expert and --action_mode=eef_delta");
   }
+  const std::string record_labels = absl::GetFlag(FLAGS_record_labels);
+  if (record_labels != "executed" && record_labels != "expert") {
+    Die("--record_labels must be executed or expert, got \"" + record_labels + "\"");
+  }
+  const bool expert_labels = record_labels == "expert";
+  if (expert_labels &&
+      (policy != "server" || absl::GetFlag(FLAGS_record).empty() || action_mode != sim::ActionMode::kEefDelta)) {
+    Die("--record_labels=expert needs --policy=server, --record and --action_mode=eef_delta");
+  }
   int64_t detour_first = 0, detour_end = 0;
   {
     const std::vector<std::string> w = absl::StrSplit(absl::GetFlag(FLAGS_expert_detour_start), ':');
@@ -356,6 +368,8 @@ int main(int argc, char** argv) {
       env->Reset(r.seed);
       shifter.Apply(r.seed, env->mutable_model(), env->mutable_data());
       std::unique_ptr<sim::Expert> expert;
+      // With --record_labels=expert: the expert that labels the states the policy reaches (not executed).
+      std::unique_ptr<sim::Expert> labeler = expert_labels ? env->task().MakeExpert() : nullptr;
       std::mt19937_64 noise_rng(r.seed ^ 0x9e3779b97f4a7c15ULL);  // Per episode: recordings are reproducible.
       std::normal_distribution<double> noise(0.0, expert_noise > 0 ? expert_noise : 1.0);
       const ExpertDetour detour = ExpertDetour::Draw(r.seed, expert_detour, detour_first, detour_end);
@@ -387,7 +401,8 @@ int main(int argc, char** argv) {
           Die(e.what());
         }
       }
-      if (writer) writer->BeginEpisode({task_name, env->instruction(), r.seed, sim::ShiftName(shift.type)});
+      if (writer)
+        writer->BeginEpisode({task_name, env->instruction(), r.seed, sim::ShiftName(shift.type), record_labels});
       cv::VideoWriter vw;
       if (video) {
         char name[96];
@@ -438,7 +453,12 @@ int main(int argc, char** argv) {
         if (writer) {
           std::vector<const std::vector<uint8_t>*> ptrs;
           for (const auto& im : images) ptrs.push_back(&im);
-          writer->AddStep(state, action, ptrs);
+          if (labeler) {
+            const auto label = labeler->Act(*env);
+            writer->AddStep(state, std::vector<float>(label.begin(), label.end()), ptrs);
+          } else {
+            writer->AddStep(state, action, ptrs);
+          }
         }
         if (vw.isOpened()) vw.write(VideoFrame(cams, images, video_scale));
         const bool detouring = expert && detour.Active(t);

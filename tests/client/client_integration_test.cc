@@ -275,6 +275,14 @@ struct ExpertRecording {
   std::vector<float> states, actions;
 };
 
+std::vector<float> ReadFloats(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  std::vector<char> bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  std::vector<float> out(bytes.size() / sizeof(float));
+  std::memcpy(out.data(), bytes.data(), out.size() * sizeof(float));
+  return out;
+}
+
 ExpertRecording RecordExpert(const TempDir& dir, const std::string& name, const std::string& task,
                              const std::vector<std::string>& flags) {
   std::vector<std::string> args = {SimBinary(),
@@ -292,15 +300,8 @@ ExpertRecording RecordExpert(const TempDir& dir, const std::string& name, const 
   std::ifstream in(dir.File(name + ".json"));
   const auto summary = nlohmann::json::parse(in, nullptr, /*allow_exceptions=*/false);
   r.success = summary.is_object() && summary["episodes"][0]["success"].get<bool>();
-  auto floats = [&](const std::string& file) {
-    std::ifstream f(dir.File(name + "/episode_000000/" + file), std::ios::binary);
-    std::vector<char> bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-    std::vector<float> out(bytes.size() / sizeof(float));
-    std::memcpy(out.data(), bytes.data(), out.size() * sizeof(float));
-    return out;
-  };
-  r.states = floats("states.f32");
-  r.actions = floats("actions.f32");
+  r.states = ReadFloats(dir.File(name + "/episode_000000/states.f32"));
+  r.actions = ReadFloats(dir.File(name + "/episode_000000/actions.f32"));
   return r;
 }
 
@@ -381,6 +382,51 @@ TEST(ClientIntegrationSimExpert, DetourRecordsTheExpertsRecoveryAndStillSucceeds
                        dir.File("bad.log")),
             0);
   EXPECT_NE(Slurp(dir.File("bad.log")).find("--expert_detour_start must be FIRST:END"), std::string::npos)
+      << Slurp(dir.File("bad.log"));
+}
+
+// --record_labels=expert (DAgger): the server's policy drives while the recorded actions are the
+// expert's for the states the policy reached. The random tiny policy leaves the expert's path, the
+// first label is exactly the expert's first action (same scene, fresh expert), every label is an
+// expert-sized step, and the episode says whose labels it holds.
+TEST_F(ClientIntegrationSim, ExpertLabelsRecordTheExpertsActionsWhereThePolicyDrove) {
+  REQUIRE_SERVER_BINARY();
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  ASSERT_TRUE(StartServer());
+  ASSERT_TRUE(server_.WaitServing(seconds(120)));
+  TempDir dir;
+  const auto j = RunSim({"--task=open_drawer", "--episodes=1", "--seed=3", "--max_steps=24", "--act_seed=1",
+                         "--record=" + dir.File("dagger"), "--record_labels=expert"},
+                        dir);
+  ASSERT_TRUE(j.is_object());
+  ExpertRecording driven;
+  driven.states = ReadFloats(dir.File("dagger/episode_000000/states.f32"));
+  driven.actions = ReadFloats(dir.File("dagger/episode_000000/actions.f32"));
+  ASSERT_EQ(driven.states.size(), 8u * 24);
+  ASSERT_EQ(driven.actions.size(), 7u * 24);
+  std::ifstream meta_file(dir.File("dagger/episode_000000/meta.json"));
+  const auto meta = nlohmann::json::parse(meta_file, nullptr, /*allow_exceptions=*/false);
+  ASSERT_TRUE(meta.is_object());
+  EXPECT_EQ(meta["labels"], "expert");
+  EXPECT_FALSE(meta["success"].get<bool>());
+
+  const ExpertRecording expert = RecordExpert(dir, "expert", "open_drawer", {});
+  ASSERT_GE(expert.actions.size(), 7u * 24);
+  for (int i = 0; i < 7; ++i) EXPECT_EQ(driven.actions[i], expert.actions[i]) << "label 0, component " << i;
+  const auto [gap, same] = PathGap(expert, driven);
+  EXPECT_GT(gap, 1e-3) << "the random policy should have left the expert's path";
+  EXPECT_LT(same, 24u);
+  EXPECT_LE(MaxLabelStep(driven), 0.02 + 1e-5);
+  double label_gap = 0;  // Where the states parted, the expert's labels follow the policy's states.
+  for (size_t k = 7 * same; k < 7u * 24; ++k)
+    label_gap = std::max<double>(label_gap, std::abs(driven.actions[k] - expert.actions[k]));
+  EXPECT_GT(label_gap, 0.0);
+
+  EXPECT_NE(RunCommand({SimBinary(), "--policy=expert", "--task=open_drawer", "--episodes=1",
+                        "--record=" + dir.File("bad"), "--record_labels=expert"},
+                       dir.File("bad.log")),
+            0);
+  EXPECT_NE(Slurp(dir.File("bad.log")).find("--record_labels=expert needs --policy=server"), std::string::npos)
       << Slurp(dir.File("bad.log"));
 }
 

@@ -191,6 +191,7 @@ TEST(SimEpisodeWriter, WritesTheEpisodeFormat) {
   EXPECT_EQ(meta["num_steps"], 4);
   EXPECT_EQ(meta["success"], false);
   EXPECT_EQ(meta["seed"], 11);
+  EXPECT_EQ(meta["labels"], "executed");
   EXPECT_EQ(std::filesystem::file_size(dir + "/episode_000001/states.f32"), 4u * 8 * 4);
   EXPECT_EQ(std::filesystem::file_size(dir + "/episode_000001/actions.f32"), 4u * 7 * 4);
   EXPECT_EQ(std::filesystem::file_size(dir + "/episode_000001/front.rgb"), 4u * 4 * 3 * 3);
