@@ -9,7 +9,10 @@
 #   NOISE      --expert_noise of the recording, metres (default 0: the bundled model; 0.006 measured, not better)
 #   THREADS    stwam-train --threads (default 1, as the bundled model was trained; 2 is faster on an idle
 #              2-core machine but not bit-identical)
-#   STEPS      optimisation steps of the cosine schedule (default 1500)
+#   STEPS      optimisation steps of the first cosine schedule (default 1500)
+#   STEPS2     steps of the second stage, a warm restart from the first stage's weights on the same data
+#              (default 750; 0 skips it)
+#   LR2        peak learning rate of the second stage (default 2e-4)
 #   BATCH      batch size (default 16)
 #   LR         peak learning rate (default 5e-4)
 #   TRAIN_ENV  environment for stwam-train, e.g. "OPENBLAS_NUM_THREADS=1 LD_LIBRARY_PATH=/usr/lib/x86_64-linux-gnu/openblas-pthread"
@@ -28,6 +31,8 @@ STEPS=${STEPS:-1500}
 NOISE=${NOISE:-0}
 BATCH=${BATCH:-16}
 LR=${LR:-5e-4}
+STEPS2=${STEPS2:-750}
+LR2=${LR2:-2e-4}
 OUT=${OUT:-models/default}
 DATA=${DATA:-out/demos}
 cmake -S . -B "$BUILD_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSTWAM_BUILD_TESTS=OFF >/dev/null
@@ -44,7 +49,23 @@ if [ "$DETOUR_DEMOS" -gt 0 ]; then
     --camera_size=64 --expert_noise="$NOISE" --expert_detour="$DETOUR" --record="$DATA" | grep -E "^task|^open"
 fi
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
-env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$OUT" --steps="$STEPS" --batch_size="$BATCH" \
-  --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 --threads="$THREADS" --train_dino
+STAGE1=$OUT
+[ "$STEPS2" -gt 0 ] && STAGE1=$OUT.stage1
+env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$STAGE1" --steps="$STEPS" \
+  --batch_size="$BATCH" --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 \
+  --threads="$THREADS" --train_dino
+if [ "$STEPS2" -gt 0 ]; then
+  # Second stage: a warm restart (a new warm-up and cosine) from the first stage's weights, same data and
+  # therefore the same dataset statistics. It lifted the drawer from 74% to 83% (README, Results).
+  env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --init="$STAGE1" --out="$OUT" --steps="$STEPS2" \
+    --batch_size="$BATCH" --lr="$LR2" --warmup_steps=50 --video_frames=5 --checkpoint_every=250 --seed=0 \
+    --threads="$THREADS" --train_dino
+  # One losses.csv for both stages (the second renumbered after the first) and its curve.
+  { cat "$STAGE1/losses.csv"; tail -n +2 "$OUT/losses.csv" | awk -F, -v off="$STEPS" 'BEGIN{OFS=","}{$1=$1+off; print}'; } \
+    >"$OUT/losses.all.csv"
+  mv "$OUT/losses.all.csv" "$OUT/losses.csv"
+  "$BUILD_DIR/model/stwam-train" --plot_only --out="$OUT"
+  rm -rf "$STAGE1"
+fi
 rm -f "$OUT/optimizer.pt"  # Only needed to resume; not shipped.
 echo "[train-default] total $(( $(date +%s) - start )) s"
