@@ -39,6 +39,7 @@ struct Flags {
   stwam::TrainerOptions trainer;
   int threads = 0, log_every = 10, max_episodes = 0;
   bool all_episodes = false;
+  bool keep_stats = false;
   bool plot_only = false;
   std::set<std::string> given;  // Flags set on the command line (a resume keeps the others).
 };
@@ -51,7 +52,7 @@ struct Flags {
          "                   [--warmup_steps=N] [--final_lr_ratio=X] [--seed=N] [--checkpoint_every=N]\n"
          "                   [--device=cpu|cuda[:N]] [--threads=N] [--video_frames=9] [--video_stride=4]\n"
          "                   [--max_episodes=N] [--all_episodes] [--log_every=N] [--train_dino]\n"
-         "                   [--ema_decay=X]\n"
+         "                   [--ema_decay=X] [--keep_stats]\n"
          "       stwam-train --plot_only --out=MODEL_DIR   (redraws loss_curve.png from MODEL_DIR/losses.csv)\n"
          "  --preset   start from random weights of a preset (demo, tiny, ...)\n"
          "  --init     fine-tune an existing model directory (its dataset stats are recomputed)\n"
@@ -60,6 +61,8 @@ struct Flags {
          "  --out      where checkpoints go (default: the --resume directory)\n"
          "  --train_dino  train the DINO encoder with the policy (for presets whose encoder starts random, such as\n"
          "             demo); without it every encoder is frozen, as in the paper\n"
+         "  --keep_stats  with --init: keep the model's dataset statistics instead of recomputing them (data whose\n"
+         "             ranges differ, such as policy-driven recordings, would otherwise renormalise the model)\n"
          "  --ema_decay  keep an exponential moving average of the weights with this decay (e.g. 0.998) and\n"
          "             save the average as the model; 0 (default) saves the last step's weights\n";
   std::exit(error.empty() ? 0 : 2);
@@ -138,6 +141,8 @@ Flags ParseFlags(int argc, char** argv) {
       f.max_episodes = static_cast<int>(as_int(0));
     else if (key == "all_episodes")
       f.all_episodes = true;
+    else if (key == "keep_stats")
+      f.keep_stats = true;
     else if (key == "train_dino")
       t.train_dino = value.empty() || value == "true" || value == "1";
     else if (key == "ema_decay") {
@@ -154,6 +159,7 @@ Flags ParseFlags(int argc, char** argv) {
   }
   if (f.data.empty()) Usage("--data is required");
   if (!f.init.empty() && !f.resume.empty()) Usage("--init and --resume are exclusive");
+  if (f.keep_stats && f.init.empty()) Usage("--keep_stats needs --init (a --resume always keeps them)");
   if (f.out.empty()) f.out = f.resume;
   if (f.out.empty()) Usage("--out is required");
   return f;
@@ -312,11 +318,12 @@ int Run(const Flags& f) {
     std::cerr << "resuming at step " << trainer.step() << "\n";
   }
   const auto prep_start = std::chrono::steady_clock::now();
-  trainer.Prepare(/*keep_stats=*/!f.resume.empty(), [&](const std::string& stage, int64_t done, int64_t total) {
-    std::fprintf(stderr, "%sencoding episodes with the frozen encoders: %lld/%lld", tty ? "\r" : "",
-                 static_cast<long long>(done), static_cast<long long>(total));
-    if (!tty || done == total) std::fprintf(stderr, "\n");
-  });
+  trainer.Prepare(/*keep_stats=*/!f.resume.empty() || f.keep_stats,
+                  [&](const std::string& stage, int64_t done, int64_t total) {
+                    std::fprintf(stderr, "%sencoding episodes with the frozen encoders: %lld/%lld", tty ? "\r" : "",
+                                 static_cast<long long>(done), static_cast<long long>(total));
+                    if (!tty || done == total) std::fprintf(stderr, "\n");
+                  });
   const double prep_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - prep_start).count();
   std::cerr << "  encoded in " << Duration(prep_s) << "\n";
 

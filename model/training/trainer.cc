@@ -291,6 +291,8 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
   } else {
     fs::rename(staging, target);
   }
+  // A run without an EMA resumed from one must not leave the old live weights for a later --resume.
+  if (!ema_) fs::remove(target / "training_weights.pt");
 }
 
 void Trainer::RestoreOptimizer(const std::string& dir) {

@@ -292,6 +292,19 @@ TEST(Trainer, EmaSavesTheAverageAndResumesFromTheLiveWeights) {
   }
   resumed.Prepare(true, nullptr);
   EXPECT_EQ(resumed.Train(nullptr).size(), 1u);
+
+  // Resumed without the average, the run saves its live weights as the model and drops the stale file.
+  resume_options.ema_decay = 0;
+  resume_options.steps = 5;
+  Trainer plain(StwamModel::Load(out), data, resume_options);
+  plain.RestoreOptimizer(out);
+  EXPECT_EQ(plain.ema(), nullptr);
+  plain.Prepare(true, nullptr);
+  plain.Train(nullptr);
+  EXPECT_FALSE(fs::exists(fs::path(out) / "training_weights.pt"));
+  const auto plain_saved = TrainedParameters(*StwamModel::Load(out));
+  const auto plain_live = TrainedParameters(plain.model());
+  for (size_t i = 0; i < plain_live.size(); ++i) EXPECT_TRUE(plain_saved[i].equal(plain_live[i])) << i;
 }
 
 TEST(Trainer, RejectsADatasetThatDoesNotFit) {
