@@ -44,6 +44,8 @@ if(STWAM_BUILD_SERVER)
   find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
   find_package(prometheus-cpp CONFIG REQUIRED)
   find_package(spdlog CONFIG REQUIRED)
+  # /metrics (server/metrics_http.h): prometheus-cpp's civetweb exposer cannot start with OpenBLAS loaded.
+  pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 endif()
 
 if(STWAM_BUILD_TESTS)

@@ -49,7 +49,6 @@ class StwamPolicy final : public Policy {
     denoiser_ = std::make_unique<ActionDenoiser>(model_->mot, config_.action_horizon);
     schedule_ = scheduler_.Inference(config_.num_inference_steps,
                                      torch::TensorOptions().device(options_.device).dtype(options_.dtype));
-    if (options_.num_threads > 0) torch::set_num_threads(options_.num_threads);
   }
 
   void Save(const std::string& dir) const override { model_->Save(dir); }

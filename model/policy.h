@@ -20,7 +20,6 @@ struct PolicyOptions {
   torch::Device device = torch::kCPU;
   torch::ScalarType dtype = torch::kFloat32;  // kFloat32, kBFloat16 or kFloat16.
   bool static_cache = true;  // Reuse the prefix K/V across denoising steps (exact; off only for checks).
-  int num_threads = 0;       // Intra-op threads on CPU; 0 keeps LibTorch's default.
 };
 
 // An instruction encoded once and shared by every session that uses it. Immutable.

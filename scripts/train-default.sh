@@ -15,8 +15,6 @@
 #   LR2        peak learning rate of the second stage (default 2e-4)
 #   BATCH      batch size (default 16)
 #   LR         peak learning rate (default 5e-4)
-#   TRAIN_ENV  environment for stwam-train, e.g. "OPENBLAS_NUM_THREADS=1 LD_LIBRARY_PATH=/usr/lib/x86_64-linux-gnu/openblas-pthread"
-#              (README, Performance notes: ~10x faster training)
 #   OUT        model directory to write (default models/default)
 #   DATA       where the episodes are recorded (default out/demos)
 #   BUILD_DIR  build folder (default build/release)
@@ -51,13 +49,13 @@ fi
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
 STAGE1=$OUT
 [ "$STEPS2" -gt 0 ] && STAGE1=$OUT.stage1
-env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$STAGE1" --steps="$STEPS" \
+"$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$STAGE1" --steps="$STEPS" \
   --batch_size="$BATCH" --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 \
   --threads="$THREADS" --train_dino
 if [ "$STEPS2" -gt 0 ]; then
   # Second stage: a warm restart (a new warm-up and cosine) from the first stage's weights, same data and
   # therefore the same dataset statistics. It lifted the drawer from 74% to 83% (README, Results).
-  env ${TRAIN_ENV:-} "$BUILD_DIR/model/stwam-train" --data="$DATA" --init="$STAGE1" --out="$OUT" --steps="$STEPS2" \
+  "$BUILD_DIR/model/stwam-train" --data="$DATA" --init="$STAGE1" --out="$OUT" --steps="$STEPS2" \
     --batch_size="$BATCH" --lr="$LR2" --warmup_steps=50 --video_frames=5 --checkpoint_every=250 --seed=0 \
     --threads="$THREADS" --train_dino
   # One losses.csv for both stages (the second renumbered after the first) and its curve.

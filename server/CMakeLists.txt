@@ -9,6 +9,7 @@ add_library(stwam_server_core STATIC
   image_decoder.cc
   logging.cc
   metrics.cc
+  metrics_http.cc
   model_worker.cc
   observation.cc
   policy_service.cc
@@ -16,7 +17,7 @@ add_library(stwam_server_core STATIC
 target_include_directories(stwam_server_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(stwam_server_core
   PUBLIC stwam_proto gRPC::grpc++ absl::status absl::statusor prometheus-cpp::core spdlog::spdlog
-  PRIVATE opencv_core opencv_imgcodecs)
+  PRIVATE opencv_core opencv_imgcodecs PkgConfig::HTTPLIB)
 stwam_set_warnings(stwam_server_core)
 
 # The model-backed worker and the server binary need stwam::Policy (STWAM_BUILD_MODEL).
@@ -28,7 +29,7 @@ if(TARGET stwam_model)
 
   add_executable(stwam-server server_main.cc)
   target_link_libraries(stwam-server PRIVATE stwam_server_core stwam_server_policy stwam_model gRPC::grpc++_reflection
-                        prometheus-cpp::pull absl::flags absl::flags_parse absl::flags_usage absl::strings)
+                        absl::flags absl::flags_parse absl::flags_usage absl::strings)
   stwam_set_warnings(stwam-server)
   # Served when neither --model_dir nor --preset is given (STWAM_MODEL_DIR overrides it).
   target_compile_definitions(stwam-server PRIVATE STWAM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/default")

@@ -5,6 +5,7 @@
 #include <chrono>
 #include <stdexcept>
 
+#include "model/cpu_threads.h"
 #include "model/policy.h"
 
 namespace stwam::server {
@@ -192,7 +193,6 @@ absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunn
     return absl::InvalidArgumentError("--device " + options.device + " requested but CUDA is not available");
   }
   po.dtype = *dtype;
-  po.num_threads = options.num_threads;
   try {
     std::unique_ptr<Policy> policy = options.preset.empty()
                                          ? Policy::Load(options.model_dir, po)
@@ -205,5 +205,7 @@ absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunn
     return absl::InternalError(std::string("loading the model failed: ") + e.what());
   }
 }
+
+std::string ConfigureServingThreads(int num_threads) { return Describe(ConfigureCpuThreads(num_threads)); }
 
 }  // namespace stwam::server

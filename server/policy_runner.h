@@ -17,11 +17,14 @@ struct PolicyRunnerOptions {
   uint64_t seed = 0;
   std::string device = "cpu";     // "cpu", "cuda", "cuda:1".
   std::string dtype = "float32";  // float32 | bfloat16 | float16 (also fp32, bf16, fp16).
-  int num_threads = 0;            // CPU intra-op threads; 0 = LibTorch default.
 };
 
 // Loads the policy. INVALID_ARGUMENT for bad options (unknown preset/device/dtype), NOT_FOUND or
 // INTERNAL when loading fails, with the loader's message.
 absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunnerOptions& options);
+
+// Applies the process's CPU thread rule (model/cpu_threads.h) for `num_threads` (0 = the CPUs the
+// process may use) and returns what it set, for the log. Call once, before the first worker loads.
+std::string ConfigureServingThreads(int num_threads);
 
 }  // namespace stwam::server

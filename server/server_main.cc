@@ -4,8 +4,6 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
-#include <prometheus/exposer.h>
-#include <prometheus/registry.h>
 #include <pthread.h>
 #include <signal.h>
 #include <spdlog/spdlog.h>
@@ -32,6 +30,7 @@
 #include "server/dynamic_batcher.h"
 #include "server/logging.h"
 #include "server/metrics.h"
+#include "server/metrics_http.h"
 #include "server/observation.h"
 #include "server/policy_runner.h"
 #include "server/policy_service.h"
@@ -47,7 +46,9 @@ ABSL_FLAG(std::string, listen, "0.0.0.0:50051", "gRPC listen address (host:port;
 ABSL_FLAG(std::string, metrics_listen, "0.0.0.0:9090", "Prometheus /metrics address; empty disables.");
 ABSL_FLAG(std::string, device, "cpu", "Torch device(s): cpu, cuda, cuda:N; a comma list runs one model worker each.");
 ABSL_FLAG(std::string, dtype, "float32", "Compute dtype: float32, bfloat16, float16.");
-ABSL_FLAG(int32_t, num_threads, 0, "CPU intra-op threads for the model (0 = LibTorch default).");
+ABSL_FLAG(int32_t, num_threads, 0,
+          "LibTorch intra-op threads for all model compute; 0 = the CPUs this process may use (affinity, cgroup "
+          "quota). BLAS and image decoding never add a busy pool of their own (server/README.md).");
 ABSL_FLAG(int32_t, max_batch_size, 8, "Most queries per model call.");
 ABSL_FLAG(double, max_queue_delay_ms, 5.0, "Longest a query waits for batch mates before a partial batch runs.");
 ABSL_FLAG(int32_t, max_sessions, 256, "Open sessions allowed; CreateSession beyond is RESOURCE_EXHAUSTED.");
@@ -175,18 +176,16 @@ int Run() {
   }
 
   Metrics metrics;
-  std::unique_ptr<prometheus::Exposer> exposer;
+  std::unique_ptr<MetricsHttpServer> metrics_http;
   int metrics_port = 0;
   if (const std::string addr = absl::GetFlag(FLAGS_metrics_listen); !addr.empty()) {
-    try {
-      exposer = std::make_unique<prometheus::Exposer>(addr);
-      exposer->RegisterCollectable(metrics.registry());
-      auto ports = exposer->GetListeningPorts();
-      if (!ports.empty()) metrics_port = ports[0];
-    } catch (const std::exception& e) {
-      spdlog::error("cannot serve metrics on {}: {}", addr, e.what());
-      return 1;
+    auto http = MetricsHttpServer::Start(addr, &metrics);
+    if (!http.ok()) {
+      spdlog::error("cannot serve metrics: {}", std::string(http.status().message()));
+      return http.status().code() == absl::StatusCode::kInvalidArgument ? 2 : 1;
     }
+    metrics_http = std::move(*http);
+    metrics_port = metrics_http->port();
   }
 
   ServiceOptions sopts;
@@ -254,13 +253,13 @@ int Run() {
     std::this_thread::sleep_for(std::chrono::duration<double>(d));
   }
   const auto load_start = std::chrono::steady_clock::now();
+  spdlog::info("CPU threads: {}", ConfigureServingThreads(absl::GetFlag(FLAGS_num_threads)));
   PolicyRunnerOptions ropts;
   ropts.model_dir = absl::GetFlag(FLAGS_model_dir);
   ropts.preset = absl::GetFlag(FLAGS_preset);
   ropts.seed = absl::GetFlag(FLAGS_seed);
   ropts.device = sopts.device;
   ropts.dtype = sopts.dtype;
-  ropts.num_threads = absl::GetFlag(FLAGS_num_threads);
   // One model worker per device: `--device=cuda:0,cuda:1` loads the policy once per device and
   // the batcher feeds them from one queue.
   std::vector<std::unique_ptr<ModelWorker>> workers;

@@ -34,7 +34,7 @@ if(STWAM_BUILD_SERVER)
   add_executable(stwam_server_tests ${STWAM_SERVER_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/server/server_process.cc
                  ${PROJECT_SOURCE_DIR}/model/config.cc)
   target_link_libraries(stwam_server_tests PRIVATE stwam_server_core stwam_health_proto nlohmann_json::nlohmann_json
-                        opencv_core opencv_imgproc opencv_imgcodecs GTest::gtest GTest::gtest_main)
+                        opencv_core opencv_imgproc opencv_imgcodecs PkgConfig::HTTPLIB GTest::gtest GTest::gtest_main)
   target_include_directories(stwam_server_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   stwam_set_warnings(stwam_server_tests)
   if(TARGET stwam-server)

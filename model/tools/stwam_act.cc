@@ -20,6 +20,7 @@
 #include <string>
 #include <vector>
 
+#include "model/cpu_threads.h"
 #include "model/io/safetensors.h"
 #include "model/policy.h"
 
@@ -87,7 +88,7 @@ int main(int argc, char** argv) {
   Flags flags = ParseFlags(argc, argv);
   try {
     torch::NoGradGuard no_grad;
-    if (flags.threads > 0) torch::set_num_threads(flags.threads);
+    stwam::ConfigureCpuThreads(flags.threads);
     stwam::PolicyOptions options;
     options.static_cache = flags.static_cache;
     auto policy = stwam::Policy::Load(flags.model_dir, options);

@@ -15,14 +15,16 @@
 #include <vector>
 
 #include "model/config.h"
+#include "model/cpu_threads.h"
 #include "model/param_count.h"
 #include "model/policy.h"
 
 namespace {
 
 struct Flags {
-  std::string preset = "tiny";
+  std::string preset;  // Default: tiny.
   std::string model_dir;
+  std::string config;
   std::string device = "cpu";
   std::string dtype = "fp32";
   int batch = 1;
@@ -37,9 +39,11 @@ struct Flags {
 
 [[noreturn]] void Usage(const std::string& error) {
   if (!error.empty()) std::cerr << "stwam-bench: " << error << "\n\n";
-  std::cerr << "usage: stwam-bench [--preset=NAME | --model_dir=DIR] [--device=cpu|cuda[:N]] [--dtype=fp32|bf16|fp16]\n"
+  std::cerr << "usage: stwam-bench [--preset=NAME | --model_dir=DIR | --config=FILE] [--device=cpu|cuda[:N]] "
+               "[--dtype=fp32|bf16|fp16]\n"
                "                   [--batch=N] [--iters=N] [--warmup=N] [--threads=N] [--no_static_cache] [--json]\n"
                "                   [--count_params] [--cair]\n"
+               "--config runs a config.json with random weights (any size, no weight files)\n"
                "--cair turns CAIR (and its Qwen3-VL) on for a preset that has it off (tiny, demo)\n"
                "presets: paper-libero, paper-robotwin, tiny, demo\n";
   std::exit(error.empty() ? 0 : 2);
@@ -67,6 +71,8 @@ Flags ParseFlags(int argc, char** argv) {
       f.preset = value;
     else if (key == "model_dir")
       f.model_dir = value;
+    else if (key == "config")
+      f.config = value;
     else if (key == "device")
       f.device = value;
     else if (key == "dtype")
@@ -150,10 +156,14 @@ int CountParams(const stwam::ModelConfig& config, bool json) {
 int main(int argc, char** argv) {
   Flags flags = ParseFlags(argc, argv);
   try {
-    stwam::ModelConfig config = flags.model_dir.empty() ? stwam::PresetConfig(flags.preset)
-                                                        : stwam::LoadConfigFile(flags.model_dir + "/config.json");
+    if (!flags.model_dir.empty() + !flags.config.empty() + !flags.preset.empty() > 1)
+      Usage("give one of --preset, --model_dir and --config");
+    stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
+                                : !flags.config.empty()
+                                    ? stwam::LoadConfigFile(flags.config)
+                                    : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
     if (flags.cair) {
-      if (!flags.model_dir.empty()) Usage("--cair applies to presets only");
+      if (!flags.model_dir.empty()) Usage("--cair applies to presets and --config only");
       config.cair.enabled = true;
       config.Validate();
     }
@@ -163,7 +173,7 @@ int main(int argc, char** argv) {
     options.device = torch::Device(flags.device);
     options.dtype = ParseDtype(flags.dtype);
     options.static_cache = !flags.no_static_cache;
-    options.num_threads = flags.threads;
+    const stwam::CpuThreads cpu_threads = stwam::ConfigureCpuThreads(flags.threads);
     if (!flags.json)
       std::fprintf(stderr, "loading %s on %s (%s)...\n", config.name.c_str(), flags.device.c_str(),
                    flags.dtype.c_str());
@@ -212,13 +222,16 @@ int main(int argc, char** argv) {
     stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());
 
     const std::vector<std::string> order = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
-    nlohmann::json report = {{"model", config.name},
-                             {"device", flags.device},
-                             {"dtype", flags.dtype},
-                             {"batch", flags.batch},
-                             {"iters", flags.iters},
-                             {"static_cache", !flags.no_static_cache},
-                             {"threads", torch::get_num_threads()}};
+    nlohmann::json report = {
+        {"model", config.name},
+        {"device", flags.device},
+        {"dtype", flags.dtype},
+        {"batch", flags.batch},
+        {"iters", flags.iters},
+        {"static_cache", !flags.no_static_cache},
+        {"threads", cpu_threads.intra_op},
+        {"blas",
+         {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
     for (const auto& name : order) {
       auto s = Summarize(stages[name]);
       report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
@@ -231,7 +244,8 @@ int main(int argc, char** argv) {
     }
     std::printf("%s  device=%s dtype=%s batch=%d static_cache=%s threads=%d iters=%d (after %d warm-up)\n",
                 config.name.c_str(), flags.device.c_str(), flags.dtype.c_str(), flags.batch,
-                flags.no_static_cache ? "off" : "on", torch::get_num_threads(), flags.iters, flags.warmup);
+                flags.no_static_cache ? "off" : "on", cpu_threads.intra_op, flags.iters, flags.warmup);
+    std::printf("  CPU threads: %s\n", stwam::Describe(cpu_threads).c_str());
     std::printf("  %-8s %10s %10s %10s\n", "stage", "mean ms", "median ms", "p90 ms");
     for (const auto& name : order) {
       auto s = Summarize(stages[name]);

@@ -16,10 +16,10 @@
 #include <set>
 #include <sstream>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "model/config.h"
+#include "model/cpu_threads.h"
 #include "model/param_count.h"
 #include "model/stwam_model.h"
 #include "model/training/episode_dataset.h"
@@ -279,8 +279,7 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
 }
 
 int Run(const Flags& f) {
-  torch::set_num_threads(f.threads > 0 ? f.threads
-                                       : static_cast<int>(std::max(1u, std::thread::hardware_concurrency())));
+  std::cerr << "CPU threads: " << stwam::Describe(stwam::ConfigureCpuThreads(f.threads)) << "\n";
   const bool tty = isatty(fileno(stderr));
   stwam::TrainerOptions options = f.trainer;
   options.out_dir = f.out;

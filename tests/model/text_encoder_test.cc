@@ -290,9 +290,11 @@ TEST(TextPipeline, EncodesInstructionIntoPaddedContext) {
   EXPECT_TRUE(testing::AllClose(context, expected, 1e-6, 1e-6));
   EXPECT_EQ(context.slice(0, 5).abs().max().item<float>(), 0.0f);
 
+  // An optimized BLAS (OpenBLAS) picks its kernel by matrix shape, so a batch of two sums in another
+  // order than one sample alone: float32 rounding, a few 1e-6 here.
   const auto batch = pipeline.EncodeBatch({"pick up", "up"});
-  EXPECT_TRUE(testing::AllClose(batch[0], context, 1e-6, 1e-6));
-  EXPECT_TRUE(testing::AllClose(batch[1], pipeline.Encode("up"), 1e-6, 1e-6));
+  EXPECT_TRUE(testing::AllClose(batch[0], context, 1e-5, 1e-5));
+  EXPECT_TRUE(testing::AllClose(batch[1], pipeline.Encode("up"), 1e-5, 1e-5));
   std::filesystem::remove_all(dir);
 }
 

@@ -52,6 +52,7 @@ class ServerProcess {
   // Sends `sig` and waits for the exit; returns the exit status (or -1 on timeout / signal death).
   int Signal(int sig, std::chrono::seconds timeout);
   bool running() const { return pid_ > 0; }
+  pid_t pid() const { return pid_; }
 
   int grpc_port() const { return grpc_port_; }
   int metrics_port() const { return metrics_port_; }
