@@ -276,7 +276,7 @@ RunResult PiperController::Run() {
                                o.startup_timeout.count(), " ms", bus_error.empty() ? "" : ": " + bus_error));
   }
   if (arm.status.arm_status == kArmEmergencyStop && o.clear_estop && !o.dry_run) {
-    send(EncodeEmergency(EmergencyAction::kResume));
+    send(EncodeEmergency(EmergencyAction::kReset));
     const auto d = Clock::now() + o.startup_timeout;
     while (Clock::now() < d && arm.status.arm_status == kArmEmergencyStop) drain(std::chrono::milliseconds(10));
   }

@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <limits>
 #include <stdexcept>
 
@@ -133,7 +134,7 @@ absl::StatusOr<MotionControl> DecodeMotionControl(const CanFrame& f) {
     return Bad(f, "ctrl mode", m.ctrl_mode);
   if (m.move_mode > 0x05) return Bad(f, "move mode", m.move_mode);
   if (m.speed_percent > 100) return Bad(f, "speed percent", m.speed_percent);
-  if (m.mit_mode != 0x00 && m.mit_mode != 0xAD) return Bad(f, "mit mode", m.mit_mode);
+  if (m.mit_mode != 0x00 && m.mit_mode != 0xAD && m.mit_mode != 0xFF) return Bad(f, "mit mode", m.mit_mode);
   if (m.install_pos > 0x03) return Bad(f, "install position", m.install_pos);
   return m;
 }
@@ -219,16 +220,152 @@ absl::StatusOr<GripperCommand> DecodeGripperCommand(const CanFrame& f) {
   return g;
 }
 
-CanFrame EncodeEmergency(EmergencyAction a) {
+CanFrame EncodeMotionCtrl1(const MotionCtrl1& m) {
+  const auto e = static_cast<uint8_t>(m.emergency);
+  if (e > 0x02 || m.track > 0x08 || m.drag_teach > 0x07) {
+    throw std::invalid_argument(
+        absl::StrFormat("piper: 0x150 emergency %d / track %d / drag-teach %d out of range", e, m.track, m.drag_teach));
+  }
   CanFrame f = Frame(kIdEmergencyStop);
-  f.data[0] = static_cast<uint8_t>(a);
+  f.data[0] = e;
+  f.data[1] = m.track;
+  f.data[2] = m.drag_teach;
   return f;
 }
 
-absl::StatusOr<EmergencyAction> DecodeEmergency(const CanFrame& f) {
-  if (auto st = CheckFrame(f, kIdEmergencyStop, 1, "emergency stop"); !st.ok()) return st;
+absl::StatusOr<MotionCtrl1> DecodeMotionCtrl1(const CanFrame& f) {
+  if (auto st = CheckFrame(f, kIdEmergencyStop, 1, "motion control 1"); !st.ok()) return st;
   if (f.data[0] > 0x02) return Bad(f, "emergency code", f.data[0]);
-  return static_cast<EmergencyAction>(f.data[0]);
+  if (f.data[1] > 0x08) return Bad(f, "trajectory control", f.data[1]);
+  if (f.data[2] > 0x07) return Bad(f, "drag-teach control", f.data[2]);
+  MotionCtrl1 m;
+  m.emergency = static_cast<EmergencyAction>(f.data[0]);
+  m.track = f.data[1];
+  m.drag_teach = f.data[2];
+  return m;
+}
+
+CanFrame EncodeEmergency(EmergencyAction a) {
+  MotionCtrl1 m;
+  m.emergency = a;
+  return EncodeMotionCtrl1(m);
+}
+
+absl::StatusOr<EmergencyAction> DecodeEmergency(const CanFrame& f) {
+  auto m = DecodeMotionCtrl1(f);
+  if (!m.ok()) return m.status();
+  return m->emergency;
+}
+
+namespace {
+bool IsFlag(uint8_t b) { return b == 0x00 || b == 0xAE; }
+uint8_t Flag(bool on) { return on ? 0xAE : 0x00; }
+}  // namespace
+
+CanFrame EncodeJointConfig(const JointConfig& c) {
+  if (c.motor < 1 || c.motor > 7) throw std::invalid_argument("piper: 0x475 motor must be 1..7");
+  if (c.max_acc > 500 && c.max_acc != 0x7FFF) {
+    throw std::invalid_argument(
+        absl::StrFormat("piper: 0x475 max acceleration %d must be 0..500 or 0x7FFF", c.max_acc));
+  }
+  CanFrame f = Frame(kIdJointConfig);
+  f.data[0] = c.motor;
+  f.data[1] = Flag(c.set_zero);
+  f.data[2] = Flag(c.acc_effective);
+  PutU16(&f, 3, c.max_acc);
+  f.data[5] = Flag(c.clear_error);
+  return f;
+}
+
+absl::StatusOr<JointConfig> DecodeJointConfig(const CanFrame& f) {
+  if (auto st = CheckFrame(f, kIdJointConfig, 1, "joint config"); !st.ok()) return st;
+  JointConfig c;
+  c.motor = f.data[0];
+  c.max_acc = GetU16(f, 3);
+  if (c.motor < 1 || c.motor > 7) return Bad(f, "motor number", c.motor);
+  if (!IsFlag(f.data[1])) return Bad(f, "set-zero flag", f.data[1]);
+  if (!IsFlag(f.data[2])) return Bad(f, "acceleration flag", f.data[2]);
+  if (!IsFlag(f.data[5])) return Bad(f, "clear-error flag", f.data[5]);
+  if (c.max_acc > 500 && c.max_acc != 0x7FFF) return Bad(f, "max acceleration (high byte)", f.data[3]);
+  c.set_zero = f.data[1] == 0xAE;
+  c.acc_effective = f.data[2] == 0xAE;
+  c.clear_error = f.data[5] == 0xAE;
+  return c;
+}
+
+CanFrame EncodeMotorLimitQuery(const MotorLimitQuery& q) {
+  if (q.motor < 1 || q.motor > 7 || (q.content != 0x01 && q.content != 0x02)) {
+    throw std::invalid_argument("piper: 0x472 motor must be 1..7 and content 0x01 or 0x02");
+  }
+  CanFrame f = Frame(kIdMotorLimitQuery);
+  f.data[0] = q.motor;
+  f.data[1] = q.content;
+  return f;
+}
+
+absl::StatusOr<MotorLimitQuery> DecodeMotorLimitQuery(const CanFrame& f) {
+  if (auto st = CheckFrame(f, kIdMotorLimitQuery, 1, "motor limit query"); !st.ok()) return st;
+  if (f.data[0] < 1 || f.data[0] > 7) return Bad(f, "motor number", f.data[0]);
+  if (f.data[1] != 0x01 && f.data[1] != 0x02) return Bad(f, "query content", f.data[1]);
+  return MotorLimitQuery{f.data[0], f.data[1]};
+}
+
+CanFrame EncodeParamEnquiry(const ParamEnquiry& p) {
+  if (p.enquiry > 0x04 || p.setting > 0x02 || p.feedback_48x > 0x02 || !IsFlag(p.load_effective) || p.load > 0x03) {
+    throw std::invalid_argument("piper: 0x477 field out of range");
+  }
+  CanFrame f = Frame(kIdParamEnquiry);
+  f.data[0] = p.enquiry;
+  f.data[1] = p.setting;
+  f.data[2] = p.feedback_48x;
+  f.data[3] = p.load_effective;
+  f.data[4] = p.load;
+  return f;
+}
+
+absl::StatusOr<ParamEnquiry> DecodeParamEnquiry(const CanFrame& f) {
+  if (auto st = CheckFrame(f, kIdParamEnquiry, 1, "parameter enquiry"); !st.ok()) return st;
+  ParamEnquiry p{f.data[0], f.data[1], f.data[2], f.data[3], f.data[4]};
+  if (p.enquiry > 0x04) return Bad(f, "enquiry", p.enquiry);
+  if (p.setting > 0x02) return Bad(f, "setting", p.setting);
+  if (p.feedback_48x > 0x02) return Bad(f, "0x48x feedback", p.feedback_48x);
+  if (!IsFlag(p.load_effective)) return Bad(f, "load flag", p.load_effective);
+  if (p.load > 0x03) return Bad(f, "end load", p.load);
+  return p;
+}
+
+CanFrame EncodeCrashProtection(uint32_t id, const CrashProtection& levels) {
+  if (id != kIdCrashProtectionConfig && id != kIdCrashProtectionFeedback) {
+    throw std::invalid_argument("piper: collision protection id must be 0x47A or 0x47B");
+  }
+  CanFrame f = Frame(id);
+  for (int j = 0; j < kNumJoints; ++j) {
+    if (levels[j] > 8) throw std::invalid_argument("piper: collision protection level must be 0..8");
+    f.data[j] = levels[j];
+  }
+  return f;
+}
+
+absl::StatusOr<CrashProtection> DecodeCrashProtection(uint32_t id, const CanFrame& f) {
+  if (auto st = CheckFrame(f, id, 1, "collision protection"); !st.ok()) return st;
+  CrashProtection levels{};
+  for (int j = 0; j < kNumJoints; ++j) {
+    if (f.data[j] > 8) return Bad(f, "collision protection level", f.data[j]);
+    levels[j] = f.data[j];
+  }
+  return levels;
+}
+
+CanFrame EncodeFirmwareQuery() {
+  CanFrame f = Frame(kIdFirmware);
+  f.data[0] = 0x01;
+  return f;
+}
+
+std::optional<std::string> FirmwareVersion(const std::string& concatenated) {
+  const size_t at = concatenated.find("S-V");
+  if (at == std::string::npos) return std::nullopt;
+  return concatenated.substr(at, 8);
 }
 
 CanFrame EncodeArmStatus(const ArmStatus& s) {
@@ -253,13 +390,22 @@ absl::StatusOr<ArmStatus> DecodeArmStatus(const CanFrame& f) {
   s.motion_status = f.data[4];
   s.trajectory_num = f.data[5];
   s.err_code = GetU16(f, 6);
-  if (s.arm_status > 0x0F) return Bad(f, "arm status", s.arm_status);
   return s;
+}
+
+bool IsKnownArmStatus(uint8_t arm_status) { return arm_status <= 0x0F; }
+
+bool AngleLimitError(const ArmStatus& s, int joint) {
+  return joint >= 1 && joint <= 6 && (s.err_code & (1u << (joint + 7))) != 0;
+}
+
+bool CommunicationError(const ArmStatus& s, int joint) {
+  return joint >= 1 && joint <= 6 && (s.err_code & (1u << (joint - 1))) != 0;
 }
 
 bool IsFault(const ArmStatus& s) {
   const bool teach = s.arm_status >= 0x0B && s.arm_status <= 0x0D;
-  return (s.arm_status != kArmNormal && !teach) || (s.err_code & 0x3F3F) != 0;
+  return (s.arm_status != kArmNormal && !teach) || s.err_code != 0;
 }
 
 std::string DescribeArmStatus(const ArmStatus& s) {
@@ -279,11 +425,14 @@ std::string DescribeArmStatus(const ArmStatus& s) {
                                          "teach pause",
                                          "main controller over-temperature",
                                          "release resistor over-temperature"};
-  std::string out = absl::StrFormat("arm_status 0x%02X (%s)", s.arm_status, kNames[s.arm_status & 0x0F]);
-  for (int j = 0; j < 6; ++j) {
-    if (s.err_code & (1u << j)) out += absl::StrFormat(", joint %d angle limit", j + 1);
-    if (s.err_code & (1u << (j + 8))) out += absl::StrFormat(", joint %d communication error", j + 1);
+  std::string out = absl::StrFormat("arm_status 0x%02X (%s)", s.arm_status,
+                                    IsKnownArmStatus(s.arm_status) ? kNames[s.arm_status] : "unknown");
+  for (int j = 1; j <= 6; ++j) {
+    if (AngleLimitError(s, j)) out += absl::StrFormat(", joint %d angle limit", j);
+    if (CommunicationError(s, j)) out += absl::StrFormat(", joint %d communication error", j);
   }
+  const uint16_t reserved = s.err_code & static_cast<uint16_t>(~(kErrAngleLimitBits | kErrCommunicationBits));
+  if (reserved != 0) out += absl::StrFormat(", reserved error bits 0x%04X", reserved);
   return out;
 }
 
@@ -325,7 +474,14 @@ absl::StatusOr<MotorHighSpeed> DecodeMotorHighSpeed(const CanFrame& f) {
   m.speed_rad_s = static_cast<int16_t>(GetU16(f, 0)) / 1000.0;
   m.current_a = static_cast<int16_t>(GetU16(f, 2)) / 1000.0;
   m.position_raw = GetI32(f, 4);
+  m.effort_nm = MotorEffortNm(m.motor, m.current_a);
   return m;
+}
+
+double MotorEffortNm(int motor, double current_a) {
+  if (motor >= 1 && motor <= 3) return current_a * 1.18125;
+  if (motor >= 4 && motor <= 6) return current_a * 0.95844;
+  return 0.0;
 }
 
 CanFrame EncodeMotorLowSpeed(const MotorLowSpeed& m) {
@@ -349,6 +505,67 @@ absl::StatusOr<MotorLowSpeed> DecodeMotorLowSpeed(const CanFrame& f) {
   m.status = f.data[5];
   m.bus_current_ma = GetU16(f, 6);
   return m;
+}
+
+CanFrame EncodeMotorLimits(const MotorLimits& m) {
+  if (m.motor < 1 || m.motor > 6) throw std::invalid_argument("piper: 0x473 motor must be 1..6");
+  const int32_t hi = ToCount(m.max_angle_rad, 1800.0 / kPi, "max angle (rad)");
+  const int32_t lo = ToCount(m.min_angle_rad, 1800.0 / kPi, "min angle (rad)");
+  const int32_t v = ToCount(m.max_speed_rad_s, 1000.0, "max speed (rad/s)");
+  if (hi < INT16_MIN || hi > INT16_MAX || lo < INT16_MIN || lo > INT16_MAX || v < 0 || v > UINT16_MAX) {
+    throw std::invalid_argument("piper: 0x473 value outside its 16-bit field");
+  }
+  CanFrame f = Frame(kIdMotorLimitFeedback);
+  f.data[0] = static_cast<uint8_t>(m.motor);
+  PutU16(&f, 1, static_cast<uint16_t>(static_cast<int16_t>(hi)));
+  PutU16(&f, 3, static_cast<uint16_t>(static_cast<int16_t>(lo)));
+  PutU16(&f, 5, static_cast<uint16_t>(v));
+  return f;
+}
+
+absl::StatusOr<MotorLimits> DecodeMotorLimits(const CanFrame& f) {
+  if (auto st = CheckFrame(f, kIdMotorLimitFeedback, 1, "motor limits"); !st.ok()) return st;
+  if (f.data[0] < 1 || f.data[0] > 6) return Bad(f, "motor number", f.data[0]);
+  MotorLimits m;
+  m.motor = f.data[0];
+  m.max_angle_rad = static_cast<int16_t>(GetU16(f, 1)) * kPi / 1800.0;
+  m.min_angle_rad = static_cast<int16_t>(GetU16(f, 3)) * kPi / 1800.0;
+  m.max_speed_rad_s = GetU16(f, 5) / 1000.0;
+  return m;
+}
+
+CanFrame EncodeInstructionResponse(const InstructionResponse& r) {
+  CanFrame f = Frame(kIdInstructionResponse);
+  f.data[0] = r.index;
+  f.data[1] = r.zero_ok;
+  return f;
+}
+
+absl::StatusOr<InstructionResponse> DecodeInstructionResponse(const CanFrame& f) {
+  if (auto st = CheckFrame(f, kIdInstructionResponse, 1, "instruction response"); !st.ok()) return st;
+  return InstructionResponse{f.data[0], f.data[1]};
+}
+
+bool IsAbnormalFeedback(const CanFrame& f) {
+  // The SDK compares the raw counts with strict ">"; int64 keeps |INT32_MIN| representable.
+  auto beyond = [&](int at, int64_t bound) { return std::llabs(static_cast<int64_t>(GetI32(f, at))) > bound; };
+  if (f.len != 8) return false;
+  switch (f.id) {
+    case kIdEndPoseFeedbackXY:
+      return beyond(0, 1000000) || beyond(4, 1000000);
+    case kIdEndPoseFeedbackXY + 1:
+      return beyond(0, 1000000) || beyond(4, 361000);
+    case kIdEndPoseFeedbackXY + 2:
+      return beyond(0, 361000) || beyond(4, 361000);
+    case kIdJointFeedback12:
+    case kIdJointFeedback12 + 1:
+    case kIdJointFeedback12 + 2:
+      return beyond(0, 3000000) || beyond(4, 3000000);
+    case kIdGripperFeedback:
+      return beyond(0, 150000);
+    default:
+      return false;
+  }
 }
 
 }  // namespace stwam::piper

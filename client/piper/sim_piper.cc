@@ -129,7 +129,7 @@ void SimPiper::Handle(const CanFrame& f) {
         s_.status.arm_status = kArmEmergencyStop;
         s_.target = s_.q;  // The arm stops where it is.
         s_.pose_target = s_.pose;
-      } else if (*e == EmergencyAction::kResume && s_.status.arm_status == kArmEmergencyStop) {
+      } else if (*e == EmergencyAction::kReset && s_.status.arm_status == kArmEmergencyStop) {
         s_.status.arm_status = kArmNormal;
       }
       return;

@@ -1,6 +1,7 @@
-// The Piper CAN codec against byte strings worked out by hand from the protocol table
-// (docs/stwam-reference.md, piper_sdk v2): ids, big-endian layouts, units, limits, negative
-// values; round trips; rejection of malformed frames and out-of-range inputs.
+// The Piper CAN codec against byte strings worked out by hand from piper_sdk v0.6.1's layouts: ids,
+// big-endian layouts, units, limits, negative values; round trips; rejection of malformed frames
+// and out-of-range inputs. piper_sdk_vectors_test.cc checks the same codec against vectors
+// generated from the SDK's own code.
 #include "client/piper/piper_protocol.h"
 
 #include <gtest/gtest.h>
@@ -53,10 +54,13 @@ TEST(PiperProtocol, EncodeCommandsByHand) {
   // J1 = +90 deg = 90000 = 0x00015F90; J2 = -45.5 deg = -45500 = 0xFFFF4E44.
   EXPECT_FRAME(EncodeJointPair(kIdJointTarget12, 0, M_PI / 2, -45.5 * M_PI / 180),
                F(0x155, {0x00, 0x01, 0x5f, 0x90, 0xff, 0xff, 0x4e, 0x44}));
-  // The SDK limits: 2.618 rad = 150000 (0x249F0), 3.14 = 179909 (0x2BEC5), -2.967 = -169997
+  // The SDK limits: 2.6179 rad = 149995 (0x249EB), 3.14 = 179909 (0x2BEC5), -2.967 = -169997
   // (0xFFFD67F3), 1.745 = 99981 (0x1868D), -1.22 = -69901 (0xFFFEEEF3), 2.094 = 119977 (0x1D4A9).
-  const auto upper = EncodeJointTargets({2.618, 3.14, -2.967, 1.745, -1.22, 2.094});
-  EXPECT_FRAME(upper[0], F(0x155, {0x00, 0x02, 0x49, 0xf0, 0x00, 0x02, 0xbe, 0xc5}));
+  const JointLimits sdk;
+  EXPECT_EQ(RadToMilliDeg(sdk.upper[0]), 149995);
+  EXPECT_EQ(RadToMilliDeg(sdk.upper[5]), 120000);  // 2.09439 rad.
+  const auto upper = EncodeJointTargets({2.6179, 3.14, -2.967, 1.745, -1.22, 2.094});
+  EXPECT_FRAME(upper[0], F(0x155, {0x00, 0x02, 0x49, 0xeb, 0x00, 0x02, 0xbe, 0xc5}));
   EXPECT_FRAME(upper[1], F(0x156, {0xff, 0xfd, 0x67, 0xf3, 0x00, 0x01, 0x86, 0x8d}));
   EXPECT_FRAME(upper[2], F(0x157, {0xff, 0xfe, 0xee, 0xf3, 0x00, 0x01, 0xd4, 0xa9}));
   const auto lower = EncodeJointTargets({-2.618, 0.0, 0.0, -1.745, 1.22, -2.094});
@@ -78,7 +82,13 @@ TEST(PiperProtocol, EncodeCommandsByHand) {
   EXPECT_FRAME(EncodeGripperCommand(g), F(0x159, {0x00, 0x01, 0x11, 0x70, 0x13, 0x88, 0x03, 0xae}));
 
   EXPECT_FRAME(EncodeEmergency(EmergencyAction::kStop), F(0x150, {0x01, 0, 0, 0, 0, 0, 0, 0}));
-  EXPECT_FRAME(EncodeEmergency(EmergencyAction::kResume), F(0x150, {0x02, 0, 0, 0, 0, 0, 0, 0}));
+  EXPECT_FRAME(EncodeEmergency(EmergencyAction::kReset), F(0x150, {0x02, 0, 0, 0, 0, 0, 0, 0}));
+  MotionCtrl1 m1;
+  m1.track = 0x03;
+  m1.drag_teach = 0x07;
+  EXPECT_FRAME(EncodeMotionCtrl1(m1), F(0x150, {0x00, 0x03, 0x07, 0, 0, 0, 0, 0}));
+  EXPECT_FRAME(EncodeJointConfig(ClearJointErrors()), F(0x475, {0x07, 0x00, 0x00, 0x01, 0xf4, 0xae, 0, 0}));
+  EXPECT_FRAME(EncodeFirmwareQuery(), F(0x4AF, {0x01, 0, 0, 0, 0, 0, 0, 0}));
 
   // End pose: x 0.1 m = 100000 (0x186A0), y -0.05 m = -50000 (0xFFFF3CB0), z 0.2 m = 200000
   // (0x30D40), rx -90 deg = -90000 (0xFFFEA070), ry 0, rz 180 deg = 180000 (0x2BF20).
@@ -90,8 +100,8 @@ TEST(PiperProtocol, EncodeCommandsByHand) {
 }
 
 TEST(PiperProtocol, DecodeFeedbackByHand) {
-  // Status: CAN mode, collision (0x07), MOVE J, moving, err_code 0x0104 = joint 1 communication
-  // error (bit 8) + joint 3 angle limit (bit 2).
+  // Status: CAN mode, collision (0x07), MOVE J, moving, err_code 0x0104: byte 6 = 0x01 joint 1
+  // angle limit, byte 7 = 0x04 joint 3 communication error.
   auto s = DecodeArmStatus(F(0x2A1, {0x01, 0x07, 0x01, 0x00, 0x01, 0x00, 0x01, 0x04}));
   ASSERT_TRUE(s.ok()) << s.status();
   EXPECT_EQ(s->ctrl_mode, 0x01);
@@ -101,8 +111,12 @@ TEST(PiperProtocol, DecodeFeedbackByHand) {
   EXPECT_TRUE(IsFault(*s));
   const std::string d = DescribeArmStatus(*s);
   EXPECT_NE(d.find("collision"), std::string::npos) << d;
-  EXPECT_NE(d.find("joint 3 angle limit"), std::string::npos) << d;
-  EXPECT_NE(d.find("joint 1 communication error"), std::string::npos) << d;
+  EXPECT_NE(d.find("joint 1 angle limit"), std::string::npos) << d;
+  EXPECT_NE(d.find("joint 3 communication error"), std::string::npos) << d;
+  EXPECT_TRUE(AngleLimitError(*s, 1));
+  EXPECT_FALSE(AngleLimitError(*s, 3));
+  EXPECT_TRUE(CommunicationError(*s, 3));
+  EXPECT_FALSE(CommunicationError(*s, 1));
 
   auto normal = DecodeArmStatus(F(0x2A1, {0x01, 0x00, 0x01, 0x00, 0x00, 0x00, 0x00, 0x00}));
   ASSERT_TRUE(normal.ok());
@@ -113,9 +127,20 @@ TEST(PiperProtocol, DecodeFeedbackByHand) {
   auto estop = DecodeArmStatus(F(0x2A1, {0x01, 0x01, 0x01, 0x00, 0x00, 0x00, 0x00, 0x00}));
   ASSERT_TRUE(estop.ok());
   EXPECT_TRUE(IsFault(*estop));
-  auto limit_bit = DecodeArmStatus(F(0x2A1, {0x01, 0x00, 0x01, 0x00, 0x00, 0x00, 0x00, 0x20}));
+  auto limit_bit = DecodeArmStatus(F(0x2A1, {0x01, 0x00, 0x01, 0x00, 0x00, 0x00, 0x20, 0x00}));
   ASSERT_TRUE(limit_bit.ok());
   EXPECT_TRUE(IsFault(*limit_bit));  // Joint 6 angle limit with arm_status normal.
+  EXPECT_TRUE(AngleLimitError(*limit_bit, 6));
+  // A status value the SDK does not know is kept, is a fault, and its error bits still decode.
+  auto unknown = DecodeArmStatus(F(0x2A1, {0x01, 0x20, 0x01, 0x00, 0x00, 0x00, 0x00, 0x02}));
+  ASSERT_TRUE(unknown.ok()) << unknown.status();
+  EXPECT_EQ(unknown->arm_status, 0x20);
+  EXPECT_FALSE(IsKnownArmStatus(unknown->arm_status));
+  EXPECT_TRUE(IsFault(*unknown));
+  EXPECT_TRUE(CommunicationError(*unknown, 2));
+  const std::string du = DescribeArmStatus(*unknown);
+  EXPECT_NE(du.find("0x20 (unknown)"), std::string::npos) << du;
+  EXPECT_NE(du.find("joint 2 communication error"), std::string::npos) << du;
 
   // Joint feedback J3 = -1.5 rad (0xFFFEB048), J4 = +90 deg.
   auto j = DecodeJointPair(kIdJointFeedback12, F(0x2A6, {0xff, 0xfe, 0xb0, 0x48, 0x00, 0x01, 0x5f, 0x90}));
@@ -178,7 +203,14 @@ TEST(PiperProtocol, DecodeCommandsByHand) {
   EXPECT_TRUE(g->set_zero);
   auto x = DecodeEmergency(F(0x150, {0x02, 0, 0, 0, 0, 0, 0, 0}));
   ASSERT_TRUE(x.ok());
-  EXPECT_EQ(*x, EmergencyAction::kResume);
+  EXPECT_EQ(*x, EmergencyAction::kReset);
+  auto m1 = DecodeMotionCtrl1(F(0x150, {0x00, 0x08, 0x01, 0, 0, 0, 0, 0}));
+  ASSERT_TRUE(m1.ok());
+  EXPECT_EQ(m1->track, 0x08);
+  EXPECT_EQ(m1->drag_teach, 0x01);
+  auto mit = DecodeMotionControl(F(0x151, {0x01, 0x01, 0x32, 0xff, 0x00, 0x00, 0, 0}));
+  ASSERT_TRUE(mit.ok()) << mit.status();  // 0xFF: "invalid" mit mode, a value the SDK sends.
+  EXPECT_EQ(mit->mit_mode, 0xFF);
 }
 
 TEST(PiperProtocol, RoundTrips) {
@@ -257,7 +289,7 @@ TEST(PiperProtocol, RoundTrips) {
     EXPECT_NEAR(pd.x, p.x, 0.5e-6 + 1e-12);
     EXPECT_NEAR(pd.rz, p.rz, kHalfCount);
   }
-  for (EmergencyAction a : {EmergencyAction::kNone, EmergencyAction::kStop, EmergencyAction::kResume}) {
+  for (EmergencyAction a : {EmergencyAction::kNone, EmergencyAction::kStop, EmergencyAction::kReset}) {
     auto d = DecodeEmergency(EncodeEmergency(a));
     ASSERT_TRUE(d.ok());
     EXPECT_EQ(*d, a);
@@ -301,7 +333,13 @@ TEST(PiperProtocol, RejectsMalformedFrames) {
   EXPECT_TRUE(bad(DecodeGripperCommand(F(0x159, {0, 0, 0, 0, 0x03, 0xe8, 0x01, 0x55})).status(), "set-zero"));
   EXPECT_TRUE(bad(DecodeGripperCommand(F(0x159, {0, 0, 0, 0, 0x03, 0xe8, 0x04, 0x00})).status(), "gripper code"));
   EXPECT_TRUE(bad(DecodeGripperCommand(F(0x159, {0, 0, 0, 0, 0x13, 0x89, 0x01, 0x00})).status(), "effort"));
-  EXPECT_TRUE(bad(DecodeArmStatus(F(0x2A1, {0x01, 0x20, 0, 0, 0, 0, 0, 0})).status(), "arm status"));
+  EXPECT_TRUE(bad(DecodeMotionCtrl1(F(0x150, {0x00, 0x09, 0, 0, 0, 0, 0, 0})).status(), "trajectory"));
+  EXPECT_TRUE(bad(DecodeMotionCtrl1(F(0x150, {0x00, 0x00, 0x08, 0, 0, 0, 0, 0})).status(), "drag-teach"));
+  EXPECT_TRUE(bad(DecodeJointConfig(F(0x475, {0x08, 0, 0, 0, 0, 0, 0, 0})).status(), "motor number"));
+  EXPECT_TRUE(bad(DecodeJointConfig(F(0x475, {0x07, 0, 0, 0x01, 0xf5, 0xae, 0, 0})).status(), "acceleration"));
+  EXPECT_TRUE(bad(DecodeJointConfig(F(0x475, {0x07, 0, 0, 0, 0, 0x01, 0, 0})).status(), "clear-error"));
+  EXPECT_TRUE(
+      bad(DecodeCrashProtection(kIdCrashProtectionFeedback, F(0x47B, {9, 0, 0, 0, 0, 0, 0, 0})).status(), "level"));
   // Out-of-range inputs to the encoders.
   EXPECT_THROW(EncodeMotorEnable({8, true}), std::invalid_argument);
   MotionControl mc;
@@ -315,6 +353,13 @@ TEST(PiperProtocol, RejectsMalformedFrames) {
   MotorHighSpeed h;
   h.speed_rad_s = 40;  // 40000 counts: outside int16.
   EXPECT_THROW(EncodeMotorHighSpeed(h), std::invalid_argument);
+  JointConfig jc;
+  jc.max_acc = 501;
+  EXPECT_THROW(EncodeJointConfig(jc), std::invalid_argument);
+  EXPECT_THROW(EncodeCrashProtection(kIdCrashProtectionConfig, {0, 0, 9, 0, 0, 0}), std::invalid_argument);
+  MotionCtrl1 m1;
+  m1.track = 9;
+  EXPECT_THROW(EncodeMotionCtrl1(m1), std::invalid_argument);
 }
 
 TEST(PiperBus, InProcessBusDeliversInOrderToThePeer) {

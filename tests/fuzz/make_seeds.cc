@@ -417,7 +417,7 @@ void PiperSeeds() {
   AddFrame(&commands, EncodeGripperCommand({0.035, 1000, 0x01, false}));
   AddFrame(&commands, EncodeGripperCommand({0.0, 0, 0x03, true}));
   AddFrame(&commands, EncodeEmergency(EmergencyAction::kStop));
-  AddFrame(&commands, EncodeEmergency(EmergencyAction::kResume));
+  AddFrame(&commands, EncodeEmergency(EmergencyAction::kReset));
   Write("piper_protocol", "commands", commands);
 
   ArmStatus s;

@@ -53,6 +53,23 @@ void DecodeAll(const CanFrame& f) {
   if (auto g = DecodeGripperCommand(f); !Rejects(g, "gripper command"))
     SameBytes(EncodeGripperCommand(*g), f, 8, "gripper command");
   if (auto e = DecodeEmergency(f); !Rejects(e, "emergency")) SameBytes(EncodeEmergency(*e), f, 1, "emergency");
+  if (auto m = DecodeMotionCtrl1(f); !Rejects(m, "motion control 1"))
+    SameBytes(EncodeMotionCtrl1(*m), f, 3, "motion control 1");
+  if (auto c = DecodeJointConfig(f); !Rejects(c, "joint config"))
+    SameBytes(EncodeJointConfig(*c), f, 6, "joint config");
+  if (auto q = DecodeMotorLimitQuery(f); !Rejects(q, "motor limit query"))
+    SameBytes(EncodeMotorLimitQuery(*q), f, 2, "motor limit query");
+  if (auto p = DecodeParamEnquiry(f); !Rejects(p, "parameter enquiry"))
+    SameBytes(EncodeParamEnquiry(*p), f, 5, "parameter enquiry");
+  for (uint32_t id : {kIdCrashProtectionConfig, kIdCrashProtectionFeedback}) {
+    if (auto c = DecodeCrashProtection(id, f); !Rejects(c, "collision protection"))
+      SameBytes(EncodeCrashProtection(id, *c), f, 6, "collision protection");
+  }
+  if (auto m = DecodeMotorLimits(f); !Rejects(m, "motor limits"))
+    SameBytes(EncodeMotorLimits(*m), f, 7, "motor limits");
+  if (auto r = DecodeInstructionResponse(f); !Rejects(r, "instruction response"))
+    SameBytes(EncodeInstructionResponse(*r), f, 2, "instruction response");
+  (void)IsAbnormalFeedback(f);
   if (auto s = DecodeArmStatus(f); !Rejects(s, "arm status")) {
     SameBytes(EncodeArmStatus(*s), f, 8, "arm status");
     (void)IsFault(*s);
