@@ -2,81 +2,79 @@
 
 #include <algorithm>
 #include <cmath>
-#include <condition_variable>
 #include <mutex>
 #include <stdexcept>
 #include <thread>
 
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
+#include "client/piper/target_mailbox.h"
 
 namespace stwam::piper {
 namespace {
 
 using Clock = std::chrono::steady_clock;
-constexpr double kPi = 3.14159265358979323846;
 
 double Seconds(Clock::duration d) { return std::chrono::duration<double>(d).count(); }
 
-// Updates `arm` from one received frame; malformed frames are counted and ignored.
-void ApplyFeedback(const CanFrame& f, ArmState* arm, int64_t* malformed) {
-  if (f.id == kIdArmStatus) {
-    if (auto s = DecodeArmStatus(f); s.ok()) {
-      arm->status = *s;
-      arm->have_status = true;
-      return;
-    }
-  } else if (f.id >= kIdJointFeedback12 && f.id < kIdJointFeedback12 + 3) {
-    if (auto p = DecodeJointPair(kIdJointFeedback12, f); p.ok()) {
-      arm->q[2 * p->pair] = p->first;
-      arm->q[2 * p->pair + 1] = p->second;
-      arm->joint_frames_mask |= 1 << p->pair;
-      if (arm->joint_frames_mask == 7) arm->last_joint_feedback = Clock::now();
-      return;
-    }
-  } else if (f.id >= kIdEndPoseFeedbackXY && f.id < kIdEndPoseFeedbackXY + 3) {
-    if (DecodeEndPoseFrame(kIdEndPoseFeedbackXY, f, &arm->pose).ok()) {
-      arm->pose_frames_mask |= 1 << (f.id - kIdEndPoseFeedbackXY);
-      if (arm->pose_frames_mask == 7) arm->last_pose_feedback = Clock::now();
-      return;
-    }
-  } else if (f.id == kIdGripperFeedback) {
-    if (auto g = DecodeGripperFeedback(f); g.ok()) {
-      arm->gripper_m = g->stroke_m;
-      return;
-    }
-  } else if (f.id >= kIdMotorLowSpeed1 && f.id < kIdMotorLowSpeed1 + 6) {
-    if (auto m = DecodeMotorLowSpeed(f); m.ok()) {
-      arm->motor_status[m->motor - 1] = m->status;
-      arm->motor_status_mask |= 1 << (m->motor - 1);
-      return;
-    }
-  } else {
-    return;  // Other feedback (high-speed motor data) is not needed by the loop.
+absl::Status ValidateEef(const EefLimits& e) {
+  if (!(e.max_delta_m > 0) || !(e.max_delta_rad > 0) || !(e.max_linear_velocity > 0) || !(e.max_angular_velocity > 0)) {
+    return absl::InvalidArgumentError(
+        "eef max_delta_m, max_delta_rad, max_linear_velocity and max_angular_velocity must be > 0");
   }
-  ++*malformed;
+  for (int k = 0; k < 3; ++k) {
+    if (!(e.workspace_lower[k] < e.workspace_upper[k]) || !std::isfinite(e.workspace_lower[k]) ||
+        !std::isfinite(e.workspace_upper[k])) {
+      return absl::InvalidArgumentError(absl::StrCat("workspace ", std::string(1, "xyz"[k]), " range [",
+                                                     e.workspace_lower[k], ", ", e.workspace_upper[k],
+                                                     "] is empty or not finite"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ValidateServo(const ControllerOptions& o) {
+  if (!(o.servo_hz >= 1 && o.servo_hz <= 2000)) return absl::InvalidArgumentError("servo_hz must be 1..2000");
+  if (!(o.max_joint_velocity > 0) || !(o.max_gripper_velocity > 0)) {
+    return absl::InvalidArgumentError("max_joint_velocity and max_gripper_velocity must be > 0");
+  }
+  if (!(o.limit_margin >= 0)) return absl::InvalidArgumentError("limit_margin must be >= 0");
+  for (int j = 0; j < kNumJoints; ++j) {
+    if (!(o.limits.lower[j] + o.limit_margin < o.limits.upper[j] - o.limit_margin)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("limit_margin ", o.limit_margin, " leaves no range for joint ", j + 1));
+    }
+  }
+  if (o.watchdog_disable < o.watchdog_hold) {
+    return absl::InvalidArgumentError("watchdog_disable must be >= watchdog_hold");
+  }
+  return absl::OkStatus();
 }
 
 }  // namespace
 
-bool ArmState::AllMotorsEnabled() const {
-  if (motor_status_mask != 0x3F) return false;
-  for (uint8_t s : motor_status)
-    if (!(s & kMotorEnabledBit)) return false;
-  return true;
-}
-
-bool ArmState::AllMotorsDisabled() const {
-  if (motor_status_mask != 0x3F) return false;
-  for (uint8_t s : motor_status)
-    if (s & kMotorEnabledBit) return false;
-  return true;
-}
-
-uint8_t ArmState::MotorErrors() const {
-  uint8_t e = 0;
-  for (uint8_t s : motor_status) e |= s & kMotorErrorBits;
-  return e;
+absl::Status Validate(const ControllerOptions& options, const v1::PolicyInfo& info, int num_cameras) {
+  const bool eef = options.action_space == ActionSpace::kEefDelta;
+  if (info.action_dim() != 7) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "the served model has action_dim ", info.action_dim(), "; the ",
+        eef ? "eef_delta action space needs 7 (6 pose deltas" : "joint action space needs 7 (6 joints", " + gripper)"));
+  }
+  if (info.state_dim() < 7) {
+    return absl::InvalidArgumentError(absl::StrCat("the served model has state_dim ", info.state_dim(),
+                                                   "; at least 7 (6 ", eef ? "pose values" : "joints",
+                                                   " + gripper) needed"));
+  }
+  if (eef) {
+    if (absl::Status st = ValidateEef(options.eef); !st.ok()) return st;
+  }
+  if (num_cameras != info.cameras_size()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("the server has ", info.cameras_size(), " cameras, ", num_cameras, " camera sources were given"));
+  }
+  if (absl::Status st = ValidateServo(options); !st.ok()) return st;
+  if (info.control_hz() <= 0) return absl::InvalidArgumentError("the server reports control_hz <= 0");
+  return absl::OkStatus();
 }
 
 absl::StatusOr<ActionSpace> ParseActionSpace(const std::string& name) {
@@ -103,8 +101,6 @@ EndPose CommandToPose(const Command& c) {
   p.rz = c[5];
   return p;
 }
-
-double WrapAngle(double a) { return std::remainder(a, 2 * kPi); }
 
 std::vector<float> StateFromArm(const ArmState& arm, GripperUnits units, double gripper_max_m, int state_dim,
                                 ActionSpace space) {
@@ -146,318 +142,283 @@ bool EefTargetFromAction(const std::vector<float>& action, const EndPose& measur
   return limited;
 }
 
-const char* StopReasonName(StopReason r) {
-  switch (r) {
-    case StopReason::kCompleted:
-      return "completed";
-    case StopReason::kOperatorStop:
-      return "operator stop";
-    case StopReason::kEmergencyStop:
-      return "emergency stop";
-    case StopReason::kWatchdog:
-      return "watchdog";
-    case StopReason::kArmFault:
-      return "arm fault";
-    case StopReason::kPolicyError:
-      return "policy error";
-    case StopReason::kBusError:
-      return "bus error";
-    case StopReason::kNotConfirmed:
-      return "not confirmed";
-  }
-  return "?";
-}
+// One Run: startup (feedback, e-stop recovery, checks, confirmation, enable), the policy thread,
+// the servo loop and the shutdown, sharing the link, the mailbox and the result.
+struct PiperController::Impl {
+  explicit Impl(PiperController* c)
+      : ctl(*c),
+        o(c->options_),
+        eef(o.action_space == ActionSpace::kEefDelta),
+        link(c->bus_, o.dry_run),
+        control_period(1.0 / c->info_.control_hz()) {}
 
-PiperController::PiperController(CanBus* bus, std::vector<Camera*> cameras, const v1::PolicyInfo& info,
-                                 client::ChunkSource* source, const ControllerOptions& options)
-    : bus_(bus), cameras_(std::move(cameras)), info_(info), source_(source), options_(options) {
-  const bool eef = options.action_space == ActionSpace::kEefDelta;
-  if (info.action_dim() != 7) {
-    throw std::invalid_argument(absl::StrCat(
-        "the served model has action_dim ", info.action_dim(), "; the ",
-        eef ? "eef_delta action space needs 7 (6 pose deltas" : "joint action space needs 7 (6 joints", " + gripper)"));
-  }
-  if (info.state_dim() < 7) {
-    throw std::invalid_argument(absl::StrCat("the served model has state_dim ", info.state_dim(), "; at least 7 (6 ",
-                                             eef ? "pose values" : "joints", " + gripper) needed"));
-  }
-  if (eef) {
-    const EefLimits& e = options.eef;
-    if (!(e.max_delta_m > 0) || !(e.max_delta_rad > 0) || !(e.max_linear_velocity > 0) ||
-        !(e.max_angular_velocity > 0)) {
-      throw std::invalid_argument(
-          "eef max_delta_m, max_delta_rad, max_linear_velocity and max_angular_velocity must be > 0");
-    }
-    for (int k = 0; k < 3; ++k) {
-      if (!(e.workspace_lower[k] < e.workspace_upper[k]) || !std::isfinite(e.workspace_lower[k]) ||
-          !std::isfinite(e.workspace_upper[k])) {
-        throw std::invalid_argument(absl::StrCat("workspace ", std::string(1, "xyz"[k]), " range [",
-                                                 e.workspace_lower[k], ", ", e.workspace_upper[k],
-                                                 "] is empty or not finite"));
-      }
-    }
-  }
-  if (static_cast<int>(cameras_.size()) != info.cameras_size()) {
-    throw std::invalid_argument(absl::StrCat("the server has ", info.cameras_size(), " cameras, ", cameras_.size(),
-                                             " camera sources were given"));
-  }
-  if (!(options.servo_hz >= 1 && options.servo_hz <= 2000)) throw std::invalid_argument("servo_hz must be 1..2000");
-  if (!(options.max_joint_velocity > 0) || !(options.max_gripper_velocity > 0)) {
-    throw std::invalid_argument("max_joint_velocity and max_gripper_velocity must be > 0");
-  }
-  for (int j = 0; j < 6; ++j) {
-    if (!(options.limits.lower[j] + options.limit_margin < options.limits.upper[j] - options.limit_margin)) {
-      throw std::invalid_argument(
-          absl::StrCat("limit_margin ", options.limit_margin, " leaves no range for joint ", j + 1));
-    }
-  }
-  if (options.limit_margin < 0) throw std::invalid_argument("limit_margin must be >= 0");
-  if (options.watchdog_disable < options.watchdog_hold) {
-    throw std::invalid_argument("watchdog_disable must be >= watchdog_hold");
-  }
-  if (info.control_hz() <= 0) throw std::invalid_argument("the server reports control_hz <= 0");
-}
+  // ---- Startup ----
+  std::optional<Stop> Startup();
+  std::optional<Stop> WaitForFeedback();
+  std::optional<Stop> RecoverFromEstop();
+  std::optional<Stop> Enable();
 
-RunResult PiperController::Run() {
-  const ControllerOptions& o = options_;
-  const bool eef = o.action_space == ActionSpace::kEefDelta;
+  // ---- Policy thread ----
+  void PolicyLoop();
+  absl::Status PolicyStep(client::ChunkExecutor* executor, int64_t t);
+
+  // ---- Servo loop ----
+  Stop ServoLoop();
+  void BeginSegment(const Target& t, Clock::time_point now);
+  void Freeze();
+  void ServoTick(Clock::time_point now);
+  void SendCommand(const Command& sent);
+
+  // ---- Shutdown ----
+  RunResult Finish(const Stop& stop);
+
+  PiperController& ctl;
+  const ControllerOptions& o;
+  const bool eef;
+  ArmLink link;
   RunResult result;
-  ArmState arm;
-  int64_t malformed = 0;
-  std::string bus_error;
-
-  auto send = [&](const CanFrame& f) {
-    if (o.dry_run) return;
-    if (absl::Status st = bus_->Send(f); !st.ok() && bus_error.empty()) bus_error = std::string(st.message());
-  };
-  auto drain = [&](std::chrono::microseconds first_wait) {
-    for (int n = 0; n < 1000; ++n) {
-      auto f = bus_->Receive(n == 0 ? first_wait : std::chrono::microseconds(0));
-      if (!f.ok()) {
-        if (bus_error.empty()) bus_error = std::string(f.status().message());
-        return;
-      }
-      if (!f->has_value()) return;
-      ApplyFeedback(**f, &arm, &malformed);
-    }
-  };
-  // Sends disable until the arm reports all motors off (at most startup_timeout).
-  auto disable = [&]() {
-    const auto deadline = Clock::now() + o.startup_timeout;
-    auto next_send = Clock::now();
-    while (Clock::now() < deadline) {
-      if (!o.dry_run && Clock::now() >= next_send) {
-        send(EncodeMotorEnable({kAllMotors, false}));
-        next_send = Clock::now() + std::chrono::milliseconds(20);
-      }
-      drain(std::chrono::milliseconds(5));
-      if (arm.AllMotorsDisabled()) break;
-    }
-    result.motors_disabled = arm.AllMotorsDisabled();
-  };
-  auto finish = [&](StopReason r, std::string msg) {
-    result.reason = r;
-    result.message = std::move(msg);
-    result.final_state = arm;
-    return result;
-  };
-
-  // 1. Healthy feedback before anything else.
-  auto complete = [&] {
-    return arm.have_status && arm.joint_frames_mask == 7 && arm.motor_status_mask == 0x3F &&
-           (!eef || arm.pose_frames_mask == 7);
-  };
-  const auto startup_deadline = Clock::now() + o.startup_timeout;
-  while (Clock::now() < startup_deadline && !complete()) drain(std::chrono::milliseconds(10));
-  if (!complete()) {
-    return finish(StopReason::kBusError,
-                  absl::StrCat("no complete feedback (status 0x2A1, joints 0x2A5-0x2A7, ",
-                               eef ? "end pose 0x2A2-0x2A4, " : "", "motors 0x261-0x266) within ",
-                               o.startup_timeout.count(), " ms", bus_error.empty() ? "" : ": " + bus_error));
-  }
-  if (arm.status.arm_status == kArmEmergencyStop && o.clear_estop && !o.dry_run) {
-    send(EncodeEmergency(EmergencyAction::kReset));
-    const auto d = Clock::now() + o.startup_timeout;
-    while (Clock::now() < d && arm.status.arm_status == kArmEmergencyStop) drain(std::chrono::milliseconds(10));
-  }
-  if (IsFault(arm.status) || arm.MotorErrors()) {
-    result.motors_disabled = arm.AllMotorsDisabled();
-    return finish(StopReason::kArmFault,
-                  absl::StrCat("the arm reports a fault before start: ", DescribeArmStatus(arm.status),
-                               ", motor error bits 0x", absl::Hex(arm.MotorErrors())));
-  }
-
-  // 2. The operator.
-  if (o.confirm && !o.confirm(arm)) {
-    result.motors_disabled = arm.AllMotorsDisabled();
-    return finish(StopReason::kNotConfirmed, "the operator did not confirm; nothing was sent");
-  }
-
-  // 3. Enable (not in a dry run: the arm stays as it is).
-  if (!o.dry_run) {
-    const auto d = Clock::now() + o.startup_timeout;
-    auto next_send = Clock::now();
-    while (Clock::now() < d && !arm.AllMotorsEnabled() && bus_error.empty()) {
-      if (Clock::now() >= next_send) {
-        send(EncodeMotorEnable({kAllMotors, true}));
-        next_send = Clock::now() + std::chrono::milliseconds(20);
-      }
-      drain(std::chrono::milliseconds(5));
-    }
-    if (!arm.AllMotorsEnabled()) {
-      disable();
-      return finish(StopReason::kBusError,
-                    absl::StrCat("the motors did not report enabled within ", o.startup_timeout.count(), " ms",
-                                 bus_error.empty() ? "" : ": " + bus_error));
-    }
-  }
-
-  // 4. The policy thread: one observation per control step, targets into `slot`.
-  struct Target {
-    int64_t seq = 0;
-    int64_t step = 0;
-    Command v{};  // Joints, or the pose (kEefDelta).
-    double gripper_m = 0;
-  };
-  std::mutex mu;
-  Target slot;                       // Guarded by mu.
-  int64_t taken_seq = 0;             // The last seq the servo loop took: it writes it under mu.
-  std::condition_variable taken_cv;  // Signalled when taken_seq changes.
-  constexpr auto kTakeWait = std::chrono::seconds(1);
-  ArmState shared_arm = arm;         // Guarded by mu: the servo loop's view, for observations.
-  bool policy_done = false;          // Guarded by mu.
-  absl::Status policy_status;        // Guarded by mu.
-  client::ExecutorStats exec_stats;  // Guarded by mu.
-  int64_t delta_clamps = 0;          // Guarded by mu.
+  TargetMailbox mailbox;
+  const double control_period;
   std::atomic<bool> policy_stop{false};
-  const double control_period = 1.0 / info_.control_hz();
+  std::mutex mu;        // Guards the four below.
+  ArmState shared_arm;  // The servo loop's view, for observations.
+  bool policy_done = false;
+  absl::Status policy_status;
+  client::ExecutorStats exec_stats;
+  int64_t delta_clamps = 0;
 
-  std::thread policy([&] {
-    absl::Status status;
-    std::unique_ptr<client::ChunkExecutor> executor;
-    try {
-      executor = std::make_unique<client::ChunkExecutor>(source_, info_.action_dim(), info_.action_horizon(),
-                                                         info_.replan_steps(), o.executor);
-    } catch (const std::exception& e) {
-      status = absl::InvalidArgumentError(e.what());
-    }
-    auto next = Clock::now();
-    for (int64_t t = 0; status.ok() && !policy_stop && (o.max_steps == 0 || t < o.max_steps); ++t) {
-      ArmState a;
-      {
-        std::lock_guard<std::mutex> lock(mu);
-        a = shared_arm;
-      }
-      std::vector<RgbImage> images(cameras_.size());
-      std::vector<client::RgbView> views;
-      for (size_t i = 0; i < cameras_.size() && status.ok(); ++i) {
-        auto img = cameras_[i]->Read();
-        if (!img.ok()) {
-          status = img.status();
-          break;
-        }
-        images[i] = std::move(*img);
-        views.push_back({images[i].data.data(), images[i].width, images[i].height});
-      }
-      if (!status.ok()) break;
-      std::optional<uint64_t> seed;
-      if (o.act_seed) seed = *o.act_seed + static_cast<uint64_t>(t);
-      auto obs = client::BuildObservation(
-          info_, t, views, StateFromArm(a, o.gripper_units, o.limits.gripper_max_m, info_.state_dim(), o.action_space),
-          o.encode, seed);
-      if (!obs.ok()) {
-        status = obs.status();
-        break;
-      }
-      auto action = executor->Step(*obs);
-      if (!action.ok()) {
-        status = action.status();
-        break;
-      }
-      Target tg;
-      tg.step = t;
-      bool limited = false;
-      if (eef) {
-        // The delta is relative to the pose the observation's state reported.
-        EndPose p;
-        limited =
-            EefTargetFromAction(*action, a.pose, o.eef, o.gripper_units, o.limits.gripper_max_m, &p, &tg.gripper_m);
-        tg.v = PoseToCommand(p);
-      } else {
-        TargetsFromAction(*action, o.gripper_units, o.limits.gripper_max_m, &tg.v, &tg.gripper_m);
-      }
-      bool finite = std::isfinite(tg.gripper_m);
-      for (double v : tg.v) finite &= std::isfinite(v);
-      if (!finite) {
-        status = absl::InternalError(absl::StrCat("non-finite action at step ", t));
-        break;
-      }
-      {
-        // A servo loop starved of CPU may not have taken the previous target yet: wait for it (a
-        // bounded while, so a stalled servo loop cannot stall the policy) rather than overwrite it,
-        // which would lose a step (in eef_delta a lost delta).
-        std::unique_lock<std::mutex> lock(mu);
-        const auto give_up = Clock::now() + kTakeWait;
-        while (taken_seq != slot.seq && !policy_stop && Clock::now() < give_up) {
-          taken_cv.wait_for(lock, std::chrono::milliseconds(5));
-        }
-        tg.seq = slot.seq + 1;
-        slot = tg;
-        exec_stats = executor->stats();
-        delta_clamps += limited;
-      }
-      const auto period = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(control_period));
-      next += period;
-      // Late (a query): keep the period from here, do not rush. Publishing the next step at once
-      // would overwrite this target before the servo loop took it (a lost step; in eef_delta a
-      // lost delta).
-      const auto now = Clock::now();
-      if (next < now) next = now + period;
-      while (!policy_stop && Clock::now() < next) {
-        std::this_thread::sleep_for(std::min<Clock::duration>(next - Clock::now(), std::chrono::milliseconds(5)));
-      }
-    }
-    executor.reset();  // Waits for a prefetch still in flight.
-    std::lock_guard<std::mutex> lock(mu);
-    policy_done = true;
-    policy_status = status;
-  });
+  // Servo state. kEefDelta keeps the command's angles unwrapped within a segment (so interpolation
+  // never jumps at +-pi) and wraps them for sending.
+  JointLimits limits;  // o.limits narrowed to the arm's own.
+  Joints lo{}, hi{};   // `limits` shrunk by the margin.
+  Command cmd{}, seg_start{}, seg_target{};
+  double grip = 0, grip_start = 0, grip_target = 0;
+  Clock::time_point seg_t0;
+  std::string notes;  // Appended to the stop message.
+  bool enable_sent = false;
+};
 
-  // 5. The servo loop.
-  const auto tick = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / o.servo_hz));
-  const double max_step = o.max_joint_velocity / o.servo_hz;
-  const double max_lin_step = o.eef.max_linear_velocity / o.servo_hz;
-  const double max_ang_step = o.eef.max_angular_velocity / o.servo_hz;
-  const double max_grip_step = o.max_gripper_velocity / o.servo_hz;
-  Joints lo, hi;
-  for (int j = 0; j < 6; ++j) {
-    lo[j] = o.limits.lower[j] + o.limit_margin;
-    hi[j] = o.limits.upper[j] - o.limit_margin;
-  }
-  // kEefDelta keeps the command's angles unwrapped within a segment (so interpolation never jumps
-  // at +-pi) and wraps them for sending.
-  auto as_sent = [&](const Command& c) {
-    Command out = c;
-    if (eef)
-      for (int k = 3; k < 6; ++k) out[k] = WrapAngle(out[k]);
-    return out;
+std::optional<Stop> PiperController::Impl::WaitForFeedback() {
+  auto complete = [&](const ArmState& a) {
+    return a.have_status && a.joint_frames_mask == 7 && a.motor_status_mask == 0x3F &&
+           (!eef || a.pose_frames_mask == 7);
   };
-  Command cmd = eef ? PoseToCommand(arm.pose) : arm.q;
-  Command seg_start = cmd, seg_target = cmd;
-  double grip = std::clamp(arm.gripper_m, 0.0, o.limits.gripper_max_m), grip_start = grip, grip_target = grip;
-  const auto run_start = Clock::now();
-  auto seg_t0 = run_start, last_target = run_start;
-  bool holding = false;
-  StopReason reason = StopReason::kCompleted;
-  std::string message;
-  auto next_tick = Clock::now();
+  if (link.WaitFor(o.startup_timeout, complete)) return std::nullopt;
+  const std::string& err = link.bus_error();
+  return Stop{StopReason::kBusError, absl::StrCat("no complete feedback (status 0x2A1, joints 0x2A5-0x2A7, ",
+                                                  eef ? "end pose 0x2A2-0x2A4, " : "", "motors 0x261-0x266) within ",
+                                                  o.startup_timeout.count(), " ms", err.empty() ? "" : ": " + err)};
+}
+
+// The SDK's sequence after an emergency stop (demo/V2/README.MD, piper_ctrl_stop.py: "after use,
+// reset and re-enable twice"), made safe: the reset cuts motor power, so it is sent only once the
+// slow descent of the e-stop is over and the operator confirmed, and only once.
+std::optional<Stop> PiperController::Impl::RecoverFromEstop() {
+  if (link.state().status.arm_status != kArmEmergencyStop || !o.clear_estop || o.dry_run) return std::nullopt;
+  if (!link.WaitUntilAtRest(o.estop_settle_timeout, std::chrono::milliseconds(300), 0.002)) {
+    return Stop{StopReason::kArmFault, absl::StrCat("the arm in emergency stop did not come to rest within ",
+                                                    o.estop_settle_timeout.count(), " ms; no reset sent")};
+  }
+  if (!o.confirm_reset || !o.confirm_reset(link.state())) {
+    return Stop{StopReason::kNotConfirmed, "the reset (the arm loses power and falls) was not confirmed; not sent"};
+  }
+  link.Send(EncodeEmergency(EmergencyAction::kReset));
+  result.resets_sent++;
+  const bool reset = link.WaitFor(o.startup_timeout, [](const ArmState& a) {
+    return a.status.arm_status != kArmEmergencyStop && a.AllMotorsDisabled();
+  });
+  if (!reset) {
+    return Stop{StopReason::kArmFault,
+                absl::StrCat("the arm did not leave emergency stop within ", o.startup_timeout.count(),
+                             " ms of the reset: ", DescribeArmStatus(link.state().status))};
+  }
+  return std::nullopt;
+}
+
+std::optional<Stop> PiperController::Impl::Enable() {
+  if (o.dry_run) return std::nullopt;  // The arm stays as it is.
+  enable_sent = true;
+  if (link.Enable(o.startup_timeout)) return std::nullopt;
+  const std::string err = link.bus_error();
+  return Stop{StopReason::kBusError, absl::StrCat("the motors did not report enabled within ",
+                                                  o.startup_timeout.count(), " ms", err.empty() ? "" : ": " + err)};
+}
+
+std::optional<Stop> PiperController::Impl::Startup() {
+  if (auto stop = WaitForFeedback()) return stop;
+  if (auto stop = RecoverFromEstop()) return stop;
+  if (auto fault = ArmFault(link.state())) {
+    return Stop{StopReason::kArmFault, "the arm reports a fault before start: " + *fault};
+  }
+  if (!o.dry_run && !link.QuerySettings(std::chrono::milliseconds(300))) {
+    notes += "; the arm did not answer every settings query (firmware, collision protection, limits)";
+  }
+  int ignored = 0;
+  limits = NarrowedLimits(o.limits, link.state().motor_limits, o.limit_margin, &ignored);
+  if (ignored > 0) notes += absl::StrCat("; ", ignored, " motors reported limits without range (SDK limits used)");
+  for (int j = 0; j < kNumJoints; ++j) {
+    lo[j] = limits.lower[j] + o.limit_margin;
+    hi[j] = limits.upper[j] - o.limit_margin;
+  }
+  if (o.confirm && !o.confirm(link.state())) {
+    return Stop{StopReason::kNotConfirmed, result.resets_sent > 0 ? "the operator did not confirm after the reset"
+                                                                  : "the operator did not confirm; nothing was sent"};
+  }
+  return Enable();
+}
+
+absl::Status PiperController::Impl::PolicyStep(client::ChunkExecutor* executor, int64_t t) {
+  ArmState a;
+  {
+    std::lock_guard<std::mutex> lock(mu);
+    a = shared_arm;
+  }
+  std::vector<RgbImage> images(ctl.cameras_.size());
+  std::vector<client::RgbView> views;
+  for (size_t i = 0; i < ctl.cameras_.size(); ++i) {
+    auto img = ctl.cameras_[i]->Read();
+    if (!img.ok()) return img.status();
+    images[i] = std::move(*img);
+    views.push_back({images[i].data.data(), images[i].width, images[i].height});
+  }
+  std::optional<uint64_t> seed;
+  if (o.act_seed) seed = *o.act_seed + static_cast<uint64_t>(t);
+  const int state_dim = ctl.info_.state_dim();
+  auto obs = client::BuildObservation(
+      ctl.info_, t, views, StateFromArm(a, o.gripper_units, o.limits.gripper_max_m, state_dim, o.action_space),
+      o.encode, seed);
+  if (!obs.ok()) return obs.status();
+  auto action = executor->Step(*obs);
+  if (!action.ok()) return action.status();
+  Target tg;
+  tg.step = t;
+  bool limited = false;
+  if (eef) {
+    // The delta is relative to the pose the observation's state reported.
+    EndPose p;
+    limited = EefTargetFromAction(*action, a.pose, o.eef, o.gripper_units, o.limits.gripper_max_m, &p, &tg.gripper_m);
+    tg.v = PoseToCommand(p);
+  } else {
+    Joints q;
+    TargetsFromAction(*action, o.gripper_units, o.limits.gripper_max_m, &q, &tg.gripper_m);
+    tg.v = q;
+  }
+  bool finite = std::isfinite(tg.gripper_m);
+  for (double v : tg.v) finite &= std::isfinite(v);
+  if (!finite) return absl::InternalError(absl::StrCat("non-finite action at step ", t));
+  // A bounded wait, so a stalled servo loop cannot stall the policy.
+  mailbox.Publish(tg, std::chrono::seconds(1));
+  std::lock_guard<std::mutex> lock(mu);
+  exec_stats = executor->stats();
+  delta_clamps += limited;
+  return absl::OkStatus();
+}
+
+void PiperController::Impl::PolicyLoop() {
+  absl::Status status;
+  std::unique_ptr<client::ChunkExecutor> executor;
+  try {
+    executor = std::make_unique<client::ChunkExecutor>(ctl.source_, ctl.info_.action_dim(), ctl.info_.action_horizon(),
+                                                       ctl.info_.replan_steps(), o.executor);
+  } catch (const std::exception& e) {
+    status = absl::InvalidArgumentError(e.what());
+  }
+  const auto period = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(control_period));
+  auto next = Clock::now();
+  for (int64_t t = 0; status.ok() && !policy_stop && (o.max_steps == 0 || t < o.max_steps); ++t) {
+    status = PolicyStep(executor.get(), t);
+    if (!status.ok()) break;
+    // Late (a query): keep the period from here, do not rush; publishing the next step at once
+    // would overwrite this target before the servo loop took it.
+    next += period;
+    if (next < Clock::now()) next = Clock::now() + period;
+    while (!policy_stop && Clock::now() < next) {
+      std::this_thread::sleep_for(std::min<Clock::duration>(next - Clock::now(), std::chrono::milliseconds(5)));
+    }
+  }
+  executor.reset();  // Waits for a prefetch still in flight.
+  std::lock_guard<std::mutex> lock(mu);
+  policy_done = true;
+  policy_status = status;
+}
+
+void PiperController::Impl::BeginSegment(const Target& t, Clock::time_point now) {
+  if (eef) {
+    // Go the short way round to each target angle.
+    for (int k = 3; k < 6; ++k) cmd[k] = WrapAngle(cmd[k]);
+  }
+  seg_start = cmd;
+  seg_target = t.v;
+  if (eef)
+    for (int k = 3; k < 6; ++k) seg_target[k] = cmd[k] + WrapAngle(t.v[k] - cmd[k]);
+  grip_start = grip;
+  grip_target = t.gripper_m;
+  seg_t0 = now;
+}
+
+void PiperController::Impl::Freeze() {
+  seg_start = seg_target = cmd;
+  grip_start = grip_target = grip;
+}
+
+void PiperController::Impl::SendCommand(const Command& sent) {
+  if (o.dry_run) return;
   MotionControl mc;
   mc.move_mode = eef ? kMoveModeP : kMoveModeJ;
   mc.speed_percent = o.speed_percent;
-  Target taken;  // The target taken this tick (seq 0: none), reported outside the lock.
+  link.Send(EncodeMotionControl(mc));
+  if (eef) {
+    for (const auto& f : EncodeEndPose(kIdEndPoseXY, CommandToPose(sent))) link.Send(f);
+  } else {
+    Joints q;
+    std::copy(sent.begin(), sent.end(), q.begin());
+    for (const auto& f : EncodeJointTargets(q)) link.Send(f);
+  }
+  GripperCommand g;
+  g.stroke_m = grip;
+  g.effort = o.gripper_effort;
+  g.code = 0x01;
+  link.Send(EncodeGripperCommand(g));
+  result.motion_frames += 5;
+}
 
+// Interpolates towards the newest target over one control period, clamps and sends.
+void PiperController::Impl::ServoTick(Clock::time_point now) {
+  const double alpha = std::clamp(Seconds(now - seg_t0) / control_period, 0.0, 1.0);
+  Command desired;
+  for (int k = 0; k < 6; ++k) desired[k] = seg_start[k] + (seg_target[k] - seg_start[k]) * alpha;
+  const Clamped c = eef ? ClampEef(desired, o.eef, o.eef.max_linear_velocity / o.servo_hz,
+                                   o.eef.max_angular_velocity / o.servo_hz, &cmd)
+                        : ClampJoints(desired, lo, hi, limits, o.max_joint_velocity / o.servo_hz, &cmd);
+  const Clamped g = ClampGripper(grip_start + (grip_target - grip_start) * alpha, o.limits.gripper_max_m,
+                                 o.max_gripper_velocity / o.servo_hz, &grip);
+  result.position_clamps += c.position || g.position;
+  result.velocity_clamps += c.velocity || g.velocity;
+  Command sent = cmd;
+  if (eef)
+    for (int k = 3; k < 6; ++k) sent[k] = WrapAngle(sent[k]);
+  SendCommand(sent);
+  result.last_command = sent;
+}
+
+Stop PiperController::Impl::ServoLoop() {
+  const ArmState& arm = link.state();
+  cmd = eef ? PoseToCommand(arm.pose) : arm.q;
+  seg_start = seg_target = cmd;
+  grip = grip_start = grip_target = std::clamp(arm.gripper_m, 0.0, o.limits.gripper_max_m);
+  const auto run_start = Clock::now();
+  seg_t0 = run_start;
+  SafetyOptions so;
+  so.feedback_timeout = o.feedback_timeout;
+  so.check_pose_feedback = eef;
+  so.watchdog_hold = o.watchdog_hold;
+  so.watchdog_disable = o.watchdog_disable;
+  so.first_chunk_timeout = o.first_chunk_timeout;
+  SafetyMonitor monitor(so, run_start);
+  const auto tick = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / o.servo_hz));
+  auto next_tick = Clock::now();
   for (;; ++result.servo_ticks) {
-    drain(std::chrono::microseconds(0));
+    link.Drain(std::chrono::microseconds(0));
     const auto now = Clock::now();
     bool done = false;
     absl::Status pst;
@@ -468,197 +429,85 @@ RunResult PiperController::Run() {
       pst = policy_status;
       result.executor = exec_stats;
       result.delta_clamps = delta_clamps;
-      taken.seq = 0;
-      if (slot.seq != taken_seq) {
-        taken_seq = slot.seq;
-        taken_cv.notify_one();
-        taken = slot;
-        result.steps++;
-        if (eef) {
-          // Go the short way round to each target angle.
-          for (int k = 3; k < 6; ++k) cmd[k] = WrapAngle(cmd[k]);
-        }
-        seg_start = cmd;
-        seg_target = slot.v;
-        if (eef)
-          for (int k = 3; k < 6; ++k) seg_target[k] = cmd[k] + WrapAngle(slot.v[k] - cmd[k]);
-        grip_start = grip;
-        grip_target = slot.gripper_m;
-        seg_t0 = last_target = now;
-        if (holding) message += absl::StrCat("; targets resumed after ", Seconds(now - run_start), " s");
-        holding = false;
-      }
     }
-    if (taken.seq != 0 && o.on_target) o.on_target(taken.step, taken.v, taken.gripper_m);
-    if (!bus_error.empty()) {
-      reason = StopReason::kBusError;
-      message = bus_error;
-      break;
+    if (auto t = mailbox.Take()) {
+      result.steps++;
+      BeginSegment(*t, now);
+      if (monitor.OnTarget(now)) notes += absl::StrCat("; targets resumed after ", Seconds(now - run_start), " s");
+      if (o.on_target) o.on_target(t->step, t->v, t->gripper_m);
     }
-    if (now - arm.last_joint_feedback > o.feedback_timeout) {
-      reason = StopReason::kBusError;
-      message = absl::StrCat("no joint feedback for ", Seconds(now - arm.last_joint_feedback), " s");
-      break;
-    }
-    if (eef && now - arm.last_pose_feedback > o.feedback_timeout) {
-      reason = StopReason::kBusError;
-      message = absl::StrCat("no end-pose feedback for ", Seconds(now - arm.last_pose_feedback), " s");
-      break;
-    }
-    if (IsFault(arm.status) || arm.MotorErrors()) {
-      reason = StopReason::kArmFault;
-      message = absl::StrCat(DescribeArmStatus(arm.status), ", motor error bits 0x", absl::Hex(arm.MotorErrors()));
-      break;
-    }
-    if (estop_requested_) {
-      reason = StopReason::kEmergencyStop;
-      message = "emergency stop requested";
-      break;
-    }
-    if (stop_requested_) {
-      reason = StopReason::kOperatorStop;
-      message = "stop requested";
-      break;
-    }
-    const auto since = now - last_target;
-    if (done && taken_seq == slot.seq) {
-      if (pst.ok()) {
-        reason = StopReason::kCompleted;
-        message = absl::StrCat(result.steps, " control steps");
-        break;
-      }
-      // The policy failed (e.g. the server went away): no target will come. Hold as the watchdog
-      // would and disable no sooner than it would: a disabled Piper drops.
-      if (taken_seq == 0 || since > o.watchdog_disable) {
-        reason = StopReason::kPolicyError;
-        message = absl::StrCat(pst.ToString(), taken_seq == 0 ? "" : absl::StrCat(" (held ", Seconds(since), " s)"));
-        break;
-      }
-      if (!holding) {
-        holding = true;
-        result.watchdog_held = true;
-        seg_start = seg_target = cmd;
-        grip_start = grip_target = grip;
-      }
-    }
-    // Watchdog.
-    if (taken_seq == 0) {
-      if (since > o.first_chunk_timeout) {
-        reason = StopReason::kWatchdog;
-        message = absl::StrCat("no first action within ", o.first_chunk_timeout.count(), " ms");
-        break;
-      }
-    } else if (since > o.watchdog_disable) {
-      reason = StopReason::kWatchdog;
-      message = absl::StrCat("no new target for ", Seconds(since), " s (hold after ", o.watchdog_hold.count(),
-                             " ms, disable after ", o.watchdog_disable.count(), " ms)");
-      break;
-    } else if (since > o.watchdog_hold && !holding) {
-      holding = true;
+    if (!link.bus_error().empty()) return Stop{StopReason::kBusError, link.bus_error()};
+    if (auto stop = monitor.CheckArm(arm, now)) return *stop;
+    if (ctl.estop_requested_) return Stop{StopReason::kEmergencyStop, "emergency stop requested"};
+    if (ctl.stop_requested_) return Stop{StopReason::kOperatorStop, "stop requested"};
+    const auto verdict = monitor.CheckTargets(now, done, pst, mailbox.Pending(), result.steps);
+    if (verdict.stop) return *verdict.stop;
+    if (verdict.start_hold) {
       result.watchdog_held = true;
-      seg_start = seg_target = cmd;  // Freeze where the command is now.
-      grip_start = grip_target = grip;
+      Freeze();
     }
-
-    // Interpolate towards the newest target over one control period, then clamp.
-    const double alpha = std::clamp(Seconds(now - seg_t0) / control_period, 0.0, 1.0);
-    bool pos_clamped = false, vel_clamped = false;
-    Command desired;
-    for (int k = 0; k < 6; ++k) desired[k] = seg_start[k] + (seg_target[k] - seg_start[k]) * alpha;
-    if (!eef) {
-      for (int j = 0; j < 6; ++j) {
-        if (desired[j] < lo[j] || desired[j] > hi[j]) {
-          desired[j] = std::clamp(desired[j], lo[j], hi[j]);
-          pos_clamped = true;
-        }
-        double step = desired[j] - cmd[j];
-        if (std::abs(step) > max_step) {
-          step = std::copysign(max_step, step);
-          vel_clamped = true;
-        }
-        // The hard limits bound the command even while it converges from a start pose outside the
-        // margin (the real arm rests at J2 = J3 = 0, on their limits).
-        cmd[j] = std::clamp(cmd[j] + step, o.limits.lower[j], o.limits.upper[j]);
-      }
-    } else {
-      // Position: into the workspace box, then at most max_lin_step along the straight line.
-      double d[3], norm2 = 0;
-      for (int k = 0; k < 3; ++k) {
-        if (desired[k] < o.eef.workspace_lower[k] || desired[k] > o.eef.workspace_upper[k]) {
-          desired[k] = std::clamp(desired[k], o.eef.workspace_lower[k], o.eef.workspace_upper[k]);
-          pos_clamped = true;
-        }
-        d[k] = desired[k] - cmd[k];
-        norm2 += d[k] * d[k];
-      }
-      double scale = 1.0;
-      if (std::sqrt(norm2) > max_lin_step) {
-        scale = max_lin_step / std::sqrt(norm2);
-        vel_clamped = true;
-      }
-      for (int k = 0; k < 3; ++k) cmd[k] += d[k] * scale;
-      for (int k = 3; k < 6; ++k) {
-        double step = desired[k] - cmd[k];
-        if (std::abs(step) > max_ang_step) {
-          step = std::copysign(max_ang_step, step);
-          vel_clamped = true;
-        }
-        cmd[k] += step;
-      }
-    }
-    {
-      double desired = grip_start + (grip_target - grip_start) * alpha;
-      if (desired < 0 || desired > o.limits.gripper_max_m) {
-        desired = std::clamp(desired, 0.0, o.limits.gripper_max_m);
-        pos_clamped = true;
-      }
-      double step = desired - grip;
-      if (std::abs(step) > max_grip_step) {
-        step = std::copysign(max_grip_step, step);
-        vel_clamped = true;
-      }
-      grip = std::clamp(grip + step, 0.0, o.limits.gripper_max_m);
-    }
-    result.position_clamps += pos_clamped;
-    result.velocity_clamps += vel_clamped;
-    const Command sent = as_sent(cmd);
-    if (!o.dry_run) {
-      send(EncodeMotionControl(mc));
-      if (eef) {
-        for (const auto& f : EncodeEndPose(kIdEndPoseXY, CommandToPose(sent))) send(f);
-      } else {
-        for (const auto& f : EncodeJointTargets(sent)) send(f);
-      }
-      GripperCommand g;
-      g.stroke_m = grip;
-      g.effort = o.gripper_effort;
-      g.code = 0x01;
-      send(EncodeGripperCommand(g));
-      result.motion_frames += 5;
-    }
-    result.last_command = sent;
-    if (o.on_tick) o.on_tick(sent, grip, holding);
-
+    ServoTick(now);
+    if (o.on_tick) o.on_tick(result.last_command, grip, monitor.holding());
     next_tick += tick;
     if (next_tick < Clock::now()) next_tick = Clock::now();  // Overran: no burst of catch-up ticks.
     while (Clock::now() < next_tick) {
-      drain(std::chrono::duration_cast<std::chrono::microseconds>(next_tick - Clock::now()));
+      link.Drain(std::chrono::duration_cast<std::chrono::microseconds>(next_tick - Clock::now()));
     }
   }
+}
 
-  // 6. Stop: e-stop frame when asked, then disable; only then wait for the policy thread (an Act
-  // in flight ends with its deadline or retries).
-  if (reason == StopReason::kEmergencyStop) send(EncodeEmergency(EmergencyAction::kStop));
-  policy_stop = true;
-  disable();
+RunResult PiperController::Impl::Finish(const Stop& stop) {
+  result.reason = stop.reason;
+  result.message = stop.message + notes;
+  const ArmState& arm = link.state();
+  const int64_t dropped = arm.malformed_frames + arm.abnormal_frames;
+  if (dropped > 0) {
+    result.message += absl::StrCat(" (", arm.malformed_frames, " malformed and ", arm.abnormal_frames,
+                                   " abnormal feedback frames ignored)");
+  }
+  result.motors_disabled = arm.AllMotorsDisabled();
+  result.final_state = arm;
+  return result;
+}
+
+PiperController::PiperController(CanBus* bus, std::vector<Camera*> cameras, const v1::PolicyInfo& info,
+                                 client::ChunkSource* source, const ControllerOptions& options)
+    : bus_(bus), cameras_(std::move(cameras)), info_(info), source_(source), options_(options) {
+  if (absl::Status st = Validate(options_, info_, static_cast<int>(cameras_.size())); !st.ok()) {
+    throw std::invalid_argument(std::string(st.message()));
+  }
+}
+
+RunResult PiperController::Run() {
+  Impl impl(this);
+  if (auto stop = impl.Startup()) {
+    // Nothing moved; what a failed enable handshake may have enabled is disabled again.
+    if (impl.enable_sent) impl.link.Disable(options_.startup_timeout);
+    return impl.Finish(*stop);
+  }
+  {
+    std::lock_guard<std::mutex> lock(impl.mu);
+    impl.shared_arm = impl.link.state();
+  }
+  std::thread policy([&] { impl.PolicyLoop(); });
+  const Stop stop = impl.ServoLoop();
+  // E-stop frame when asked; its slow descent ends before the disable (a disabled arm falls). Only
+  // then wait for the policy thread (an Act in flight ends with its deadline or retries).
+  if (stop.reason == StopReason::kEmergencyStop) {
+    impl.link.Send(EncodeEmergency(EmergencyAction::kStop));
+    if (!options_.dry_run)
+      impl.link.WaitUntilAtRest(options_.estop_settle_timeout, std::chrono::milliseconds(300), 0.002);
+  }
+  impl.policy_stop = true;
+  impl.mailbox.Cancel();
+  if (!options_.dry_run) impl.link.Disable(options_.startup_timeout);
   policy.join();
   {
-    std::lock_guard<std::mutex> lock(mu);
-    result.executor = exec_stats;
-    result.delta_clamps = delta_clamps;
+    std::lock_guard<std::mutex> lock(impl.mu);
+    impl.result.executor = impl.exec_stats;
+    impl.result.delta_clamps = impl.delta_clamps;
   }
-  if (malformed > 0) message += absl::StrCat(" (", malformed, " malformed feedback frames ignored)");
-  return finish(reason, message);
+  return impl.Finish(stop);
 }
 
 }  // namespace stwam::piper

@@ -64,7 +64,9 @@ ABSL_FLAG(int, feedback_timeout_ms, 500, "stop when joint feedback is older than
 ABSL_FLAG(int64_t, max_steps, 0, "control steps to run (0: until stopped)");
 ABSL_FLAG(bool, dry_run, false, "run everything but send no frame to the arm (no enable, no motion)");
 ABSL_FLAG(bool, yes, false, "skip the operator confirmation (tests, --can=sim)");
-ABSL_FLAG(bool, clear_estop, false, "send resume (0x150 0x02) when the arm starts in emergency stop");
+ABSL_FLAG(bool, clear_estop, false,
+          "when the arm starts in emergency stop: wait until it has come to rest, then, after you type 'reset', "
+          "send 0x150 0x02 (the SDK's ResetPiper: the motors LOSE POWER and the arm FALLS) and continue");
 ABSL_FLAG(int, replan_steps, 0, "query every N control steps (0: the server's recommendation)");
 ABSL_FLAG(bool, prefetch, false, "query the next chunk before the current one runs out");
 ABSL_FLAG(int, prefetch_lead, 2, "with --prefetch: steps before the replan point the query is sent");
@@ -100,13 +102,7 @@ T OrDie(absl::StatusOr<T> v) {
   return std::move(*v);
 }
 
-}  // namespace
-
-int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("Agilex Piper client of stwam-server (see client/piper/README.md)");
-  absl::ParseCommandLine(argc, argv);
-  if (absl::GetFlag(FLAGS_instruction).empty()) Die("--instruction is required");
-
+client::ClientOptions ClientOptionsFromFlags() {
   client::ClientOptions co;
   co.target = absl::GetFlag(FLAGS_server);
   co.use_tls = absl::GetFlag(FLAGS_tls);
@@ -120,6 +116,11 @@ int main(int argc, char** argv) {
   if (!absl::GetFlag(FLAGS_auth_token_file).empty())
     co.auth_token = OrDie(client::ReadTokenFile(absl::GetFlag(FLAGS_auth_token_file)));
 
+  return co;
+}
+
+// The flags of the control loop; `transport` gets --transport.
+piper::ControllerOptions ControllerOptionsFromFlags(std::string* transport_out) {
   piper::ControllerOptions o;
   o.action_space = OrDie(piper::ParseActionSpace(absl::GetFlag(FLAGS_action_space)));
   o.gripper_units = OrDie(piper::ParseGripperUnits(absl::GetFlag(FLAGS_gripper_units)));
@@ -145,8 +146,8 @@ int main(int argc, char** argv) {
   o.executor.prefetch = absl::GetFlag(FLAGS_prefetch);
   o.executor.prefetch_lead = absl::GetFlag(FLAGS_prefetch_lead);
   if (absl::GetFlag(FLAGS_act_seed) >= 0) o.act_seed = static_cast<uint64_t>(absl::GetFlag(FLAGS_act_seed));
-  const std::string transport = absl::GetFlag(FLAGS_transport);
-  if (transport != "unary" && transport != "stream") Die("--transport must be unary or stream");
+  *transport_out = absl::GetFlag(FLAGS_transport);
+  if (*transport_out != "unary" && *transport_out != "stream") Die("--transport must be unary or stream");
   o.eef.max_delta_m = absl::GetFlag(FLAGS_max_eef_delta_m);
   o.eef.max_delta_rad = absl::GetFlag(FLAGS_max_eef_delta_rad);
   o.eef.max_linear_velocity = absl::GetFlag(FLAGS_max_linear_vel);
@@ -163,6 +164,121 @@ int main(int argc, char** argv) {
     }
   }
 
+  return o;
+}
+
+// One camera per server camera, in the server's order, from --cameras.
+std::vector<std::unique_ptr<piper::Camera>> OpenCameras(const v1::PolicyInfo& info) {
+  const auto specs = OrDie(piper::ParseCameraSpecs(absl::GetFlag(FLAGS_cameras)));
+  std::vector<std::unique_ptr<piper::Camera>> cams;
+  for (const auto& c : info.cameras()) {
+    auto it = std::find_if(specs.begin(), specs.end(), [&](const auto& s) { return s.first == c.name(); });
+    if (it == specs.end()) Die("no --cameras entry for the server's camera '" + c.name() + "'");
+    cams.push_back(OrDie(piper::OpenCamera(it->second)));
+  }
+  for (const auto& s : specs) {
+    bool known = false;
+    for (const auto& c : info.cameras()) known |= c.name() == s.first;
+    if (!known) Die("--cameras names '" + s.first + "', which the server does not have");
+  }
+
+  return cams;
+}
+
+void PrintSettings(const piper::ArmState& arm) {
+  std::printf("arm firmware: %s; collision protection:", arm.Firmware().value_or("(no answer)").c_str());
+  if (arm.crash_protection) {
+    for (int level : *arm.crash_protection) std::printf(" %d", level);
+  } else {
+    std::printf(" (no answer)");
+  }
+  std::printf("\n");
+}
+
+bool ReadAnswer(const char* expected) {
+  std::fflush(stdout);
+  std::string line;
+  if (!std::getline(std::cin, line)) return false;
+  return line == expected;
+}
+
+// The question before the reset of --clear_estop; `ask` false answers yes (the simulated arm).
+bool ConfirmReset(const piper::ArmState& arm, bool ask) {
+  std::printf("arm: %s; at rest, joints (rad):", piper::DescribeArmStatus(arm.status).c_str());
+  for (double q : arm.q) std::printf(" %.3f", q);
+  std::printf("\n");
+  if (!ask) return true;
+  std::printf(
+      "The arm is in emergency stop. Clearing it resets the arm: the motors LOSE POWER and the arm FALLS.\n"
+      "Support the arm (or make sure it rests on its stops), then type 'reset' and Enter (anything else "
+      "aborts).\n> ");
+  return ReadAnswer("reset");
+}
+
+// The question before the motors are enabled; `ask` false answers yes.
+bool ConfirmStart(const piper::ArmState& arm, bool ask) {
+  PrintSettings(arm);
+  std::printf("arm: %s; joints (rad):", piper::DescribeArmStatus(arm.status).c_str());
+  for (double q : arm.q) std::printf(" %.3f", q);
+  std::printf("; end pose (m, rad): %.4f %.4f %.4f %.3f %.3f %.3f; gripper %.4f m\n", arm.pose.x, arm.pose.y,
+              arm.pose.z, arm.pose.rx, arm.pose.ry, arm.pose.rz, arm.gripper_m);
+  if (!ask) return true;
+  std::printf(
+      "Type 'go' and Enter to ENABLE the motors and start (anything else aborts).\n"
+      "While running: 'e' + Enter or Ctrl-\\ = emergency stop; 'q' + Enter or Ctrl-C = stop.\n> ");
+  return ReadAnswer("go");
+}
+
+void PrintResult(const piper::RunResult& r, bool dry_run) {
+  std::printf(
+      "stopped: %s (%s)\nsteps=%lld queries=%lld frames_pushed=%lld servo_ticks=%lld motion_frames=%lld "
+      "position_clamps=%lld velocity_clamps=%lld delta_clamps=%lld watchdog_held=%d motors_disabled=%d dry_run=%d\n",
+      piper::StopReasonName(r.reason), r.message.c_str(), static_cast<long long>(r.steps),
+      static_cast<long long>(r.executor.queries), static_cast<long long>(r.executor.frames_pushed),
+      static_cast<long long>(r.servo_ticks), static_cast<long long>(r.motion_frames),
+      static_cast<long long>(r.position_clamps), static_cast<long long>(r.velocity_clamps),
+      static_cast<long long>(r.delta_clamps), r.watchdog_held ? 1 : 0, r.motors_disabled ? 1 : 0, dry_run ? 1 : 0);
+  if (!r.motors_disabled && !dry_run) std::fprintf(stderr, "stwam-piper: WARNING: the arm did not confirm disable\n");
+}
+
+// Runs the episode with the signal handlers and, when `interactive`, the stop keys on stdin
+// (polled, so the thread ends with the run).
+piper::RunResult RunWithKeys(piper::PiperController* controller, bool interactive) {
+  g_controller = controller;
+  std::signal(SIGINT, OnSignal);
+  std::signal(SIGTERM, OnSignal);
+  std::signal(SIGQUIT, OnSignal);
+  std::atomic<bool> running{true};
+  std::thread keys;
+  if (interactive) {
+    keys = std::thread([&] {
+      while (running) {
+        pollfd p{0, POLLIN, 0};
+        if (poll(&p, 1, 100) <= 0) continue;
+        char c;
+        if (read(0, &c, 1) != 1) break;
+        if (c == 'e' || c == 'E') controller->RequestEmergencyStop();
+        if (c == 'q' || c == 'Q') controller->RequestStop();
+      }
+    });
+  }
+  const piper::RunResult r = controller->Run();
+  running = false;
+  if (keys.joinable()) keys.join();
+  g_controller = nullptr;
+  return r;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("Agilex Piper client of stwam-server (see client/piper/README.md)");
+  absl::ParseCommandLine(argc, argv);
+  if (absl::GetFlag(FLAGS_instruction).empty()) Die("--instruction is required");
+  const client::ClientOptions co = ClientOptionsFromFlags();
+  std::string transport;
+  piper::ControllerOptions o = ControllerOptionsFromFlags(&transport);
+
   // Server first: its cameras decide which sources are needed.
   auto pc = OrDie(client::PolicyClient::Connect(co));
   const v1::PolicyInfo& info = pc->info();
@@ -172,20 +288,9 @@ int main(int argc, char** argv) {
   for (const auto& c : info.cameras()) std::printf(" %s(%dx%d)", c.name().c_str(), c.width(), c.height());
   std::printf("\n");
 
-  const auto specs = OrDie(piper::ParseCameraSpecs(absl::GetFlag(FLAGS_cameras)));
-  std::vector<std::unique_ptr<piper::Camera>> cams;
+  const auto cams = OpenCameras(info);
   std::vector<piper::Camera*> cam_ptrs;
-  for (const auto& c : info.cameras()) {
-    auto it = std::find_if(specs.begin(), specs.end(), [&](const auto& s) { return s.first == c.name(); });
-    if (it == specs.end()) Die("no --cameras entry for the server's camera '" + c.name() + "'");
-    cams.push_back(OrDie(piper::OpenCamera(it->second)));
-    cam_ptrs.push_back(cams.back().get());
-  }
-  for (const auto& s : specs) {
-    bool known = false;
-    for (const auto& c : info.cameras()) known |= c.name() == s.first;
-    if (!known) Die("--cameras names '" + s.first + "', which the server does not have");
-  }
+  for (const auto& c : cams) cam_ptrs.push_back(c.get());
 
   // The bus: SocketCAN, or the simulated arm on an in-process bus.
   std::unique_ptr<piper::CanBus> bus, arm_end;
@@ -213,21 +318,11 @@ int main(int argc, char** argv) {
     source = client::MakeUnarySource(session.get());
   }
 
+  // --yes skips the reset question only for the simulated arm: a real arm falls when it is reset.
+  const bool ask_reset = !(absl::GetFlag(FLAGS_yes) && can == "sim");
   const bool interactive = !absl::GetFlag(FLAGS_yes) && !o.dry_run;
-  o.confirm = [&](const piper::ArmState& arm) {
-    std::printf("arm: %s; joints (rad):", piper::DescribeArmStatus(arm.status).c_str());
-    for (double q : arm.q) std::printf(" %.3f", q);
-    std::printf("; end pose (m, rad): %.4f %.4f %.4f %.3f %.3f %.3f; gripper %.4f m\n", arm.pose.x, arm.pose.y,
-                arm.pose.z, arm.pose.rx, arm.pose.ry, arm.pose.rz, arm.gripper_m);
-    if (!interactive) return true;
-    std::printf(
-        "Type 'go' and Enter to ENABLE the motors and start (anything else aborts).\n"
-        "While running: 'e' + Enter or Ctrl-\\ = emergency stop; 'q' + Enter or Ctrl-C = stop.\n> ");
-    std::fflush(stdout);
-    std::string line;
-    if (!std::getline(std::cin, line)) return false;
-    return line == "go";
-  };
+  o.confirm_reset = [ask_reset](const piper::ArmState& arm) { return ConfirmReset(arm, ask_reset); };
+  o.confirm = [interactive](const piper::ArmState& arm) { return ConfirmStart(arm, interactive); };
 
   std::unique_ptr<piper::PiperController> controller;
   try {
@@ -235,43 +330,11 @@ int main(int argc, char** argv) {
   } catch (const std::exception& e) {
     Die(e.what());
   }
-  g_controller = controller.get();
-  std::signal(SIGINT, OnSignal);
-  std::signal(SIGTERM, OnSignal);
-  std::signal(SIGQUIT, OnSignal);
-
-  // Keys on stdin while running (polled, so the thread ends with the run).
-  std::atomic<bool> running{true};
-  std::thread keys;
-  if (interactive) {
-    keys = std::thread([&] {
-      std::string buf;
-      while (running) {
-        pollfd p{0, POLLIN, 0};
-        if (poll(&p, 1, 100) <= 0) continue;
-        char c;
-        if (read(0, &c, 1) != 1) break;
-        if (c == 'e' || c == 'E') controller->RequestEmergencyStop();
-        if (c == 'q' || c == 'Q') controller->RequestStop();
-      }
-    });
-  }
-  const piper::RunResult r = controller->Run();
-  running = false;
-  if (keys.joinable()) keys.join();
-  g_controller = nullptr;
+  const piper::RunResult r = RunWithKeys(controller.get(), interactive);
   if (stream) (void)stream->Finish();
   (void)session->Close();
 
-  std::printf(
-      "stopped: %s (%s)\nsteps=%lld queries=%lld frames_pushed=%lld servo_ticks=%lld motion_frames=%lld "
-      "position_clamps=%lld velocity_clamps=%lld delta_clamps=%lld watchdog_held=%d motors_disabled=%d dry_run=%d\n",
-      piper::StopReasonName(r.reason), r.message.c_str(), static_cast<long long>(r.steps),
-      static_cast<long long>(r.executor.queries), static_cast<long long>(r.executor.frames_pushed),
-      static_cast<long long>(r.servo_ticks), static_cast<long long>(r.motion_frames),
-      static_cast<long long>(r.position_clamps), static_cast<long long>(r.velocity_clamps),
-      static_cast<long long>(r.delta_clamps), r.watchdog_held ? 1 : 0, r.motors_disabled ? 1 : 0, o.dry_run ? 1 : 0);
-  if (!r.motors_disabled && !o.dry_run) std::fprintf(stderr, "stwam-piper: WARNING: the arm did not confirm disable\n");
+  PrintResult(r, o.dry_run);
   const bool ok = r.reason == piper::StopReason::kCompleted || r.reason == piper::StopReason::kOperatorStop;
   return ok ? 0 : 1;
 }

@@ -40,16 +40,135 @@ void SimPiper::InjectMotorError(int motor, uint8_t bits) {
   if (motor >= 1 && motor <= 6) motor_error_[motor - 1] = bits & kMotorErrorBits;
 }
 
+void SimPiper::InjectGripperError(uint8_t bits) {
+  std::lock_guard<std::mutex> lock(mu_);
+  s_.gripper_error = bits & kGripperFaultBits;
+}
+
+void SimPiper::HandleEnable(const MotorEnable& m) {
+  (m.enable ? s_.enable_frames : s_.disable_frames)++;
+  const bool all = m.motor == 0xFF || (m.motor == kAllMotors && options_.motor7_is_all);
+  for (int i = 0; i < 7; ++i) {
+    if (all || m.motor == i + 1) s_.enabled[i] = m.enable;
+  }
+  (void)bus_->Send(EncodeInstructionResponse({0x71, 0x00}));
+}
+
+void SimPiper::HandleJointTargets(const JointPair& p) {
+  const JointLimits limits;
+  pending_[2 * p.pair] = p.first;
+  pending_[2 * p.pair + 1] = p.second;
+  pending_mask_ |= 1 << p.pair;
+  if (pending_mask_ != 7) return;
+  pending_mask_ = 0;
+  bool ok = have_mode_ && mode_.ctrl_mode == kCtrlModeCan && mode_.move_mode == kMoveModeJ &&
+            s_.status.arm_status != kArmEmergencyStop;
+  for (int j = 0; j < 6 && ok; ++j) ok = s_.enabled[j];
+  bool beyond = false;
+  for (int j = 0; j < 6; ++j) {
+    // Half a count of slack: the limits themselves must be reachable after rounding.
+    if (pending_[j] < limits.lower[j] - 1e-5 || pending_[j] > limits.upper[j] + 1e-5) {
+      beyond = true;
+      s_.status.err_code |= static_cast<uint16_t>(1u << (j + 8));  // Byte 6: angle-limit flags.
+    }
+  }
+  if (beyond && s_.status.arm_status == kArmNormal) s_.status.arm_status = kArmJointLimit;
+  if (!ok || beyond) {
+    s_.rejected_commands++;
+    return;
+  }
+  s_.target = pending_;
+  s_.joint_commands++;
+}
+
+void SimPiper::HandleEmergency(EmergencyAction e) {
+  if (e == EmergencyAction::kStop) {
+    s_.estop_frames++;
+    s_.status.arm_status = kArmEmergencyStop;
+    s_.target = s_.q;  // No more targets; the descent runs in Step.
+    s_.pose_target = s_.pose;
+  } else if (e == EmergencyAction::kReset) {
+    // Power is cut: the joints fall from wherever they are.
+    s_.resets++;
+    double fall = 0;
+    for (int j = 0; j < 6; ++j) fall = std::max(fall, std::abs(s_.q[j] - options_.rest[j]));
+    s_.max_fall_rad = std::max(s_.max_fall_rad, fall);
+    s_.q = s_.target = options_.rest;
+    std::fill(std::begin(s_.enabled), std::end(s_.enabled), false);
+    s_.status = ArmStatus();
+    std::fill(std::begin(motor_error_), std::end(motor_error_), uint8_t{0});
+    s_.gripper_error = 0;
+    have_mode_ = false;
+    pending_mask_ = pending_pose_mask_ = 0;
+  }
+}
+
+// The 0x47x settings and 0x4AF; false for other ids.
+bool SimPiper::HandleSetting(const CanFrame& f) {
+  switch (f.id) {
+    case kIdJointConfig: {
+      auto c = DecodeJointConfig(f);
+      if (!c.ok()) break;
+      if (c->clear_error) {
+        s_.clear_errors++;
+        for (int j = 1; j <= 6; ++j) {
+          if (c->motor != 7 && c->motor != j) continue;
+          s_.status.err_code &= static_cast<uint16_t>(~((1u << (j + 7)) | (1u << (j - 1))));
+          motor_error_[j - 1] = 0;
+        }
+      }
+      (void)bus_->Send(EncodeInstructionResponse({0x75, 0x00}));
+      return true;
+    }
+    case kIdMotorLimitQuery: {
+      auto q = DecodeMotorLimitQuery(f);
+      if (!q.ok()) break;
+      if (q->content == 0x01 && q->motor <= 6) {
+        const JointLimits limits;
+        MotorLimits m;
+        m.motor = q->motor;
+        // The arm reports 0.1 deg counts, inside the SDK limits.
+        m.max_angle_rad = std::floor(limits.upper[q->motor - 1] * 1800 / kPi) * kPi / 1800;
+        m.min_angle_rad = std::ceil(limits.lower[q->motor - 1] * 1800 / kPi) * kPi / 1800;
+        m.max_speed_rad_s = 3.0;
+        (void)bus_->Send(EncodeMotorLimits(m));
+      }
+      return true;
+    }
+    case kIdParamEnquiry: {
+      auto p = DecodeParamEnquiry(f);
+      if (!p.ok()) break;
+      if (p->enquiry == 0x02)
+        (void)bus_->Send(EncodeCrashProtection(kIdCrashProtectionFeedback, options_.crash_protection));
+      return true;
+    }
+    case kIdFirmware: {
+      std::string text = std::string("\x00\x01", 2) +
+                         options_.firmware;  // Other bytes first: readers must search for "S-V" as the SDK does.
+      text.resize((text.size() + 7) / 8 * 8, '\0');
+      for (size_t at = 0; at < text.size(); at += 8) {
+        CanFrame r;
+        r.id = kIdFirmware;
+        std::copy(text.begin() + at, text.begin() + at + 8, r.data.begin());
+        (void)bus_->Send(r);
+      }
+      return true;
+    }
+    default:
+      return false;
+  }
+  s_.malformed_frames++;
+  return true;
+}
+
 void SimPiper::Handle(const CanFrame& f) {
   const JointLimits limits;
+  if (HandleSetting(f)) return;
   switch (f.id) {
     case kIdMotorEnable: {
       auto m = DecodeMotorEnable(f);
       if (!m.ok()) break;
-      (m->enable ? s_.enable_frames : s_.disable_frames)++;
-      for (int i = 0; i < 7; ++i) {
-        if (m->motor == 0xFF || m->motor == kAllMotors || m->motor == i + 1) s_.enabled[i] = m->enable;
-      }
+      HandleEnable(*m);
       return;
     }
     case kIdMotionControl: {
@@ -66,29 +185,7 @@ void SimPiper::Handle(const CanFrame& f) {
     case kIdJointTarget12 + 2: {
       auto p = DecodeJointPair(kIdJointTarget12, f);
       if (!p.ok()) break;
-      pending_[2 * p->pair] = p->first;
-      pending_[2 * p->pair + 1] = p->second;
-      pending_mask_ |= 1 << p->pair;
-      if (pending_mask_ != 7) return;
-      pending_mask_ = 0;
-      bool ok = have_mode_ && mode_.ctrl_mode == kCtrlModeCan && mode_.move_mode == kMoveModeJ &&
-                s_.status.arm_status != kArmEmergencyStop;
-      for (int j = 0; j < 6 && ok; ++j) ok = s_.enabled[j];
-      bool beyond = false;
-      for (int j = 0; j < 6; ++j) {
-        // Half a count of slack: the limits themselves must be reachable after rounding.
-        if (pending_[j] < limits.lower[j] - 1e-5 || pending_[j] > limits.upper[j] + 1e-5) {
-          beyond = true;
-          s_.status.err_code |= static_cast<uint16_t>(1u << j);
-        }
-      }
-      if (beyond && s_.status.arm_status == kArmNormal) s_.status.arm_status = kArmJointLimit;
-      if (!ok || beyond) {
-        s_.rejected_commands++;
-        return;
-      }
-      s_.target = pending_;
-      s_.joint_commands++;
+      HandleJointTargets(*p);
       return;
     }
     case kIdEndPoseXY:
@@ -124,14 +221,7 @@ void SimPiper::Handle(const CanFrame& f) {
     case kIdEmergencyStop: {
       auto e = DecodeEmergency(f);
       if (!e.ok()) break;
-      if (*e == EmergencyAction::kStop) {
-        s_.estop_frames++;
-        s_.status.arm_status = kArmEmergencyStop;
-        s_.target = s_.q;  // The arm stops where it is.
-        s_.pose_target = s_.pose;
-      } else if (*e == EmergencyAction::kReset && s_.status.arm_status == kArmEmergencyStop) {
-        s_.status.arm_status = kArmNormal;
-      }
+      HandleEmergency(*e);
       return;
     }
     default:
@@ -147,7 +237,7 @@ void SimPiper::Publish() {
   for (const auto& f : EncodeJointFeedback(s_.q)) out.push_back(f);
   GripperFeedback g;
   g.stroke_m = s_.gripper_m;
-  g.status = s_.enabled[6] ? 0x40 : 0x00;
+  g.status = static_cast<uint8_t>((s_.enabled[6] ? kGripperEnabledBit : 0) | s_.gripper_error);
   out.push_back(EncodeGripperFeedback(g));
   for (int m = 1; m <= 6; ++m) {
     MotorHighSpeed h;
@@ -165,6 +255,39 @@ void SimPiper::Publish() {
     out.push_back(EncodeMotorLowSpeed(l));
   }
   for (const auto& f : out) (void)bus_->Send(f);
+}
+
+void SimPiper::Step(double dt) {
+  const double a = 1.0 - std::exp(-dt / options_.tau_s);
+  if (s_.status.arm_status == kArmEmergencyStop) {
+    // The e-stop's damped descent, powered or not.
+    const double step = options_.descent_rad_s * dt;
+    for (int j = 0; j < 6; ++j) {
+      const double d = options_.rest[j] - s_.q[j];
+      s_.q[j] += std::clamp(d, -step, step);
+    }
+    s_.target = s_.q;
+  }
+  for (int j = 0; j < 6; ++j) {
+    if (s_.enabled[j]) s_.q[j] += (s_.target[j] - s_.q[j]) * a;
+  }
+  if (s_.enabled[6]) s_.gripper_m += (s_.gripper_target_m - s_.gripper_m) * a;
+  bool all_enabled = true;
+  for (int j = 0; j < 6; ++j) all_enabled &= s_.enabled[j];
+  EndPose& p = s_.pose;
+  const EndPose& t = s_.pose_target;
+  if (all_enabled) {
+    p.x += (t.x - p.x) * a;
+    p.y += (t.y - p.y) * a;
+    p.z += (t.z - p.z) * a;
+    p.rx = Wrap(p.rx + Wrap(t.rx - p.rx) * a);  // The short way round.
+    p.ry = Wrap(p.ry + Wrap(t.ry - p.ry) * a);
+    p.rz = Wrap(p.rz + Wrap(t.rz - p.rz) * a);
+  }
+  double moving = 0;
+  for (int j = 0; j < 6; ++j) moving = std::max(moving, std::abs(s_.target[j] - s_.q[j]));
+  moving = std::max({moving, std::abs(t.x - p.x), std::abs(t.y - p.y), std::abs(t.z - p.z)});
+  s_.status.motion_status = moving > 1e-4 ? 0x01 : 0x00;
 }
 
 void SimPiper::Loop() {
@@ -189,27 +312,7 @@ void SimPiper::Loop() {
     next += period;
     if (next < now) next = now + period;  // Starved by a loaded machine: do not burst.
     std::lock_guard<std::mutex> lock(mu_);
-    const double a = 1.0 - std::exp(-dt / options_.tau_s);
-    for (int j = 0; j < 6; ++j) {
-      if (s_.enabled[j]) s_.q[j] += (s_.target[j] - s_.q[j]) * a;
-    }
-    if (s_.enabled[6]) s_.gripper_m += (s_.gripper_target_m - s_.gripper_m) * a;
-    bool all_enabled = true;
-    for (int j = 0; j < 6; ++j) all_enabled &= s_.enabled[j];
-    EndPose& p = s_.pose;
-    const EndPose& t = s_.pose_target;
-    if (all_enabled) {
-      p.x += (t.x - p.x) * a;
-      p.y += (t.y - p.y) * a;
-      p.z += (t.z - p.z) * a;
-      p.rx = Wrap(p.rx + Wrap(t.rx - p.rx) * a);  // The short way round.
-      p.ry = Wrap(p.ry + Wrap(t.ry - p.ry) * a);
-      p.rz = Wrap(p.rz + Wrap(t.rz - p.rz) * a);
-    }
-    double moving = 0;
-    for (int j = 0; j < 6; ++j) moving = std::max(moving, std::abs(s_.target[j] - s_.q[j]));
-    moving = std::max({moving, std::abs(t.x - p.x), std::abs(t.y - p.y), std::abs(t.z - p.z)});
-    s_.status.motion_status = moving > 1e-4 ? 0x01 : 0x00;
+    Step(dt);
     Publish();
   }
 }
