@@ -73,7 +73,8 @@ if(STWAM_BUILD_CLIENTS AND TARGET stwam_client)
   if(TARGET stwam_piper)  # tests/client/piper_*_test.cc
     target_link_libraries(stwam_client_tests PRIVATE stwam_piper)
     add_dependencies(stwam_client_tests stwam-piper)
-    target_compile_definitions(stwam_client_tests PRIVATE STWAM_PIPER_BINARY="$<TARGET_FILE:stwam-piper>")
+    target_compile_definitions(stwam_client_tests PRIVATE STWAM_PIPER_BINARY="$<TARGET_FILE:stwam-piper>"
+                               STWAM_PIPER_SDK_VECTORS="${CMAKE_CURRENT_SOURCE_DIR}/data/piper_sdk_vectors.json")
   endif()
   if(TARGET stwam-server)
     add_dependencies(stwam_client_tests stwam-server)
