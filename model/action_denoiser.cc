@@ -47,13 +47,32 @@ ActionDenoiser::Prepared ActionDenoiser::Prepare(const ActionConditioning& c, bo
   return p;
 }
 
-torch::Tensor ActionDenoiser::Velocity(const Prepared& p, const torch::Tensor& latents, const torch::Tensor& t) {
+std::vector<std::vector<LayerModulation>> ActionDenoiser::StepModulations(const torch::Tensor& timesteps,
+                                                                          int64_t batch) {
+  auto& action = mot_->action();
+  const int64_t steps = timesteps.size(0);
+  ExpertState all;
+  action.EmbedTimesteps(timesteps.view({steps, 1}).expand({steps, batch}).reshape({-1}), &all);
+  std::vector<std::vector<LayerModulation>> out(static_cast<size_t>(steps));
+  for (size_t layer = 0; layer < static_cast<size_t>(mot_->config().num_layers); ++layer) {
+    const LayerModulation m = action.block(layer).SplitModulation(all.t_mod);  // Each [steps * B, 1, D].
+    for (int64_t i = 0; i < steps; ++i) {
+      auto rows = [&](const torch::Tensor& t) { return t.narrow(0, i * batch, batch); };
+      out[static_cast<size_t>(i)].push_back({rows(m.shift_msa), rows(m.scale_msa), rows(m.gate_msa), rows(m.shift_mlp),
+                                             rows(m.scale_mlp), rows(m.gate_mlp)});
+    }
+  }
+  return out;
+}
+
+torch::Tensor ActionDenoiser::VelocityWith(const Prepared& p, const torch::Tensor& latents,
+                                           std::vector<LayerModulation> layer_mods) {
   auto& action = mot_->action();
   ExpertState state;
   state.tokens = action.EmbedActions(latents);
   state.rope = p.action_context.rope;
   state.context = p.action_context.context;
-  action.EmbedTimesteps(t, &state);
+  state.layer_mods = std::move(layer_mods);
   torch::Tensor out;
   if (p.cached) {
     out = mot_->ForwardActionCached(p.cache, state, /*mask=*/{});
@@ -63,13 +82,22 @@ torch::Tensor ActionDenoiser::Velocity(const Prepared& p, const torch::Tensor& l
   return action.Head(out);
 }
 
+torch::Tensor ActionDenoiser::Velocity(const Prepared& p, const torch::Tensor& latents, const torch::Tensor& t) {
+  ExpertState timestep;
+  mot_->action().EmbedTimesteps(t, &timestep);
+  std::vector<LayerModulation> mods;
+  for (size_t layer = 0; layer < static_cast<size_t>(mot_->config().num_layers); ++layer) {
+    mods.push_back(mot_->action().block(layer).SplitModulation(timestep.t_mod));
+  }
+  return VelocityWith(p, latents, std::move(mods));
+}
+
 torch::Tensor ActionDenoiser::Denoise(const Prepared& p, const torch::Tensor& noise, const torch::Tensor& timesteps,
                                       const torch::Tensor& deltas, DenoiseTrace* trace) {
   auto x = noise;
-  const auto batch = noise.size(0);
+  auto step_mods = StepModulations(timesteps, noise.size(0));
   for (int64_t i = 0; i < timesteps.size(0); ++i) {
-    auto t = timesteps[i].expand({batch});
-    auto v = Velocity(p, x, t);
+    auto v = VelocityWith(p, x, std::move(step_mods[static_cast<size_t>(i)]));
     auto next = x + v * deltas[i];
     if (trace) {
       trace->latents_in.push_back(x);

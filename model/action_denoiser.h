@@ -52,6 +52,12 @@ class ActionDenoiser {
                         const torch::Tensor& deltas, DenoiseTrace* trace = nullptr);
 
  private:
+  // The action expert's per-layer modulation for each of the `timesteps` ([N]) at batch `batch`,
+  // from one batched timestep embedding: [step][layer].
+  std::vector<std::vector<LayerModulation>> StepModulations(const torch::Tensor& timesteps, int64_t batch);
+  torch::Tensor VelocityWith(const Prepared& prepared, const torch::Tensor& latents,
+                             std::vector<LayerModulation> layer_mods);
+
   MixtureOfTransformers mot_;
   int64_t horizon_;
 };

@@ -19,6 +19,9 @@ struct ExpertState {
   torch::Tensor t_mod;                         // Layer modulation input: [B, 6, hidden] or [B, S, 6, hidden].
   RopeTable rope;                              // [S, head_dim/2] on the tokens' device.
   std::vector<CrossAttentionContext> context;  // Per layer.
+  // Per layer, when the caller computed them ahead (the flow steps' timesteps are known before the
+  // loop); empty = each layer splits t_mod itself.
+  std::vector<LayerModulation> layer_mods;
 };
 
 class ExpertImpl : public torch::nn::Module {

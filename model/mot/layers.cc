@@ -75,7 +75,7 @@ torch::Tensor RopeAngles(int64_t length, int64_t dim, double theta) {
 
 RopeTable Rope1D(int64_t length, int64_t head_dim, double theta) {
   auto angles = RopeAngles(length, head_dim, theta);
-  return {torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32)};
+  return RopeTable{torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32), {}}.To(torch::kCPU);
 }
 
 RopeTable Rope3D(int64_t frames, int64_t height, int64_t width, int64_t head_dim, double theta) {
@@ -85,16 +85,17 @@ RopeTable Rope3D(int64_t frames, int64_t height, int64_t width, int64_t head_dim
   auto ah = RopeAngles(height, hw_dim, theta).view({1, height, 1, -1}).expand({frames, height, width, -1});
   auto aw = RopeAngles(width, hw_dim, theta).view({1, 1, width, -1}).expand({frames, height, width, -1});
   auto angles = torch::cat({af, ah, aw}, -1).reshape({frames * height * width, head_dim / 2});
-  return {torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32)};
+  return RopeTable{torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32), {}}.To(torch::kCPU);
 }
 
 torch::Tensor ApplyRope(const torch::Tensor& x, const RopeTable& rope, int64_t num_heads) {
+  // A channel pair (even, odd) is the complex number even + i odd, and the rotation one complex
+  // product: (even cos - odd sin) + i (even sin + odd cos). One kernel instead of a dozen small ones
+  // (the action expert runs this twice per layer and flow step).
   const auto b = x.size(0), s = x.size(1);
-  auto xf = x.to(torch::kFloat32).view({b, s, num_heads, -1, 2});
-  auto even = xf.select(-1, 0), odd = xf.select(-1, 1);
-  auto cos = rope.cos.view({1, s, 1, -1}), sin = rope.sin.view({1, s, 1, -1});
-  auto out = torch::stack({even * cos - odd * sin, even * sin + odd * cos}, -1);
-  return out.view({b, s, -1}).to(x.scalar_type());
+  auto xc = torch::view_as_complex(x.to(torch::kFloat32).contiguous().view({b, s, num_heads, -1, 2}));
+  auto cis = rope.cis.defined() ? rope.cis : torch::complex(rope.cos, rope.sin);
+  return torch::view_as_real(xc * cis.view({1, s, 1, -1})).view({b, s, -1}).to(x.scalar_type());
 }
 
 torch::Tensor MultiHeadAttention(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v,

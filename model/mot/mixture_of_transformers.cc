@@ -24,7 +24,8 @@ std::vector<torch::Tensor> MixtureOfTransformersImpl::RunLayers(const std::vecto
   for (size_t layer = 0; layer < layers; ++layer) {
     for (size_t i = 0; i < parts.size(); ++i) {
       auto& block = parts[i].expert->block(layer);
-      mods[i] = block.SplitModulation(parts[i].state->t_mod);
+      const ExpertState& st = *parts[i].state;
+      mods[i] = st.layer_mods.empty() ? block.SplitModulation(st.t_mod) : st.layer_mods[layer];
       auto in = block.BeginLayer(xs[i], mods[i], parts[i].state->rope);
       qs[i] = std::move(in.q);
       ks[i] = std::move(in.k);
