@@ -23,7 +23,8 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VlmConfig, vocab_size, hidden_di
                                                 num_kv_heads, head_dim, rope_theta, mrope_section, eps, vision_layers,
                                                 vision_dim, vision_ffn_dim, vision_heads, patch_size,
                                                 temporal_patch_size, spatial_merge_size, num_position_embeddings,
-                                                deepstack_layers, min_pixels, max_pixels, weights, tokenizer)
+                                                deepstack_layers, min_pixels, max_pixels, hidden_state, weights,
+                                                tokenizer, hf_dir)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CameraConfig, name, width, height, x, y, rotate_180)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(ModelConfig, name, version, preset, image_height, image_width, cameras,
                                                 action_dim, state_dim, action_horizon, normalization, control_hz,
@@ -241,11 +242,17 @@ void ValidateVlm(const VlmConfig& v, int cair_vlm_dim) {
     Require(i == 0 || v.deepstack_layers[i] > v.deepstack_layers[i - 1], "vlm.deepstack_layers must be increasing");
   }
   const int factor = v.patch_size * v.spatial_merge_size;
-  Require(v.min_pixels > 0 && v.min_pixels <= v.max_pixels && v.max_pixels >= factor * factor,
-          "vlm.min_pixels must be in (0, vlm.max_pixels] and vlm.max_pixels >= (patch_size * spatial_merge_size)^2");
+  const bool from_hf = !v.hf_dir.empty() && (v.min_pixels == 0 || v.max_pixels == 0);
+  Require(from_hf || (v.min_pixels > 0 && v.min_pixels <= v.max_pixels && v.max_pixels >= factor * factor),
+          "vlm.min_pixels must be in (0, vlm.max_pixels] and vlm.max_pixels >= (patch_size * spatial_merge_size)^2 "
+          "(0 only with vlm.hf_dir)");
+  Require(v.min_pixels >= 0 && v.max_pixels >= 0, "vlm.min_pixels and vlm.max_pixels must be >= 0");
+  Require(v.hidden_state == "last_layer" || v.hidden_state == "final_norm",
+          "vlm.hidden_state must be \"last_layer\" or \"final_norm\"");
   if (cair_vlm_dim > 0) {
     Require(v.hidden_dim == cair_vlm_dim, "vlm.hidden_dim must equal cair.vlm_dim when cair.enabled");
-    Require(!v.weights.empty() && !v.tokenizer.empty(), "vlm.weights and vlm.tokenizer must be set when cair.enabled");
+    Require(!v.hf_dir.empty() || (!v.weights.empty() && !v.tokenizer.empty()),
+            "vlm.weights and vlm.tokenizer (or vlm.hf_dir) must be set when cair.enabled");
   }
 }
 

@@ -108,13 +108,24 @@ struct VlmConfig {
   int spatial_merge_size = 2;
   int num_position_embeddings = 2304;  // A square grid of learned position embeddings, interpolated.
   std::vector<int> deepstack_layers{5, 11, 17};
-  // Image processor (Qwen2-VL smart resize to multiples of patch_size * spatial_merge_size).
+  // Image processor (Qwen2-VL smart resize to multiples of patch_size * spatial_merge_size). The
+  // defaults are ST-WAM's (processor_max_pixels 100352, the checkpoint's min); 0 = take the value of
+  // hf_dir's preprocessor_config.json.
   int min_pixels = 65536;
   int max_pixels = 100352;
+  // The hidden state CAIR reads: "last_layer" (the last decoder layer's output before the final
+  // RMSNorm, what hidden_states[-1] is in transformers 4.57) or "final_norm" (after it, as in
+  // transformers >= 5). See docs/qwen3-vl.md for why "last_layer" is the default.
+  std::string hidden_state = "last_layer";
   // A .safetensors file or a Hugging Face shard index (model.safetensors.index.json), and the
   // tokenizer.json; relative to the model directory, or absolute.
   std::string weights = "qwen3-vl/model.safetensors.index.json";
   std::string tokenizer = "qwen3-vl/tokenizer.json";
+  // A downloaded Hugging Face Qwen3-VL folder (relative to the model directory, or absolute), empty =
+  // none. When set, StwamModel::Load reads the architecture from its config.json and the pixel bounds
+  // left at 0 from its preprocessor_config.json (ReadHfQwen3VlConfig), and the weights and tokenizer
+  // from the folder; `weights` and `tokenizer` are then ignored and Save writes no VLM files.
+  std::string hf_dir;
 };
 
 // One camera as it appears in the composite model input (pixels, top-left origin).

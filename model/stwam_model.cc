@@ -7,6 +7,7 @@
 #include <stdexcept>
 
 #include "model/encoders/character_vocabulary.h"
+#include "model/encoders/qwen3_vl/hf_config.h"
 #include "model/io/checkpoint.h"
 #include "model/io/safetensors.h"
 
@@ -107,7 +108,11 @@ std::unique_ptr<StwamModel> StwamModel::Random(const ModelConfig& config, uint64
 std::unique_ptr<StwamModel> StwamModel::Load(const std::string& model_dir) {
   const std::string config_path = (fs::path(model_dir) / "config.json").string();
   if (!fs::exists(config_path)) throw std::runtime_error(model_dir + " is not a model directory: no config.json");
-  std::unique_ptr<StwamModel> model(new StwamModel(LoadConfigFile(config_path)));
+  ModelConfig config = LoadConfigFile(config_path);
+  if (config.cair.enabled && !config.vlm.hf_dir.empty()) {
+    config.vlm = ReadHfQwen3VlConfig(Resolve(model_dir, config.vlm.hf_dir), config.vlm);
+  }
+  std::unique_ptr<StwamModel> model(new StwamModel(config));
   model->LoadWeights(model_dir);
   return model;
 }
@@ -199,7 +204,7 @@ void StwamModel::Save(const std::string& dir) const {
   }
   WriteSafetensors(Resolve(dir, config_.dino.weights), CpuFloatState(*dino));
   WriteSafetensors(Resolve(dir, config_.vae.weights), CpuFloatState(*vae));
-  if (vlm) {
+  if (vlm && config_.vlm.hf_dir.empty()) {  // A Hugging Face folder stays where it is.
     SaveQwen3VlWeights(*vlm, Resolve(dir, config_.vlm.weights));
     const std::string tokenizer_path = Resolve(dir, config_.vlm.tokenizer);
     if (!fs::path(tokenizer_path).parent_path().empty()) fs::create_directories(fs::path(tokenizer_path).parent_path());

@@ -61,8 +61,14 @@ TEST(Qwen3VlImageProcessor, SmartResizeSizes) {
   EXPECT_EQ(SmartResize(64, 96, 32, 65536, 100352), (std::pair<int64_t, int64_t>(224, 320)));
   // Rounding to the nearest multiple: 100 -> 96, 150 -> 160 (4.6875 -> 5).
   EXPECT_EQ(SmartResize(100, 150, 32, 1024, 1 << 20), (std::pair<int64_t, int64_t>(96, 160)));
-  EXPECT_THROW(SmartResize(9, 100, 32, 1024, 1 << 20), std::invalid_argument);
+  // No lower bound on a side beyond the pixel budget (9 rounds to 0, then the min-pixel branch scales
+  // up: beta = sqrt(1024 / 900), ceil(9.6 / 32) = 1 -> 32, ceil(106.7 / 32) = 4 -> 128).
+  EXPECT_EQ(SmartResize(9, 100, 32, 1024, 1 << 20), (std::pair<int64_t, int64_t>(32, 128)));
+  // Scaling down never takes a side below the factor: 20x3000 over 8192 pixels has beta 2.706,
+  // floor(0.23) = 0 -> clamped to 32, floor(34.6) = 34 -> 1088.
+  EXPECT_EQ(SmartResize(20, 3000, 32, 1024, 8192), (std::pair<int64_t, int64_t>(32, 1088)));
   EXPECT_THROW(SmartResize(10, 2100, 32, 1024, 1 << 30), std::invalid_argument);
+  EXPECT_THROW(SmartResize(0, 100, 32, 1024, 1 << 20), std::invalid_argument);
 }
 
 TEST(Qwen3VlImageProcessor, PatchLayoutAndNormalization) {
@@ -111,7 +117,7 @@ TEST(Qwen3VlVisionTower, MergeOrderAndRotaryTable) {
   EXPECT_EQ(coords[12][1].item<int64_t>(), 0);
 
   Qwen3VlVisionTower tower(Tiny());  // head_dim 16 -> 8 rotary angles: 4 row frequencies, 4 column.
-  auto angles = tower->RotaryAngles(4, 6);
+  auto angles = tower->RotaryAngles({{1, 4, 6}});
   ASSERT_EQ(angles.sizes(), (std::vector<int64_t>{24, 8}));
   for (int64_t k = 0; k < 4; ++k) {
     const double f = std::pow(10000.0, -2.0 * static_cast<double>(k) / 8.0);
@@ -174,8 +180,10 @@ TEST(Qwen3VlEncoder, InputsMasksAndPositions) {
   ASSERT_EQ(in.input_ids.sizes(), (std::vector<int64_t>{2, len1}));
   EXPECT_EQ(in.mask.sum(1)[0].item<int64_t>(), len0);
   EXPECT_EQ(in.mask.sum(1)[1].item<int64_t>(), len1);
-  EXPECT_EQ(in.image_offset, prefix);
-  EXPECT_EQ(in.image_tokens, 6);
+  EXPECT_EQ(in.image_mask.sum(1)[0].item<int64_t>(), 6);
+  EXPECT_TRUE(in.image_mask[1].slice(0, prefix, prefix + 6).all().item<bool>());
+  ASSERT_EQ(in.grids.size(), 2u);
+  EXPECT_EQ(in.grids[1].w, 6);
   EXPECT_EQ(in.input_ids[0][prefix].item<int64_t>(), 261);
   EXPECT_EQ(in.input_ids[0][prefix - 1].item<int64_t>(), 259);  // <|vision_start|>
   EXPECT_EQ(in.input_ids[0][prefix + 6].item<int64_t>(), 260);  // <|vision_end|>
@@ -190,8 +198,8 @@ TEST(Qwen3VlEncoder, InputsMasksAndPositions) {
   ASSERT_EQ(in.attention.sizes(), (std::vector<int64_t>{2, 1, len1, len1}));
   EXPECT_TRUE(in.attention[0][0][len0 - 1].slice(0, 0, len0).all().item<bool>());
   EXPECT_FALSE(in.attention[0][0][len0 - 1].slice(0, len0).any().item<bool>());
-  EXPECT_FALSE(in.attention[0][0][3][4].item<bool>());                      // Causal.
-  EXPECT_EQ(in.attention[0][0][len1 - 1].sum().item<int64_t>(), len0 + 1);  // Padded query: real keys + itself.
+  EXPECT_FALSE(in.attention[0][0][3][4].item<bool>());                  // Causal.
+  EXPECT_EQ(in.attention[0][0][len1 - 1].sum().item<int64_t>(), len0);  // Padded query: the real keys only.
 }
 
 TEST(Qwen3VlEncoder, BatchedEqualsOneByOneAndMaskMarksRealTokens) {

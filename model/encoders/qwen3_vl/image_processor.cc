@@ -9,9 +9,9 @@ namespace stwam {
 
 std::pair<int64_t, int64_t> SmartResize(int64_t height, int64_t width, int64_t factor, int64_t min_pixels,
                                         int64_t max_pixels) {
-  if (height < 10 || width < 10) {
+  if (height < 1 || width < 1) {
     throw std::invalid_argument("image height " + std::to_string(height) + " and width " + std::to_string(width) +
-                                " must both be >= 10");
+                                " must both be positive");
   }
   if (static_cast<double>(std::max(height, width)) / static_cast<double>(std::min(height, width)) > 200.0) {
     throw std::invalid_argument("image aspect ratio must be <= 200");
@@ -25,8 +25,8 @@ std::pair<int64_t, int64_t> SmartResize(int64_t height, int64_t width, int64_t f
   int64_t h_bar = round_by(h), w_bar = round_by(w);
   if (h_bar * w_bar > max_pixels) {
     const double beta = std::sqrt(h * w / static_cast<double>(max_pixels));
-    h_bar = floor_by(h / beta);
-    w_bar = floor_by(w / beta);
+    h_bar = std::max(factor, floor_by(h / beta));
+    w_bar = std::max(factor, floor_by(w / beta));
   } else if (h_bar * w_bar < min_pixels) {
     const double beta = std::sqrt(static_cast<double>(min_pixels) / (h * w));
     h_bar = ceil_by(h * beta);
@@ -67,6 +67,14 @@ Qwen3VlImages PreprocessQwen3VlImages(const torch::Tensor& images, const VlmConf
                      .permute({0, 1, 4, 7, 5, 8, 3, 2, 6, 9});
   out.pixel_values = patches.reshape({b, out.grid_t * out.grid_h * out.grid_w, c * tp * p * p}).contiguous();
   return out;
+}
+
+Qwen3VlImage PreprocessQwen3VlImage(const torch::Tensor& image, const VlmConfig& config) {
+  if (!image.defined() || image.dim() != 3 || image.size(0) != 3) {
+    throw std::invalid_argument("a Qwen3-VL image must be a floating-point [3, H, W] tensor");
+  }
+  auto batch = PreprocessQwen3VlImages(image.unsqueeze(0), config);
+  return {batch.pixel_values[0], Qwen3VlGrid{batch.grid_t, batch.grid_h, batch.grid_w}};
 }
 
 }  // namespace stwam

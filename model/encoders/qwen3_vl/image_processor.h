@@ -11,13 +11,15 @@
 #include <utility>
 
 #include "model/config.h"
+#include "model/encoders/qwen3_vl/vision_tower.h"
 
 namespace stwam {
 
 // Qwen2-VL's smart_resize: round each side to a multiple of `factor`; if the area exceeds
 // max_pixels (or falls below min_pixels) scale both sides by the same factor, rounding down (up) to
-// multiples of `factor`. Returns {height, width}. Throws std::invalid_argument for a side < 10 or an
-// aspect ratio > 200, as the reference does.
+// multiples of `factor`, a side never going below `factor` when rounding down. Returns {height,
+// width}. Throws std::invalid_argument for a non-positive side or an aspect ratio > 200, as the
+// reference does.
 std::pair<int64_t, int64_t> SmartResize(int64_t height, int64_t width, int64_t factor, int64_t min_pixels,
                                         int64_t max_pixels);
 
@@ -32,5 +34,12 @@ struct Qwen3VlImages {
 // Preprocesses a batch of images [B, 3, H, W] in [-1, 1] (any float dtype/device; all share H x W, so
 // all get the same grid). Throws std::invalid_argument for a wrong shape or size.
 Qwen3VlImages PreprocessQwen3VlImages(const torch::Tensor& images, const VlmConfig& config);
+
+// One image [3, H, W] in [-1, 1] as the vision tower takes it (Qwen3VlVisionTowerImpl::forward).
+struct Qwen3VlImage {
+  torch::Tensor pixel_values;  // [grid.Patches(), 3 * temporal_patch_size * patch_size^2] float32.
+  Qwen3VlGrid grid;
+};
+Qwen3VlImage PreprocessQwen3VlImage(const torch::Tensor& image, const VlmConfig& config);
 
 }  // namespace stwam

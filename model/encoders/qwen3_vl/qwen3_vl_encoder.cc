@@ -21,11 +21,32 @@ bool EndsWith(const std::string& s, const std::string& suffix) {
   return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
 }
 
-// The user turn opens with the image; the prompt follows it, then the assistant turn is opened
-// (Qwen3-VL's chat template for [{"type": "image"}, {"type": "text"}] with add_generation_prompt).
-constexpr const char* kPrefix = "<|im_start|>user\n<|vision_start|>";
-constexpr const char* kSuffixOpen = "<|vision_end|>";
-constexpr const char* kSuffixClose = "<|im_end|>\n<|im_start|>assistant\n";
+// Qwen3-VL's chat template for one user turn with add_generation_prompt and no system turn: texts as
+// they are, each image as <|vision_start|> <|image_pad|> x tokens <|vision_end|>.
+constexpr const char* kTurnOpen = "<|im_start|>user\n";
+constexpr const char* kImageOpen = "<|vision_start|>";
+constexpr const char* kImageClose = "<|vision_end|>";
+constexpr const char* kTurnClose = "<|im_end|>\n<|im_start|>assistant\n";
+
+// Appends one token to a row being built, with its (t, h, w) position.
+struct RowBuilder {
+  std::vector<int64_t> ids, t, h, w;
+  std::vector<bool> image;
+  int64_t next = 0;  // Position of the next text token.
+  void Text(const std::vector<int64_t>& tokens) {
+    for (int64_t id : tokens) {
+      Put(id, next, next, next, false);
+      ++next;
+    }
+  }
+  void Put(int64_t id, int64_t pt, int64_t ph, int64_t pw, bool is_image) {
+    ids.push_back(id);
+    t.push_back(pt);
+    h.push_back(ph);
+    w.push_back(pw);
+    image.push_back(is_image);
+  }
+};
 
 }  // namespace
 
@@ -116,81 +137,122 @@ Qwen3VlEncoder::Qwen3VlEncoder(Qwen3VlModel model, BpeTokenizer tokenizer)
   }
   image_pad_ = tokenizer_.TokenId("<|image_pad|>");
   pad_ = std::max<int64_t>(tokenizer_.TokenId("<|endoftext|>"), 0);
-  prefix_ = tokenizer_.Encode(kPrefix);
+}
+
+Qwen3VlInputs Qwen3VlEncoder::BuildInputs(const std::vector<std::vector<Qwen3VlSegment>>& turns) const {
+  if (turns.empty()) throw std::invalid_argument("Qwen3-VL BuildInputs: no turns");
+  const int64_t m = model_->config().spatial_merge_size;
+  Qwen3VlInputs in;
+  std::vector<RowBuilder> rows(turns.size());
+  for (size_t i = 0; i < turns.size(); ++i) {
+    RowBuilder& row = rows[i];
+    std::string text = kTurnOpen;  // Text since the last image, tokenised at the next image or the end.
+    for (const auto& seg : turns[i]) {
+      if (seg.grid.h <= 0) {
+        text += seg.text;
+        continue;
+      }
+      const auto& g = seg.grid;
+      if (g.t != 1 || g.w <= 0 || g.h % m != 0 || g.w % m != 0) {
+        throw std::invalid_argument("Qwen3-VL BuildInputs: an image grid must be 1 x h x w with h, w multiples of " +
+                                    std::to_string(m));
+      }
+      row.Text(tokenizer_.Encode(text + kImageOpen));
+      // Image tokens: t fixed, (h, w) over the merged grid, all offset by the text before them.
+      const int64_t p = row.next, gh = g.h / m, gw = g.w / m;
+      for (int64_t r = 0; r < gh; ++r)
+        for (int64_t c = 0; c < gw; ++c) row.Put(image_pad_, p, p + r, p + c, true);
+      row.next = p + std::max(gh, gw);  // One past the largest image position.
+      in.grids.push_back(g);
+      text = kImageClose;
+    }
+    row.Text(tokenizer_.Encode(text + kTurnClose));
+  }
+  int64_t len = 0;
+  for (const auto& row : rows) len = std::max(len, static_cast<int64_t>(row.ids.size()));
+  const int64_t b = static_cast<int64_t>(turns.size());
+  in.input_ids = torch::full({b, len}, pad_, torch::kInt64);
+  in.mask = torch::zeros({b, len}, torch::kBool);
+  in.image_mask = torch::zeros({b, len}, torch::kBool);
+  in.position_ids = torch::ones({3, b, len}, torch::kInt64);
+  auto ids = in.input_ids.accessor<int64_t, 2>();
+  auto mask = in.mask.accessor<bool, 2>();
+  auto image = in.image_mask.accessor<bool, 2>();
+  auto pos = in.position_ids.accessor<int64_t, 3>();
+  for (int64_t i = 0; i < b; ++i) {
+    const RowBuilder& row = rows[static_cast<size_t>(i)];
+    for (size_t k = 0; k < row.ids.size(); ++k) {
+      const int64_t j = static_cast<int64_t>(k);
+      ids[i][j] = row.ids[k];
+      mask[i][j] = true;
+      image[i][j] = row.image[k];
+      pos[0][i][j] = row.t[k];
+      pos[1][i][j] = row.h[k];
+      pos[2][i][j] = row.w[k];
+    }
+  }
+  // Causal over real keys, as the reference's mask (a padded query row sees no key there).
+  auto causal = torch::ones({len, len}, torch::kBool).tril();
+  in.attention = (causal.unsqueeze(0) & in.mask.unsqueeze(1)).unsqueeze(1);
+  return in;
 }
 
 Qwen3VlInputs Qwen3VlEncoder::BuildInputs(const std::vector<std::string>& prompts, int64_t grid_h,
                                           int64_t grid_w) const {
-  const int64_t m = model_->config().spatial_merge_size;
-  const int64_t gh = grid_h / m, gw = grid_w / m, n_image = gh * gw;
-  const int64_t b = static_cast<int64_t>(prompts.size());
-  const int64_t p = static_cast<int64_t>(prefix_.size());
-  std::vector<std::vector<int64_t>> suffixes;
-  int64_t max_len = 0;
-  for (const auto& prompt : prompts) {
-    suffixes.push_back(tokenizer_.Encode(std::string(kSuffixOpen) + prompt + kSuffixClose));
-    max_len = std::max(max_len, p + n_image + static_cast<int64_t>(suffixes.back().size()));
-  }
-  Qwen3VlInputs in;
-  in.image_offset = p;
-  in.image_tokens = n_image;
-  in.input_ids = torch::full({b, max_len}, pad_, torch::kInt64);
-  in.mask = torch::zeros({b, max_len}, torch::kBool);
-  in.position_ids = torch::ones({3, b, max_len}, torch::kInt64);
-  auto ids = in.input_ids.accessor<int64_t, 2>();
-  auto mask = in.mask.accessor<bool, 2>();
-  auto pos = in.position_ids.accessor<int64_t, 3>();
-  for (int64_t i = 0; i < b; ++i) {
-    int64_t t = 0;
-    auto put = [&](int64_t id, int64_t pt, int64_t ph, int64_t pw) {
-      ids[i][t] = id;
-      mask[i][t] = true;
-      pos[0][i][t] = pt;
-      pos[1][i][t] = ph;
-      pos[2][i][t] = pw;
-      ++t;
-    };
-    for (int64_t k = 0; k < p; ++k) put(prefix_[static_cast<size_t>(k)], k, k, k);
-    // Image tokens: t fixed, (h, w) over the merged grid, all offset by the text before them.
-    for (int64_t r = 0; r < gh; ++r)
-      for (int64_t c = 0; c < gw; ++c) put(image_pad_, p, p + r, p + c);
-    const int64_t next = p + std::max(gh, gw);  // One past the largest image position.
-    const auto& suffix = suffixes[static_cast<size_t>(i)];
-    for (size_t k = 0; k < suffix.size(); ++k) {
-      const int64_t q = next + static_cast<int64_t>(k);
-      put(suffix[k], q, q, q);
-    }
-  }
-  auto causal = torch::ones({max_len, max_len}, torch::kBool).tril();
-  auto eye = torch::eye(max_len, torch::kBool);
-  in.attention = (causal.unsqueeze(0) & in.mask.unsqueeze(1)) | eye.unsqueeze(0);
-  in.attention = in.attention.unsqueeze(1);
-  return in;
+  std::vector<std::vector<Qwen3VlSegment>> turns;
+  for (const auto& prompt : prompts) turns.push_back({{"", {1, grid_h, grid_w}}, {prompt, {1, 0, 0}}});
+  return BuildInputs(turns);
 }
 
-VisionLanguageOutput Qwen3VlEncoder::Encode(const torch::Tensor& images, const std::vector<std::string>& prompts) {
-  if (!images.defined() || images.dim() != 4 || images.size(1) != 3) {
-    throw std::invalid_argument("Qwen3-VL Encode: images must be [B, 3, H, W]");
-  }
-  if (static_cast<int64_t>(prompts.size()) != images.size(0)) {
-    throw std::invalid_argument("Qwen3-VL Encode: " + std::to_string(prompts.size()) + " prompts for " +
-                                std::to_string(images.size(0)) + " images");
-  }
+Qwen3VlTrace Qwen3VlEncoder::Forward(const Qwen3VlInputs& inputs, const torch::Tensor& pixel_values, bool trace) {
   torch::NoGradGuard no_grad;
   const auto& w = model_->language_model->embed_tokens->weight;
-  auto pixels = PreprocessQwen3VlImages(images.to(w.device()), model_->config());
-  auto inputs = BuildInputs(prompts, pixels.grid_h, pixels.grid_w);
-  auto vision = model_->visual->forward(pixels.pixel_values, pixels.grid_t, pixels.grid_h, pixels.grid_w);
-  if (vision.embeds.size(1) != inputs.image_tokens) {
-    throw std::runtime_error("Qwen3-VL: the vision tower produced " + std::to_string(vision.embeds.size(1)) +
-                             " tokens for " + std::to_string(inputs.image_tokens) + " image placeholders");
-  }
+  Qwen3VlTrace out;
   auto embeds = model_->language_model->embed_tokens(inputs.input_ids.to(w.device()));
-  embeds.slice(1, inputs.image_offset, inputs.image_offset + inputs.image_tokens).copy_(vision.embeds);
+  const auto image_mask = inputs.image_mask.to(w.device());
+  if (!inputs.grids.empty()) {
+    out.vision = model_->visual->forward(pixel_values, inputs.grids, trace);
+    const int64_t slots = inputs.image_mask.sum().item<int64_t>();
+    if (out.vision.embeds.size(0) != slots) {
+      throw std::runtime_error("Qwen3-VL: the vision tower produced " + std::to_string(out.vision.embeds.size(0)) +
+                               " tokens for " + std::to_string(slots) + " image placeholders");
+    }
+    // masked_scatter: image embeds fill the placeholder rows in row-major order.
+    auto rows = image_mask.flatten().nonzero().squeeze(1);
+    embeds = embeds.reshape({-1, embeds.size(-1)}).index_copy(0, rows, out.vision.embeds).view(embeds.sizes());
+  }
+  out.inputs_embeds = embeds;
+  out.text = model_->language_model->forward(embeds, inputs.position_ids, inputs.attention, out.vision.deepstack,
+                                             image_mask, trace);
+  return out;
+}
+
+VisionLanguageOutput Qwen3VlEncoder::EncodeTurns(const std::vector<VisionLanguageTurn>& turns) {
+  torch::NoGradGuard no_grad;
+  const auto device = model_->language_model->embed_tokens->weight.device();
+  std::vector<std::vector<Qwen3VlSegment>> segments(turns.size());
+  std::vector<torch::Tensor> pixels;
+  for (size_t i = 0; i < turns.size(); ++i) {
+    for (size_t k = 0; k < turns[i].size(); ++k) {
+      const auto& part = turns[i][k];
+      if (!part.image.defined()) {
+        segments[i].push_back({part.text, {1, 0, 0}});
+        continue;
+      }
+      if (part.image.dim() != 3 || part.image.size(0) != 3 || !part.image.is_floating_point()) {
+        throw std::invalid_argument("Qwen3-VL Encode: turn " + std::to_string(i) + " part " + std::to_string(k) +
+                                    ": an image must be a floating-point [3, H, W] tensor");
+      }
+      auto image = PreprocessQwen3VlImage(part.image.to(device), model_->config());
+      segments[i].push_back({"", image.grid});
+      pixels.push_back(image.pixel_values);
+    }
+  }
+  auto inputs = BuildInputs(segments);
+  auto trace = Forward(inputs, pixels.empty() ? torch::Tensor() : torch::cat(pixels, 0));
   VisionLanguageOutput out;
-  out.hidden = model_->language_model->forward(embeds, inputs.position_ids, inputs.attention, vision.deepstack,
-                                               inputs.image_offset);
-  out.mask = inputs.mask.to(w.device());
+  out.hidden = model_->config().hidden_state == "final_norm" ? trace.text.last_hidden_state : trace.text.prenorm;
+  out.mask = inputs.mask.to(device);
   return out;
 }
 

@@ -69,16 +69,35 @@ class Qwen3VlTextLayerImpl : public torch::nn::Module {
 };
 TORCH_MODULE(Qwen3VlTextLayer);
 
+#if TORCH_VERSION_MAJOR >= 2
+// The dtype's finfo.min, which the reference adds at hidden keys.
+double Lowest(const torch::Tensor& t) {
+  switch (t.scalar_type()) {
+    case torch::kFloat64:
+      return std::numeric_limits<double>::lowest();
+    case torch::kBFloat16:
+      return static_cast<double>(std::numeric_limits<c10::BFloat16>::lowest());
+    case torch::kHalf:
+      return static_cast<double>(std::numeric_limits<c10::Half>::lowest());
+    default:
+      return std::numeric_limits<float>::lowest();
+  }
+}
+#endif
+
 }  // namespace
 
 torch::Tensor Qwen3VlAttend(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v,
                             const torch::Tensor& mask) {
 #if TORCH_VERSION_MAJOR >= 2
-  return at::scaled_dot_product_attention(q, k, v, mask.defined() ? c10::optional<at::Tensor>(mask) : c10::nullopt);
+  c10::optional<at::Tensor> additive;
+  if (mask.defined()) additive = torch::zeros(mask.sizes(), q.options()).masked_fill(mask.logical_not(), Lowest(q));
+  return at::scaled_dot_product_attention(q, k, v, additive);
 #else
   const double scale = 1.0 / std::sqrt(static_cast<double>(q.size(-1)));
   auto scores = torch::matmul(q, k.transpose(-2, -1)).to(torch::kFloat32) * scale;
-  if (mask.defined()) scores = scores.masked_fill(mask.logical_not(), -std::numeric_limits<float>::infinity());
+  // lowest + score rounds to lowest in float32, so filling equals the reference's addition.
+  if (mask.defined()) scores = scores.masked_fill(mask.logical_not(), std::numeric_limits<float>::lowest());
   return torch::matmul(torch::softmax(scores, -1).to(v.scalar_type()), v);
 #endif
 }
@@ -117,24 +136,32 @@ Qwen3VlTextDecoderImpl::Qwen3VlTextDecoderImpl(const VlmConfig& config) : config
   norm = register_module("norm", Qwen3RmsNorm(config.hidden_dim, config.eps));
 }
 
-torch::Tensor Qwen3VlTextDecoderImpl::forward(const torch::Tensor& embeds, const torch::Tensor& position_ids,
-                                              const torch::Tensor& mask, const std::vector<torch::Tensor>& deepstack,
-                                              int64_t image_offset) {
+Qwen3VlTextOutput Qwen3VlTextDecoderImpl::forward(const torch::Tensor& embeds, const torch::Tensor& position_ids,
+                                                  const torch::Tensor& mask,
+                                                  const std::vector<torch::Tensor>& deepstack,
+                                                  const torch::Tensor& image_mask, bool trace) {
   auto angles = InterleavedMropeAngles(position_ids.to(embeds.device()), config_.head_dim, config_.rope_theta,
                                        config_.mrope_section);
   auto emb = torch::cat({angles, angles}, -1).unsqueeze(1);  // [B, 1, L, head_dim]
   auto cos = emb.cos().to(embeds.scalar_type()), sin = emb.sin().to(embeds.scalar_type());
   auto m = mask.to(embeds.device());
+  TORCH_CHECK(deepstack.empty() || image_mask.defined(), "Qwen3-VL text decoder: DeepStack features need image_mask");
+  auto rows = deepstack.empty() ? torch::Tensor() : image_mask.to(embeds.device()).flatten().nonzero().squeeze(1);
+  Qwen3VlTextOutput out;
   auto h = embeds;
   for (size_t i = 0; i < layers->size(); ++i) {
     h = layers[i]->as<Qwen3VlTextLayerImpl>()->forward(h, cos, sin, m);
+    if (trace) out.layer_outputs.push_back(h);
     if (i < deepstack.size()) {
-      const int64_t n = deepstack[i].size(1);
-      h = h.clone();
-      h.slice(1, image_offset, image_offset + n).add_(deepstack[i].to(h.scalar_type()));
+      TORCH_CHECK(deepstack[i].size(0) == rows.size(0), "Qwen3-VL text decoder: ", deepstack[i].size(0),
+                  " DeepStack rows for ", rows.size(0), " image tokens");
+      auto flat = h.reshape({-1, h.size(-1)}).index_add(0, rows, deepstack[i].to(h.scalar_type()));
+      h = flat.view(h.sizes());
     }
   }
-  return norm(h);
+  out.prenorm = h;
+  out.last_hidden_state = norm(h);
+  return out;
 }
 
 }  // namespace stwam

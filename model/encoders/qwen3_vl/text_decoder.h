@@ -14,8 +14,9 @@
 namespace stwam {
 
 // Scaled dot-product attention over [B, H, L, d] tensors. `mask` is undefined (everything visible) or
-// bool, broadcastable to [B, H, Lq, Lk], true = may attend; every query must see at least one key.
-// Softmax in float32. Uses SDPA on LibTorch >= 2.
+// bool, broadcastable to [B, H, Lq, Lk], true = may attend. Hidden keys get the dtype's lowest value
+// added, as the reference's additive mask does, so a query that sees no key (a padded slot) averages
+// all values instead of producing NaN. Softmax in float32. Uses SDPA on LibTorch >= 2.
 torch::Tensor Qwen3VlAttend(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v,
                             const torch::Tensor& mask);
 
@@ -37,16 +38,24 @@ TORCH_MODULE(Qwen3RmsNorm);
 torch::Tensor InterleavedMropeAngles(const torch::Tensor& position_ids, int64_t head_dim, double theta,
                                      const std::vector<int>& section);
 
+// Hidden states of one decoder pass, in the weights' dtype.
+struct Qwen3VlTextOutput {
+  torch::Tensor last_hidden_state;  // [B, L, hidden] after the final RMSNorm.
+  torch::Tensor prenorm;            // [B, L, hidden] the last layer's output (the final norm's input).
+  // Only when traced: each layer's output before its DeepStack feature is added.
+  std::vector<torch::Tensor> layer_outputs;
+};
+
 class Qwen3VlTextDecoderImpl : public torch::nn::Module {
  public:
   explicit Qwen3VlTextDecoderImpl(const VlmConfig& config);
 
-  // embeds [B, L, hidden], position_ids [3, B, L] int64, mask [B, 1, L, L] bool (true = may attend),
-  // deepstack: one [B, image_tokens, hidden] tensor per injected layer, added to positions
-  // [image_offset, image_offset + image_tokens) after decoder layer i. Returns the final-norm hidden
-  // states [B, L, hidden] in the weights' dtype.
-  torch::Tensor forward(const torch::Tensor& embeds, const torch::Tensor& position_ids, const torch::Tensor& mask,
-                        const std::vector<torch::Tensor>& deepstack = {}, int64_t image_offset = 0);
+  // embeds [B, L, hidden], position_ids [3, B, L] int64, mask [B, 1, L, L] bool (true = may attend).
+  // deepstack: one [image_tokens, hidden] tensor per injected layer, added after decoder layer i to
+  // the rows where image_mask [B, L] (bool) is true, in row-major order over (batch, position).
+  Qwen3VlTextOutput forward(const torch::Tensor& embeds, const torch::Tensor& position_ids, const torch::Tensor& mask,
+                            const std::vector<torch::Tensor>& deepstack = {},
+                            const torch::Tensor& image_mask = torch::Tensor(), bool trace = false);
 
   torch::nn::Embedding embed_tokens{nullptr};
   torch::nn::ModuleList layers{nullptr};

@@ -1,6 +1,8 @@
 #include "model/encoders/qwen3_vl/vision_tower.h"
 
+#include <algorithm>
 #include <cmath>
+#include <numeric>
 
 #include "model/encoders/qwen3_vl/text_decoder.h"
 
@@ -24,9 +26,8 @@ class PatchMergerImpl : public torch::nn::Module {
     linear_fc1 = register_module("linear_fc1", torch::nn::Linear(grouped_, grouped_));
     linear_fc2 = register_module("linear_fc2", torch::nn::Linear(grouped_, c.hidden_dim));
   }
-  torch::Tensor forward(const torch::Tensor& x) {  // [B, N, dim] -> [B, N / merge^2, hidden]
-    const int64_t b = x.size(0);
-    auto y = postshuffle_ ? norm(x.reshape({b, -1, grouped_})) : norm(x).reshape({b, -1, grouped_});
+  torch::Tensor forward(const torch::Tensor& x) {  // [N, dim] -> [N / merge^2, hidden]
+    auto y = postshuffle_ ? norm(x.reshape({-1, grouped_})) : norm(x).reshape({-1, grouped_});
     return linear_fc2(torch::gelu(linear_fc1(y)));
   }
   torch::nn::LayerNorm norm{nullptr};
@@ -51,16 +52,17 @@ class VisionBlockImpl : public torch::nn::Module {
     linear_fc2 = mlp->register_module("linear_fc2", torch::nn::Linear(c.vision_ffn_dim, dim_));
   }
 
-  // x [B, N, dim]; cos/sin [N, head_dim] float32.
-  torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& cos, const torch::Tensor& sin) {
-    const int64_t b = x.size(0), n = x.size(1), hd = dim_ / heads_;
-    auto qkv_out = qkv(norm1(x)).view({b, n, 3, heads_, hd}).permute({2, 0, 3, 1, 4});  // [3, B, H, N, hd]
+  // x [N, dim], the images packed; cos/sin [N, head_dim] float32; `lengths` = patches per image.
+  torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& cos, const torch::Tensor& sin,
+                        const std::vector<int64_t>& lengths) {
+    const int64_t n = x.size(0), hd = dim_ / heads_;
+    auto qkv_out = qkv(norm1(x)).view({n, 3, heads_, hd}).permute({1, 2, 0, 3});  // [3, H, N, hd]
     auto q = qkv_out[0], k = qkv_out[1], v = qkv_out[2];
     // Rotary in float32, as the reference does for the vision tower.
     auto qf = q.to(torch::kFloat32), kf = k.to(torch::kFloat32);
     q = (qf * cos + RotateHalf(qf) * sin).to(x.scalar_type());
     k = (kf * cos + RotateHalf(kf) * sin).to(x.scalar_type());
-    auto a = Qwen3VlAttend(q, k, v, torch::Tensor()).transpose(1, 2).reshape({b, n, dim_});
+    auto a = AttendPerImage(q, k, v, lengths).transpose(0, 1).reshape({n, dim_});
     auto y = x + proj(a);
     return y + linear_fc2(torch::gelu(linear_fc1(norm2(y)), "tanh"));
   }
@@ -69,6 +71,23 @@ class VisionBlockImpl : public torch::nn::Module {
   torch::nn::Linear qkv{nullptr}, proj{nullptr}, linear_fc1{nullptr}, linear_fc2{nullptr};
 
  private:
+  // q, k, v [H, N, hd] -> [H, N, hd], each image's patches attending only to each other. Images of
+  // one size go through one batched call.
+  static torch::Tensor AttendPerImage(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v,
+                                      const std::vector<int64_t>& lengths) {
+    const bool uniform = std::all_of(lengths.begin(), lengths.end(), [&](int64_t l) { return l == lengths[0]; });
+    if (uniform) {
+      const int64_t count = static_cast<int64_t>(lengths.size()), h = q.size(0), hd = q.size(2);
+      auto split = [&](const torch::Tensor& t) { return t.view({h, count, lengths[0], hd}).transpose(0, 1); };
+      auto a = Qwen3VlAttend(split(q), split(k), split(v), torch::Tensor());  // [count, H, len, hd]
+      return a.transpose(0, 1).reshape({h, -1, hd});
+    }
+    auto qs = q.split_with_sizes(lengths, 1), ks = k.split_with_sizes(lengths, 1), vs = v.split_with_sizes(lengths, 1);
+    std::vector<torch::Tensor> parts;
+    for (size_t i = 0; i < lengths.size(); ++i) parts.push_back(Qwen3VlAttend(qs[i], ks[i], vs[i], torch::Tensor()));
+    return torch::cat(parts, 1);
+  }
+
   int64_t heads_, dim_;
 };
 TORCH_MODULE(VisionBlock);
@@ -123,44 +142,63 @@ Qwen3VlVisionTowerImpl::Qwen3VlVisionTowerImpl(const VlmConfig& config) : config
   }
 }
 
-torch::Tensor Qwen3VlVisionTowerImpl::RotaryAngles(int64_t grid_h, int64_t grid_w) const {
+torch::Tensor Qwen3VlVisionTowerImpl::RotaryAngles(const std::vector<Qwen3VlGrid>& grids) const {
   const int64_t dim = config_.vision_dim / config_.vision_heads / 2;  // Rotary width per axis pair.
   auto inv_freq =
       1.0 / torch::pow(10000.0, torch::arange(0, dim, 2, torch::kInt64).to(torch::kFloat32) / static_cast<double>(dim));
-  auto coords = MergeOrderCoordinates(grid_h, grid_w, config_.spatial_merge_size).to(torch::kFloat32);
-  auto rows = coords.select(1, 0).unsqueeze(1) * inv_freq, cols = coords.select(1, 1).unsqueeze(1) * inv_freq;
-  return torch::cat({rows, cols}, 1);
+  std::vector<torch::Tensor> parts;
+  for (const auto& g : grids) {
+    auto coords = MergeOrderCoordinates(g.h, g.w, config_.spatial_merge_size).to(torch::kFloat32);
+    auto rows = coords.select(1, 0).unsqueeze(1) * inv_freq, cols = coords.select(1, 1).unsqueeze(1) * inv_freq;
+    parts.push_back(torch::cat({rows, cols}, 1).repeat({g.t, 1}));
+  }
+  return torch::cat(parts, 0);
 }
 
-Qwen3VlVisionOutput Qwen3VlVisionTowerImpl::forward(const torch::Tensor& pixel_values, int64_t grid_t, int64_t grid_h,
-                                                    int64_t grid_w) {
+torch::Tensor Qwen3VlVisionTowerImpl::PositionEmbeddings(const std::vector<Qwen3VlGrid>& grids) {
+  const auto& table = pos_embed->weight;
+  const int64_t side = static_cast<int64_t>(std::lround(std::sqrt(config_.num_position_embeddings)));
+  const int64_t m = config_.spatial_merge_size;
+  std::vector<torch::Tensor> parts;
+  for (const auto& g : grids) {
+    auto [idx, w] = PositionInterpolation(g.h, g.w, side);
+    auto corners = table.index_select(0, idx.flatten().to(table.device())).view({4, g.h * g.w, -1}) *
+                   w.to(table.device(), table.scalar_type()).unsqueeze(-1);
+    // Summed corner by corner in the reference's order.
+    auto pos = corners[0] + corners[1] + corners[2] + corners[3];
+    // Row-major patch order -> merge-block order, repeated over frames.
+    pos = pos.view({g.h / m, m, g.w / m, m, -1}).permute({0, 2, 1, 3, 4}).reshape({g.h * g.w, -1});
+    parts.push_back(pos.repeat({g.t, 1}));
+  }
+  return torch::cat(parts, 0);
+}
+
+Qwen3VlVisionOutput Qwen3VlVisionTowerImpl::forward(const torch::Tensor& pixel_values,
+                                                    const std::vector<Qwen3VlGrid>& grids, bool trace) {
   const auto device = proj->weight.device();
   const auto dtype = proj->weight.scalar_type();
-  const int64_t b = pixel_values.size(0), n = grid_t * grid_h * grid_w, m = config_.spatial_merge_size;
-  TORCH_CHECK(pixel_values.dim() == 3 && pixel_values.size(1) == n && pixel_values.size(2) == proj->weight[0].numel(),
-              "Qwen3-VL vision tower: pixel_values must be [B, ", n, ", ", proj->weight[0].numel(), "]");
+  std::vector<int64_t> lengths;
+  for (const auto& g : grids) lengths.push_back(g.Patches());
+  const int64_t n = std::accumulate(lengths.begin(), lengths.end(), int64_t{0});
+  TORCH_CHECK(!grids.empty() && pixel_values.dim() == 2 && pixel_values.size(0) == n &&
+                  pixel_values.size(1) == proj->weight[0].numel(),
+              "Qwen3-VL vision tower: pixel_values must be [", n, ", ", proj->weight[0].numel(), "] for the grids");
   // The Conv3d with stride = kernel over one patch is a matrix product with the flattened kernel.
-  auto x = torch::addmm(proj->bias, pixel_values.to(device, dtype).reshape({b * n, -1}), proj->weight.flatten(1).t())
-               .view({b, n, -1});
+  auto x = torch::addmm(proj->bias, pixel_values.to(device, dtype), proj->weight.flatten(1).t());
+  auto pos = PositionEmbeddings(grids);
+  Qwen3VlVisionOutput out;
+  if (trace) {
+    out.patch_embeds = x;
+    out.pos_embeds = pos;
+  }
+  x = x + pos;
 
-  const int64_t side = static_cast<int64_t>(std::lround(std::sqrt(config_.num_position_embeddings)));
-  auto [idx, w] = PositionInterpolation(grid_h, grid_w, side);
-  auto table = pos_embed->weight;
-  auto pos = (table.index_select(0, idx.flatten().to(device)).view({4, grid_h * grid_w, -1}) *
-              w.to(device, dtype).unsqueeze(-1))
-                 .sum(0);
-  // Row-major patch order -> merge-block order, repeated over frames.
-  pos = pos.view({grid_h / m, m, grid_w / m, m, -1}).permute({0, 2, 1, 3, 4}).reshape({grid_h * grid_w, -1});
-  pos = pos.repeat({grid_t, 1});
-  x = x + pos.unsqueeze(0);
-
-  auto angles = RotaryAngles(grid_h, grid_w).repeat({grid_t, 1}).to(device);
+  auto angles = RotaryAngles(grids).to(device);
   auto emb = torch::cat({angles, angles}, -1);
   auto cos = emb.cos(), sin = emb.sin();
-
-  Qwen3VlVisionOutput out;
   for (size_t i = 0; i < blocks->size(); ++i) {
-    x = blocks[i]->as<VisionBlockImpl>()->forward(x, cos, sin);
+    x = blocks[i]->as<VisionBlockImpl>()->forward(x, cos, sin, lengths);
+    if (trace) out.block_outputs.push_back(x);
     for (size_t d = 0; d < config_.deepstack_layers.size(); ++d) {
       if (config_.deepstack_layers[d] == static_cast<int>(i)) {
         out.deepstack.push_back(deepstack_merger_list[d]->as<PatchMergerImpl>()->forward(x));
