@@ -5,6 +5,7 @@
 #include <gtest/gtest.h>
 
 #include <filesystem>
+#include <fstream>
 #include <iostream>
 #include <nlohmann/json.hpp>
 #include <string>
@@ -16,6 +17,8 @@
 #include "model/encoders/qwen3_vl/qwen3_vl_encoder.h"
 #include "model/encoders/qwen3_vl/text_decoder.h"
 #include "model/io/safetensors.h"
+#include "model/policy.h"
+#include "model/stwam_model.h"
 #include "test_util.h"
 
 namespace stwam {
@@ -366,6 +369,88 @@ TEST_F(ParityQwen3Vl, HiddenStateOptionPicksPrenormOrFinalNorm) {
     auto got = Real(out.hidden, mask);
     EXPECT_LT((got - near).norm().item<double>() * 5, (got - far).norm().item<double>()) << which;
   }
+}
+
+// A user points a model directory at a downloaded Qwen3-VL folder: the architecture, pixel bounds,
+// weights and tokenizer all come from there, and Save leaves the folder alone.
+TEST_F(ParityQwen3Vl, ModelDirectoryReadsAHuggingFaceFolder) {
+  namespace fs = std::filesystem;
+  const auto& f = Fixture::Get();
+  const std::string root = testing::MakeTempDir("qwen3vl_hf_dir");
+  const fs::path hf = fs::path(root) / "Qwen3-VL";
+  fs::create_directories(hf);
+  for (const auto& entry : fs::directory_iterator(FixtureDir())) {
+    const auto name = entry.path().filename().string();
+    if (name.rfind("model", 0) == 0 || name.find("config.json") != std::string::npos) {
+      fs::copy_file(entry.path(), hf / name);
+    }
+  }
+  std::ofstream(hf / "tokenizer.json") << ByteLevelTestTokenizerJson();
+  ModelConfig c = PresetConfig("tiny");
+  c.cair.enabled = true;
+  c.cair.vlm_dim = c.vlm.hidden_dim = f.config.hidden_dim;
+  const std::string dir = root + "/model";
+  StwamModel::Random(c, 3)->Save(dir);
+  c.vlm.hf_dir = "../Qwen3-VL";  // Relative to the model directory.
+  c.vlm.min_pixels = 0;          // From preprocessor_config.json.
+  c.vlm.max_pixels = 100352;     // ST-WAM's processor_max_pixels override.
+  c.vlm.hidden_state = "final_norm";
+  SaveConfigFile(c, dir + "/config.json");
+  fs::remove(dir + "/" + PresetConfig("tiny").vlm.weights);
+  fs::remove(dir + "/" + PresetConfig("tiny").vlm.tokenizer);
+
+  auto model = StwamModel::Load(dir);
+  ASSERT_TRUE(model->vlm);
+  const auto& v = model->config().vlm;
+  EXPECT_EQ(v.num_layers, f.config.num_layers);
+  EXPECT_EQ(v.vision_dim, f.config.vision_dim);
+  EXPECT_EQ(v.deepstack_layers, f.config.deepstack_layers);
+  EXPECT_EQ(v.min_pixels, ReadHfQwen3VlConfig(FixtureDir()).min_pixels);
+  EXPECT_EQ(v.max_pixels, c.vlm.max_pixels);  // Set explicitly, so kept.
+  EXPECT_EQ(v.hidden_state, "final_norm");
+  for (const auto& [k, t] : StateDict(*f.model)) EXPECT_TRUE(torch::equal(t, StateDict(*model->vlm).at(k))) << k;
+  Qwen3VlEncoder enc(model->vlm, *model->vlm_tokenizer);
+  Scenario s("single");
+  auto exact = enc.Forward(s.inputs(), s.Io("pixel_values"));
+  EXPECT_TRUE(Near("hf_dir model last_hidden_state", Real(exact.text.last_hidden_state, s.Mask()),
+                   Real(s.Io("last_hidden_state"), s.Mask())));
+  model->Save(dir);
+  EXPECT_FALSE(fs::exists(dir + "/" + PresetConfig("tiny").vlm.weights));
+  EXPECT_TRUE(fs::exists(hf / "model-00001-of-00002.safetensors"));
+  fs::remove_all(root);
+}
+
+TEST_F(ParityQwen3Vl, HuggingFaceConfigErrorsNameTheField) {
+  namespace fs = std::filesystem;
+  const std::string dir = testing::MakeTempDir("qwen3vl_hf_bad");
+  auto config = nlohmann::json::parse(std::ifstream(FixtureDir() + "/config.json"));
+  fs::copy_file(FixtureDir() + "/preprocessor_config.json", dir + "/preprocessor_config.json");
+  auto expect_error = [&](const nlohmann::json& j, const std::string& needle) {
+    std::ofstream(dir + "/config.json", std::ios::trunc) << j.dump();
+    try {
+      ReadHfQwen3VlConfig(dir);
+      ADD_FAILURE() << "expected an error naming " << needle;
+    } catch (const std::invalid_argument& e) {
+      EXPECT_NE(std::string(e.what()).find(needle), std::string::npos) << e.what();
+    }
+  };
+  auto bad = config;
+  bad["text_config"].erase("num_hidden_layers");
+  expect_error(bad, "num_hidden_layers");
+  bad = config;
+  bad["text_config"]["rope_scaling"]["mrope_interleaved"] = false;
+  expect_error(bad, "mrope_interleaved");
+  bad = config;
+  bad["vision_config"]["out_hidden_size"] = 65;
+  expect_error(bad, "out_hidden_size");
+  // transformers 5 writes rope_parameters instead of rope_theta + rope_scaling.
+  auto v5 = config;
+  v5["text_config"]["rope_parameters"] = v5["text_config"]["rope_scaling"];
+  v5["text_config"]["rope_parameters"]["rope_theta"] = 1234.0;
+  v5["text_config"].erase("rope_scaling");
+  std::ofstream(dir + "/config.json", std::ios::trunc) << v5.dump();
+  EXPECT_DOUBLE_EQ(ReadHfQwen3VlConfig(dir).rope_theta, 1234.0);
+  fs::remove_all(dir);
 }
 
 }  // namespace
