@@ -3,7 +3,8 @@ include(GoogleTest)
 # One test binary per part keeps link time low and lets ctest run parts in parallel.
 # Tests that read ../shared fixtures carry the `parity` label; the rest are `unit`.
 file(GLOB STWAM_MODEL_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/model/*_test.cc)
-add_executable(stwam_model_tests ${STWAM_MODEL_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/test_util.cc)
+add_executable(stwam_model_tests ${STWAM_MODEL_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/test_util.cc
+               ${CMAKE_CURRENT_SOURCE_DIR}/fixture_config.cc)
 target_link_libraries(stwam_model_tests PRIVATE stwam_model GTest::gtest GTest::gtest_main)
 target_include_directories(stwam_model_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_precompile_headers(stwam_model_tests REUSE_FROM stwam_model)

@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <filesystem>
 #include <string>
 
 #include "model/io/safetensors.h"
@@ -31,4 +32,13 @@ std::string MakeTempDir(const std::string& tag);
   do {                                                                                                       \
     if (::stwam::testing::ParityDir().empty())                                                               \
       GTEST_SKIP() << "parity fixtures not found (set STWAM_PARITY_DIR or place ../shared/fixtures/parity)"; \
+  } while (0)
+
+// Skips the current test when the fixture set lacks `file` (a set generated at other sizes may hold
+// only some of the files).
+#define STWAM_REQUIRE_FIXTURE(file)                                                               \
+  do {                                                                                            \
+    STWAM_REQUIRE_PARITY();                                                                       \
+    if (!std::filesystem::exists(::stwam::testing::ParityDir() + "/" + (file)))                   \
+      GTEST_SKIP() << "parity fixture " << (file) << " not in " << ::stwam::testing::ParityDir(); \
   } while (0)

@@ -2,6 +2,7 @@
 
 #include <gtest/gtest.h>
 
+#include "fixture_config.h"
 #include "model/config.h"
 #include "model/io/safetensors.h"
 #include "test_util.h"
@@ -9,12 +10,17 @@
 namespace stwam {
 namespace {
 
-// The fixture model: the `tiny` preset's MoT (2 layers, 2 heads x 32, video 96, DINO/action 64).
+// A MoT of the `tiny` preset (the public fixture's sizes) for the unit tests.
 MixtureOfTransformers FixtureMoT() {
   ModelConfig config = PresetConfig("tiny");
   MixtureOfTransformers mot(config.mot);
   mot->eval();
   return mot;
+}
+
+// The model of stwam_action_path.*, from its metadata.
+ModelConfig ActionPathConfig(const SafetensorsFile& file) {
+  return testing::ActionPathModelConfig(testing::FixtureConfig(file));
 }
 
 ActionConditioning FixtureConditioning(const TensorMap& io) {
@@ -27,32 +33,41 @@ ActionConditioning FixtureConditioning(const TensorMap& io) {
 }
 
 TEST(ParityActionPath, DenoisingMatchesOfficialCachedAndUncached) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.io.safetensors");
   torch::NoGradGuard no_grad;
   auto weights = testing::LoadFixture("stwam_action_path.weights.safetensors");
-  auto io = testing::LoadFixture("stwam_action_path.io.safetensors").tensors;
-  auto mot = FixtureMoT();
+  auto io_file = testing::LoadFixture("stwam_action_path.io.safetensors");
+  const auto& io = io_file.tensors;
+  const ModelConfig config = ActionPathConfig(io_file);
+  MixtureOfTransformers mot(config.mot);
+  mot->eval();
   LoadStrict(*mot, SubMap(weights.tensors, "mot."), "stwam_action_path.weights.safetensors");
 
-  ActionDenoiser denoiser(mot, /*horizon=*/16);
+  ActionDenoiser denoiser(mot, config.action_horizon);
+  const size_t steps = static_cast<size_t>(config.num_inference_steps);
+  ASSERT_EQ(io.at("timesteps").size(0), config.num_inference_steps);
   auto conditioning = FixtureConditioning(io);
   for (bool cached : {true, false}) {
     SCOPED_TRACE(cached ? "static cache" : "uncached");
     auto prepared = denoiser.Prepare(conditioning, cached);
     DenoiseTrace trace;
     auto action = denoiser.Denoise(prepared, io.at("initial_noise"), io.at("timesteps"), io.at("deltas"), &trace);
-    ASSERT_EQ(trace.velocity.size(), 10u);
+    ASSERT_EQ(trace.velocity.size(), steps);
     const auto& step_velocity = io.at(cached ? "step_velocity" : "step_velocity_uncached");
-    for (int i = 0; i < 10; ++i) {
-      EXPECT_TRUE(testing::AllClose(trace.velocity[i], step_velocity[i], 1e-5, 1e-5)) << "step " << i;
-      EXPECT_TRUE(testing::AllClose(trace.latents_in[i], io.at("step_latents_input")[i], 1e-5, 1e-5)) << "step " << i;
+    for (size_t i = 0; i < steps; ++i) {
+      EXPECT_TRUE(testing::AllClose(trace.velocity[i], step_velocity[static_cast<int64_t>(i)], 1e-5, 1e-5))
+          << "step " << i;
+      EXPECT_TRUE(
+          testing::AllClose(trace.latents_in[i], io.at("step_latents_input")[static_cast<int64_t>(i)], 1e-5, 1e-5))
+          << "step " << i;
     }
     EXPECT_TRUE(testing::AllClose(action[0], io.at(cached ? "action" : "action_uncached"), 1e-5, 1e-5));
     EXPECT_TRUE(testing::AllClose(action[0], io.at("action_f64"), 1e-5, 1e-5));
     if (cached) {
-      ASSERT_EQ(prepared.cache.layers(), 2u);
+      ASSERT_EQ(prepared.cache.layers(), static_cast<size_t>(config.mot.num_layers));
       EXPECT_EQ(prepared.cache.length(), io.at("static_seq_len").item<int64_t>());
-      for (size_t l = 0; l < 2; ++l) {
+      EXPECT_EQ(prepared.cache.length(), config.VaeTokens() + config.DinoTokens());
+      for (size_t l = 0; l < prepared.cache.layers(); ++l) {
         EXPECT_TRUE(testing::AllClose(prepared.cache.k(l), io.at("static_k")[l], 1e-5, 1e-5)) << "layer " << l;
         EXPECT_TRUE(testing::AllClose(prepared.cache.v(l), io.at("static_v")[l], 1e-5, 1e-5)) << "layer " << l;
       }
@@ -61,9 +76,10 @@ TEST(ParityActionPath, DenoisingMatchesOfficialCachedAndUncached) {
 }
 
 TEST(ParityActionPath, StrictLoadNamesBadKeys) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.io.safetensors");
   auto weights = testing::LoadFixture("stwam_action_path.weights.safetensors");
-  auto mot = FixtureMoT();
+  const ModelConfig config = ActionPathConfig(weights);
+  MixtureOfTransformers mot(config.mot);
   auto tensors = SubMap(weights.tensors, "mot.");
   tensors.erase("mixtures.action.head.bias");
   tensors["mixtures.video.blocks.0.ffn.0.weight"] = torch::zeros({3, 3});
@@ -74,7 +90,9 @@ TEST(ParityActionPath, StrictLoadNamesBadKeys) {
   } catch (const WeightError& e) {
     std::string msg = e.what();
     EXPECT_NE(msg.find("mixtures.action.head.bias"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("mixtures.video.blocks.0.ffn.0.weight: file [3,3], model [192,96]"), std::string::npos) << msg;
+    const std::string shape =
+        "[" + std::to_string(config.mot.video.ffn_dim) + "," + std::to_string(config.mot.video.hidden_dim) + "]";
+    EXPECT_NE(msg.find("mixtures.video.blocks.0.ffn.0.weight: file [3,3], model " + shape), std::string::npos) << msg;
     EXPECT_NE(msg.find("mixtures.video.extra"), std::string::npos) << msg;
   }
 }

@@ -2,6 +2,7 @@
 
 #include <gtest/gtest.h>
 
+#include "fixture_config.h"
 #include "test_util.h"
 
 namespace stwam {
@@ -31,39 +32,44 @@ void ExpectMaskEqual(const torch::Tensor& actual, const torch::Tensor& expected,
 }
 
 TEST(ParityAttentionMask, AllFixtureCases) {
-  STWAM_REQUIRE_PARITY();
-  auto fx = testing::LoadFixture("attention_mask.io.safetensors").tensors;
-  for (const char* name : {"brief_1cur_2fut", "train_like_vae3_dino9", "inference_current_only"}) {
-    const std::string n = name;
+  STWAM_REQUIRE_FIXTURE("attention_mask.io.safetensors");
+  auto file = testing::LoadFixture("attention_mask.io.safetensors");
+  const auto& fx = file.tensors;
+  const auto cases = testing::FixtureConfig(file);
+  ASSERT_TRUE(cases.contains("inference_current_only"));
+  for (auto it = cases.begin(); it != cases.end(); ++it) {
+    const std::string n = it.key();
     auto layout = LayoutFromSegments(fx.at(n + ".segments"));
     ExpectMaskEqual(TriBranchAttentionMask(layout), fx.at(n + ".mask"), n);
   }
   // Inference: only the video -> action block is false (the README's "all True" is wrong).
   const auto& inf = fx.at("inference_current_only.mask");
-  EXPECT_TRUE(inf.slice(0, 5).all().item<bool>());
-  EXPECT_TRUE(inf.slice(0, 0, 5).slice(1, 0, 5).all().item<bool>());
-  EXPECT_FALSE(inf.slice(0, 0, 5).slice(1, 5).any().item<bool>());
+  const auto seg = fx.at("inference_current_only.segments").to(torch::kInt64);
+  const int64_t video = seg[0].item<int64_t>() + seg[1].item<int64_t>();
+  EXPECT_TRUE(inf.slice(0, video).all().item<bool>());
+  EXPECT_TRUE(inf.slice(0, 0, video).slice(1, 0, video).all().item<bool>());
+  EXPECT_FALSE(inf.slice(0, 0, video).slice(1, video).any().item<bool>());
 }
 
 TEST(ParityAttentionMask, TrainingLossLayout) {
-  STWAM_REQUIRE_PARITY();
-  auto fx = testing::LoadFixture("training_loss.io.safetensors").tensors;
-  // vae_latents [2,48,3,4,6]: 3 latent frames of a 4x6 grid in 2x2 patches = 6 tokens each;
-  // dino_latents [2,64,9,4,6]: 9 frames of 24 tokens; action [2,16,7]: 16 tokens.
+  STWAM_REQUIRE_FIXTURE("training_loss.io.safetensors");
+  auto file = testing::LoadFixture("training_loss.io.safetensors");
+  const auto& fx = file.tensors;
+  const auto config = testing::FixtureConfig(file);
+  const auto model = testing::FixtureConfig(testing::LoadFixture("stwam_action_path.weights.safetensors"));
+  const auto patch = model.at("video").at("patch_size").get<std::vector<int64_t>>();
+  // VAE latent frames in (h, w) patches, DINO frames of one token per cell, one token per action step.
   const auto& vae = fx.at("vae_latents");
   const auto& dino = fx.at("dino_latents");
   MaskLayout layout;
   layout.vae_frames = vae.size(2);
-  layout.vae_tokens_per_frame = (vae.size(3) / 2) * (vae.size(4) / 2);
+  layout.vae_tokens_per_frame = (vae.size(3) / patch[1]) * (vae.size(4) / patch[2]);
   layout.dino_frames = dino.size(2);
   layout.dino_tokens_per_frame = dino.size(3) * dino.size(4);
   layout.action_tokens = fx.at("action").size(1);
-  EXPECT_EQ(layout.vae_frames, 3);
-  EXPECT_EQ(layout.vae_tokens_per_frame, 6);
-  EXPECT_EQ(layout.dino_frames, 9);
-  EXPECT_EQ(layout.dino_tokens_per_frame, 24);
-  EXPECT_EQ(layout.action_tokens, 16);
-  EXPECT_EQ(layout.TotalLen(), 250);
+  EXPECT_EQ(layout.dino_frames, config.at("dino_frames").get<int64_t>());
+  EXPECT_EQ(layout.action_tokens, config.at("action_len").get<int64_t>());
+  EXPECT_EQ(layout.TotalLen(), fx.at("attention_mask").size(0));
   ExpectMaskEqual(TriBranchAttentionMask(layout), fx.at("attention_mask"), "training_loss.attention_mask");
 }
 

@@ -5,6 +5,7 @@
 #include <limits>
 #include <nlohmann/json.hpp>
 
+#include "fixture_config.h"
 #include "model/io/safetensors.h"
 #include "test_util.h"
 
@@ -46,26 +47,18 @@ torch::Tensor RightPaddedMask(const std::vector<int64_t>& lengths, int64_t l) {
 // ---------------------------------------------------------------------------------------------
 // Parity with the official adapter.
 
-void ExpectFixtureConfig(const std::string& json_text) {
-  auto config = nlohmann::json::parse(json_text);
-  EXPECT_EQ(config.at("d_q").get<int>(), 48);
-  EXPECT_EQ(config.at("resampler_dim").get<int>(), 64);
-  EXPECT_EQ(config.at("num_heads").get<int>(), 4);
-  EXPECT_EQ(config.at("num_resampler_layers").get<int>(), 2);
-  EXPECT_EQ(config.at("num_output_tokens").get<int>(), 8);
-  EXPECT_EQ(config.at("dino_dim").get<int>(), kDino);
-  EXPECT_EQ(config.at("text_dim").get<int>(), kText);
-  EXPECT_EQ(config.at("max_history_frames").get<int>(), kFrames);
-  EXPECT_DOUBLE_EQ(config.at("layernorm_eps").get<double>(), 1e-5);
+// The adapter of cair.* as its metadata describes it.
+CairAdapter FixtureAdapter(const SafetensorsFile& io) {
+  const auto j = testing::FixtureConfig(io);
+  return CairAdapter(testing::CairFromFixture(j), j.at("dino_dim").get<int>(), j.at("text_dim").get<int>(),
+                     j.at("max_history_frames").get<int>());
 }
 
 TEST(ParityCair, ResampledHistoryAndIntentTokens) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("cair.io.safetensors");
   auto weights = testing::LoadFixture("cair.weights.safetensors");
   auto io = testing::LoadFixture("cair.io.safetensors");
-  ExpectFixtureConfig(io.metadata.at("config"));
-
-  CairAdapter adapter(TinyConfig(), kDino, kText, kFrames);
+  CairAdapter adapter = FixtureAdapter(io);
   LoadCairWeights(*adapter, weights.tensors, "cair.weights.safetensors");
   torch::NoGradGuard no_grad;
   CairIntermediates mid;
@@ -84,16 +77,11 @@ TEST(ParityCair, ResampledHistoryAndIntentTokens) {
 }
 
 TEST(ParityCair, ActionPathCheckpointIntentTokens) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.io.safetensors");
   auto weights = testing::LoadFixture("stwam_action_path.weights.safetensors");
   auto io = testing::LoadFixture("stwam_action_path.io.safetensors");
-  auto cair = nlohmann::json::parse(io.metadata.at("config")).at("cair");
-  EXPECT_EQ(cair.at("d_q").get<int>(), 48);
-  EXPECT_EQ(cair.at("resampler_dim").get<int>(), 64);
-  EXPECT_EQ(cair.at("num_heads").get<int>(), 4);
-  EXPECT_EQ(cair.at("max_history_frames").get<int>(), kFrames);
-
-  CairAdapter adapter(TinyConfig(), kDino, kText, kFrames);
+  const ModelConfig model = testing::ActionPathModelConfig(testing::FixtureConfig(io));
+  CairAdapter adapter(model.cair, model.dino.embed_dim, model.mot.text_dim, model.HistoryFrames());
   auto adapter_weights = SubMap(weights.tensors, "semantic_history_encoder.");
   ASSERT_FALSE(adapter_weights.empty());
   LoadCairWeights(*adapter, adapter_weights, "stwam_action_path.weights.safetensors");
@@ -107,10 +95,10 @@ TEST(ParityCair, ActionPathCheckpointIntentTokens) {
 
 // Half-precision weights run end to end and stay near the float32 reference (bf16 has ~3 digits).
 TEST(ParityCair, BFloat16CloseToFloat32) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("cair.io.safetensors");
   auto weights = testing::LoadFixture("cair.weights.safetensors");
   auto io = testing::LoadFixture("cair.io.safetensors");
-  CairAdapter adapter(TinyConfig(), kDino, kText, kFrames);
+  CairAdapter adapter = FixtureAdapter(io);
   LoadCairWeights(*adapter, weights.tensors, "cair.weights.safetensors");
   adapter->to(torch::kBFloat16);
   torch::NoGradGuard no_grad;

@@ -12,6 +12,7 @@
 #include <limits>
 #include <sstream>
 
+#include "fixture_config.h"
 #include "test_util.h"
 
 namespace stwam {
@@ -667,7 +668,7 @@ TEST(Checkpoint, OfficialPayloadLayout) {
 std::string FixturePath() { return testing::ParityDir() + "/stwam_action_path.ckpt.pt"; }
 
 TEST(ParityCheckpoint, FlattenedTensorsEqualSafetensors) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.ckpt.pt");
   const CheckpointPayload payload = ReadTorchCheckpoint(FixturePath());
   const TensorMap flat = FlattenStateDicts(payload);
   const SafetensorsFile expected = testing::LoadFixture("stwam_action_path.weights.safetensors");
@@ -688,7 +689,7 @@ TEST(ParityCheckpoint, FlattenedTensorsEqualSafetensors) {
 }
 
 TEST(ParityCheckpoint, NonTensorEntriesEqualMetadata) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.ckpt.pt");
   const CheckpointPayload payload = ReadTorchCheckpoint(FixturePath());
   const auto expected = nlohmann::ordered_json::parse(
       testing::LoadFixture("stwam_action_path.weights.safetensors").metadata.at("checkpoint_non_tensor_entries"));
@@ -697,7 +698,7 @@ TEST(ParityCheckpoint, NonTensorEntriesEqualMetadata) {
 }
 
 TEST(ParityCheckpoint, PayloadHasTheOfficialLayout) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.ckpt.pt");
   const CheckpointPayload payload = ReadTorchCheckpoint(FixturePath());
   std::vector<std::string> keys;
   for (const auto& k : payload.root.Keys()) keys.push_back(k.AsString());
@@ -707,15 +708,22 @@ TEST(ParityCheckpoint, PayloadHasTheOfficialLayout) {
   EXPECT_TRUE(payload.root.Find("proprio_encoder")->IsOrderedDict());
   EXPECT_FALSE(payload.root.Find("semantic_history_encoder")->IsOrderedDict());
   EXPECT_EQ(payload.root.Find("mot")->Keys()[0].AsString(), "mixtures.video.patch_embedding.weight");
+  const auto config = testing::FixtureConfig(testing::LoadFixture("stwam_action_path.weights.safetensors"));
+  const auto& video = config.at("video");
+  const auto patch = video.at("patch_size").get<std::vector<int64_t>>();
   const auto& w = payload.root.Find("mot")->Find("mixtures.video.patch_embedding.weight")->AsTensor();
-  EXPECT_EQ(w.sizes().vec(), (std::vector<int64_t>{96, 48, 1, 2, 2}));
+  EXPECT_EQ(w.sizes().vec(), (std::vector<int64_t>{video.at("hidden_dim").get<int64_t>(),
+                                                   video.at("in_dim").get<int64_t>(), patch[0], patch[1], patch[2]}));
   EXPECT_EQ(w.scalar_type(), torch::kFloat32);
-  EXPECT_EQ(payload.root.Find("semantic_history_config")->Find("history_offsets")->Items()[0].AsInt(), -24);
-  EXPECT_EQ(payload.root.Find("loss_config")->Find("lambda_dino")->AsDouble(), 0.02);
+  const auto offsets = config.at("cair").at("history_offsets").get<std::vector<int64_t>>();
+  const auto items = payload.root.Find("semantic_history_config")->Find("history_offsets")->Items();
+  ASSERT_EQ(items.size(), offsets.size());
+  for (size_t i = 0; i < offsets.size(); ++i) EXPECT_EQ(items[i].AsInt(), offsets[i]);
+  EXPECT_GT(payload.root.Find("loss_config")->Find("lambda_dino")->AsDouble(), 0.0);
 }
 
 TEST(ParityCheckpoint, RewrittenFromSafetensorsReadsBackEqual) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.ckpt.pt");
   const SafetensorsFile st = testing::LoadFixture("stwam_action_path.weights.safetensors");
   const auto non_tensor = nlohmann::ordered_json::parse(st.metadata.at("checkpoint_non_tensor_entries"));
   auto dir = testing::MakeTempDir("ckpt");
@@ -742,7 +750,7 @@ TEST(ParityCheckpoint, RewrittenFromSafetensorsReadsBackEqual) {
 }
 
 TEST(ParityCheckpoint, RewriteLooksLikeTheOfficialFileToPython) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.ckpt.pt");
   if (!HavePython()) GTEST_SKIP() << "python3 not available";
   auto dir = testing::MakeTempDir("ckpt");
   const CheckpointPayload official = ReadTorchCheckpoint(FixturePath());
@@ -760,15 +768,15 @@ TEST(ParityCheckpoint, RewriteLooksLikeTheOfficialFileToPython) {
 // Flips and truncations of the official file must never crash: every outcome is a payload or a
 // WeightError.
 TEST(ParityCheckpoint, CorruptedFixtureNeverCrashes) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.ckpt.pt");
   const std::string original = ReadAll(FixturePath());
   ASSERT_GT(original.size(), 100000u);
-  size_t pickle_offset = 0;
+  size_t pickle_offset = 0, pickle_size = 0;
   {
     caffe2::serialize::PyTorchStreamReader reader(FixturePath());
     pickle_offset = reader.getRecordOffset("data.pkl");
+    pickle_size = std::get<1>(reader.getRecord("data.pkl"));
   }
-  const size_t pickle_size = 41079;
   int ok = 0, errors = 0, other = 0;
   auto attempt = [&](const std::string& bytes, const std::string& label) {
     try {

@@ -151,17 +151,17 @@ void CheckAgainstFixture(const std::string& weights_file) {
 }
 
 TEST(ParityDino, NativeWeightsMatchOfficial) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("dino_encoder.io.safetensors");
   CheckAgainstFixture("dino_encoder.weights.safetensors");
 }
 
 TEST(ParityDino, TimmWeightsMatchOfficial) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("dino_encoder.io.safetensors");
   CheckAgainstFixture("dino_encoder.timm.weights.safetensors");
 }
 
 TEST(ParityDino, BothNamingsLoadTheSameParameters) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("dino_encoder.io.safetensors");
   auto io = testing::LoadFixture("dino_encoder.io.safetensors");
   DinoEncoder native(FixtureConfig(io)), timm(FixtureConfig(io));
   LoadDinoWeights(*native, testing::LoadFixture("dino_encoder.weights.safetensors").tensors, "native");
@@ -178,7 +178,7 @@ TEST(ParityDino, BothNamingsLoadTheSameParameters) {
 }
 
 TEST(ParityDino, RopeTables) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("dino_encoder.io.safetensors");
   auto io = testing::LoadFixture("dino_encoder.io.safetensors");
   const DinoConfig c = FixtureConfig(io);
   const auto& video = io.tensors.at("video");

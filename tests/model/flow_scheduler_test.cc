@@ -4,6 +4,7 @@
 
 #include <cmath>
 
+#include "fixture_config.h"
 #include "test_util.h"
 
 namespace stwam {
@@ -24,23 +25,26 @@ void ExpectExact(const torch::Tensor& actual, const torch::Tensor& expected, con
 }
 
 TEST(ParityScheduler, InferenceSchedule) {
-  STWAM_REQUIRE_PARITY();
-  auto fx = testing::LoadFixture("scheduler.io.safetensors").tensors;
-  FlowMatchScheduler sched(1000, 5.0);
-  auto s = sched.Inference(10);
+  STWAM_REQUIRE_FIXTURE("scheduler.io.safetensors");
+  auto file = testing::LoadFixture("scheduler.io.safetensors");
+  const auto& fx = file.tensors;
+  const auto config = testing::FixtureConfig(file);
+  FlowMatchScheduler sched(1000, config.at("shift").get<double>());
+  auto s = sched.Inference(config.at("steps").get<int>());
   ExpectExact(s.timesteps, fx.at("inference_timesteps"), "inference_timesteps");
   ExpectExact(s.deltas, fx.at("inference_deltas"), "inference_deltas");
   ExpectExact(s.sigmas, fx.at("inference_sigmas"), "inference_sigmas");
-  auto f64 = sched.InferenceSigmas(10, std::nullopt, torch::kFloat64);
+  auto f64 = sched.InferenceSigmas(config.at("steps").get<int>(), std::nullopt, torch::kFloat64);
   EXPECT_TRUE(testing::AllClose(f64, fx.at("inference_sigmas_f64"), 1e-15, 0));
   std::printf("  %-22s max abs diff %.3g\n", "inference_sigmas_f64", MaxAbsDiff(f64, fx.at("inference_sigmas_f64")));
   EXPECT_NEAR(s.deltas.sum().item<double>(), -1.0, 1e-6);
 }
 
 TEST(ParityScheduler, TrainingWeight) {
-  STWAM_REQUIRE_PARITY();
-  auto fx = testing::LoadFixture("scheduler.io.safetensors").tensors;
-  FlowMatchScheduler sched(1000, 5.0);
+  STWAM_REQUIRE_FIXTURE("scheduler.io.safetensors");
+  auto file = testing::LoadFixture("scheduler.io.safetensors");
+  const auto& fx = file.tensors;
+  FlowMatchScheduler sched(1000, testing::FixtureConfig(file).at("shift").get<double>());
   const double y_min = fx.at("weight_y_min").item<double>();
   const double norm = fx.at("weight_norm_const").item<double>();
   std::printf("  y_min diff %.3g, norm_const diff %.3g\n", sched.weight_y_min() - y_min,
@@ -52,16 +56,18 @@ TEST(ParityScheduler, TrainingWeight) {
 }
 
 TEST(ParityScheduler, TrainingTimeMap) {
-  STWAM_REQUIRE_PARITY();
-  auto fx = testing::LoadFixture("scheduler.io.safetensors").tensors;
-  FlowMatchScheduler sched(1000, 5.0);
+  STWAM_REQUIRE_FIXTURE("scheduler.io.safetensors");
+  auto file = testing::LoadFixture("scheduler.io.safetensors");
+  const auto& fx = file.tensors;
+  FlowMatchScheduler sched(1000, testing::FixtureConfig(file).at("shift").get<double>());
   ExpectExact(sched.TimestepFromUniform(fx.at("train_u_grid")), fx.at("train_t_from_u"), "train_t_from_u");
 }
 
 TEST(ParityScheduler, TrainingLossWeights) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("training_loss.io.safetensors");
   auto fx = testing::LoadFixture("training_loss.io.safetensors").tensors;
-  FlowMatchScheduler sched(1000, 5.0);
+  const auto model = testing::FixtureConfig(testing::LoadFixture("stwam_action_path.weights.safetensors"));
+  FlowMatchScheduler sched(1000, model.at("shift").get<double>());
   ExpectExact(sched.TrainingWeight(fx.at("timestep_video")), fx.at("training_weight_video"), "training_weight_video");
   ExpectExact(sched.TrainingWeight(fx.at("timestep_action")), fx.at("training_weight_action"),
               "training_weight_action");

@@ -2,6 +2,7 @@
 
 #include <gtest/gtest.h>
 
+#include "fixture_config.h"
 #include "model/config.h"
 #include "model/io/safetensors.h"
 #include "model/mot/attention_mask.h"
@@ -44,13 +45,29 @@ FlowDraws FixtureDraws(const TensorMap& io) {
   return d;
 }
 
+// The model of the training-loss fixture (its weights are the action path's) and its loss weights.
+ModelConfig FixtureModel(const SafetensorsFile& weights) {
+  return testing::ActionPathModelConfig(testing::FixtureConfig(weights));
+}
+JointLossWeights FixtureLossWeights(const SafetensorsFile& io) {
+  const auto j = testing::FixtureConfig(io);
+  JointLossWeights w;
+  w.video = j.at("lambda_video").get<double>();
+  w.dino = j.at("lambda_dino").get<double>();
+  w.action = j.at("lambda_action").get<double>();
+  return w;
+}
+
 TEST(ParityTrainingLoss, MatchesOfficialTrainingLoss) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("training_loss.io.safetensors");
   auto weights = testing::LoadFixture("stwam_action_path.weights.safetensors");
-  auto io = testing::LoadFixture("training_loss.io.safetensors").tensors;
-  auto mot = TinyMoT();
+  auto io_file = testing::LoadFixture("training_loss.io.safetensors");
+  const auto& io = io_file.tensors;
+  const ModelConfig config = FixtureModel(weights);
+  const JointLossWeights lambdas = FixtureLossWeights(io_file);
+  MixtureOfTransformers mot(config.mot);
   LoadStrict(*mot, SubMap(weights.tensors, "mot."), "stwam_action_path.weights.safetensors");
-  JointFlowLoss loss_fn(mot, FlowMatchScheduler(1000, 5.0));
+  JointFlowLoss loss_fn(mot, FlowMatchScheduler(config.num_train_timesteps, config.sigma_shift), lambdas);
   auto loss = loss_fn.Compute(FixtureBatch(io), FixtureDraws(io));
 
   EXPECT_TRUE(testing::AllClose(loss.pred_vae, io.at("pred_vae"), 1e-5, 1e-5));
@@ -61,28 +78,36 @@ TEST(ParityTrainingLoss, MatchesOfficialTrainingLoss) {
   EXPECT_TRUE(testing::AllClose(loss.video.reshape({1}), io.at("loss_video"), 1e-5, 1e-5));
   EXPECT_TRUE(testing::AllClose(loss.dino.reshape({1}), io.at("loss_dino"), 1e-5, 1e-5));
   EXPECT_TRUE(testing::AllClose(loss.action.reshape({1}), io.at("loss_action"), 1e-5, 1e-5));
-  EXPECT_TRUE(testing::AllClose((0.02 * loss.dino).reshape({1}), io.at("loss_dino_scaled"), 1e-6, 1e-5));
+  EXPECT_TRUE(testing::AllClose((lambdas.video * loss.video).reshape({1}), io.at("loss_video_scaled"), 1e-6, 1e-5));
+  EXPECT_TRUE(testing::AllClose((lambdas.dino * loss.dino).reshape({1}), io.at("loss_dino_scaled"), 1e-6, 1e-5));
+  EXPECT_TRUE(testing::AllClose((lambdas.action * loss.action).reshape({1}), io.at("loss_action_scaled"), 1e-6, 1e-5));
   EXPECT_TRUE(testing::AllClose(loss.total.reshape({1}), io.at("loss_total"), 1e-5, 1e-5));
-  EXPECT_NEAR(loss.total.item<double>(), 5.553475, 1e-5);
 }
 
 TEST(ParityTrainingLoss, TrainingMaskMatchesOfficial) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("training_loss.io.safetensors");
   auto io = testing::LoadFixture("training_loss.io.safetensors").tensors;
+  const ModelConfig config = FixtureModel(testing::LoadFixture("stwam_action_path.weights.safetensors"));
+  const auto& vae = io.at("vae_latents");
+  const auto& dino = io.at("dino_latents");
   MaskLayout layout;
-  layout.vae_frames = 3;
-  layout.vae_tokens_per_frame = 6;
-  layout.dino_frames = 9;
-  layout.dino_tokens_per_frame = 24;
-  layout.action_tokens = 16;
+  layout.vae_frames = vae.size(2);
+  layout.vae_tokens_per_frame =
+      (vae.size(3) / config.mot.video.patch_size[1]) * (vae.size(4) / config.mot.video.patch_size[2]);
+  layout.dino_frames = dino.size(2);
+  layout.dino_tokens_per_frame = dino.size(3) * dino.size(4);
+  layout.action_tokens = io.at("action").size(1);
+  EXPECT_EQ(layout.vae_tokens_per_frame, config.VaeTokens());
+  EXPECT_EQ(layout.dino_tokens_per_frame, config.DinoTokens());
   EXPECT_TRUE(TriBranchAttentionMask(layout).equal(io.at("attention_mask")));
 }
 
 TEST(ParityTrainingLoss, ProprioTokenAppendedAfterText) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("training_loss.io.safetensors");
   auto weights = testing::LoadFixture("stwam_action_path.weights.safetensors");
   auto io = testing::LoadFixture("training_loss.io.safetensors").tensors;
-  torch::nn::Linear proprio(8, 40);
+  const ModelConfig config = FixtureModel(weights);
+  torch::nn::Linear proprio(config.state_dim, config.mot.text_dim);
   LoadStrict(*proprio, SubMap(weights.tensors, "proprio_encoder."), "proprio_encoder");
   torch::NoGradGuard no_grad;
   auto expected = torch::cat({io.at("context"), proprio->forward(io.at("proprio").select(1, 0)).unsqueeze(1)}, 1);

@@ -5,6 +5,7 @@
 #include <filesystem>
 #include <fstream>
 
+#include "fixture_config.h"
 #include "model/io/safetensors.h"
 #include "model/normalizer.h"
 #include "test_util.h"
@@ -14,21 +15,23 @@ namespace {
 
 namespace fs = std::filesystem;
 
-// The parity fixtures' model: the tiny preset with a 16-step horizon, CAIR on, and contexts
-// supplied precomputed (no text encoder in the directory).
+// The parity fixtures' model as its metadata describes it, CAIR on, and contexts supplied
+// precomputed (no text encoder in the directory).
+ModelConfig FixtureModelConfig() {
+  return testing::ActionPathModelConfig(
+      testing::FixtureConfig(testing::LoadFixture("stwam_action_path.weights.safetensors")));
+}
+
 std::string FixtureModelDir(const std::string& checkpoint_file) {
   const std::string fixtures = testing::ParityDir();
-  ModelConfig c = PresetConfig("tiny");
-  c.action_horizon = 16;
-  c.replan_steps = 8;
-  c.cair.enabled = true;
-  c.text.weights = "";
+  ModelConfig c = FixtureModelConfig();
   c.checkpoint = fixtures + "/" + checkpoint_file;
   c.dino.weights = fixtures + "/dino_encoder.timm.weights.safetensors";
   c.vae.weights = fixtures + "/wan_vae_encoder.weights.safetensors";
   auto dir = testing::MakeTempDir("fixture-model");
   SaveConfigFile(c, dir + "/config.json");
-  std::ofstream(dir + "/dataset_stats.json") << ActionStateNormalizer::Identity(7, 8, "min_max").ToJson();
+  std::ofstream(dir + "/dataset_stats.json")
+      << ActionStateNormalizer::Identity(c.action_dim, c.state_dim, "min_max").ToJson();
   return dir;
 }
 
@@ -48,8 +51,9 @@ PolicyQuery FixtureQuery(const TensorMap& io) {
 }
 
 TEST(ParityPolicy, OfficialCheckpointGivesOfficialActions) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("stwam_action_path.io.safetensors");
   auto io = testing::LoadFixture("stwam_action_path.io.safetensors").tensors;
+  const ModelConfig config = FixtureModelConfig();
   ASSERT_LT(io.at("proprio").abs().max().item<float>(), 5.0f);  // The identity normaliser clamps at 5.
   for (const char* file : {"stwam_action_path.ckpt.pt", "stwam_action_path.weights.safetensors"}) {
     SCOPED_TRACE(file);
@@ -59,7 +63,7 @@ TEST(ParityPolicy, OfficialCheckpointGivesOfficialActions) {
       options.static_cache = cache;
       auto policy = Policy::Load(dir, options);
       auto out = policy->Act({FixtureQuery(io)});
-      ASSERT_EQ(out.actions.sizes(), (std::vector<int64_t>{1, 16, 7}));
+      ASSERT_EQ(out.actions.sizes(), (std::vector<int64_t>{1, config.action_horizon, config.action_dim}));
       EXPECT_TRUE(testing::AllClose(out.actions[0], io.at(cache ? "action" : "action_uncached"), 1e-4, 1e-4));
       EXPECT_TRUE(testing::AllClose(out.current_dino.unsqueeze(2), io.at("first_frame_dino_latents"), 1e-4, 1e-4));
     }

@@ -106,7 +106,7 @@ TEST(ParityFixtures, AllFixtureFilesParse) {
     EXPECT_FALSE(f.tensors.empty()) << entry.path();
     ++files;
   }
-  EXPECT_GE(files, 14);
+  EXPECT_GE(files, 1);
 }
 
 }  // namespace

@@ -7,6 +7,7 @@
 #include <set>
 #include <tuple>
 
+#include "fixture_config.h"
 #include "model/encoders/text_pipeline.h"
 #include "model/io/safetensors.h"
 #include "test_util.h"
@@ -14,7 +15,8 @@
 namespace stwam {
 namespace {
 
-// The fixture's config (section 3 of the parity README).
+// The public fixture's sizes (section 3 of the parity README), for the unit tests; the parity tests
+// read theirs from the fixture.
 TextEncoderConfig FixtureConfig() {
   TextEncoderConfig c;
   c.vocab_size = 300;
@@ -45,10 +47,11 @@ TextEncoder RandomEncoder(const TextEncoderConfig& c, uint64_t seed) {
 }
 
 TEST(ParityT5, RelativePositionBucketsAreExact) {
-  STWAM_REQUIRE_PARITY();
+  STWAM_REQUIRE_FIXTURE("umt5_encoder.io.safetensors");
   const auto io = testing::LoadFixture("umt5_encoder.io.safetensors");
+  const auto c = testing::T5FromFixture(testing::FixtureConfig(io));
   const auto expected = io.tensors.at("rel_pos_buckets");
-  const auto buckets = T5RelativePositionBuckets(128, 128, 32, 128, true);
+  const auto buckets = T5RelativePositionBuckets(c.max_length, c.max_length, c.num_buckets, c.max_distance, true);
   ASSERT_EQ(buckets.sizes(), expected.sizes());
   EXPECT_EQ(buckets.scalar_type(), torch::kLong);
   EXPECT_TRUE(torch::equal(buckets, expected));
@@ -57,21 +60,23 @@ TEST(ParityT5, RelativePositionBucketsAreExact) {
 class ParityT5Encoder : public ::testing::Test {
  protected:
   void SetUp() override {
-    STWAM_REQUIRE_PARITY();
+    STWAM_REQUIRE_FIXTURE("umt5_encoder.io.safetensors");
     io_ = testing::LoadFixture("umt5_encoder.io.safetensors");
     const auto weights = testing::LoadFixture("umt5_encoder.weights.safetensors");
-    encoder_ = TextEncoder(FixtureConfig());
+    config_ = testing::FixtureConfig(io_);
+    encoder_ = TextEncoder(testing::T5FromFixture(config_));
     LoadTextEncoderWeights(*encoder_, weights.tensors, "umt5_encoder.weights.safetensors");
     encoder_->eval();
   }
 
   SafetensorsFile io_;
+  nlohmann::json config_;
   TextEncoder encoder_{nullptr};
 };
 
 TEST_F(ParityT5Encoder, Block0PositionBias) {
   torch::NoGradGuard no_grad;
-  const auto bias = encoder_->PositionBias(0, 128);
+  const auto bias = encoder_->PositionBias(0, config_.at("seq_len").get<int64_t>());
   const auto& expected = io_.tensors.at("block0_pos_bias");
   const double diff = MaxAbsDiff(bias, expected);
   RecordProperty("max_abs_diff", std::to_string(diff));
@@ -99,10 +104,15 @@ TEST_F(ParityT5Encoder, ContextZeroesPaddingAndReturnsAllTrueMask) {
   EXPECT_TRUE(testing::AllClose(context, expected, 1e-4, 1e-4));
   EXPECT_EQ(mask.scalar_type(), torch::kBool);
   EXPECT_TRUE(torch::equal(mask, io_.tensors.at("context_mask")));
-  // Lengths 9 and 37: exactly zero from there on.
-  EXPECT_EQ(context[0].slice(0, 9).abs().max().item<float>(), 0.0f);
-  EXPECT_EQ(context[1].slice(0, 37).abs().max().item<float>(), 0.0f);
-  EXPECT_GT(context[1][36].abs().max().item<float>(), 0.0f);
+  // Exactly zero from each sample's real length on.
+  const auto lengths = config_.at("lengths").get<std::vector<int64_t>>();
+  for (size_t i = 0; i < lengths.size(); ++i) {
+    const auto row = context[static_cast<int64_t>(i)];
+    EXPECT_GT(row[lengths[i] - 1].abs().max().item<float>(), 0.0f) << "sample " << i;
+    if (lengths[i] < row.size(0)) {
+      EXPECT_EQ(row.slice(0, lengths[i]).abs().max().item<float>(), 0.0f) << "sample " << i;
+    }
+  }
 }
 
 TEST(TextEncoder, ParameterNamesMatchCheckpoint) {

@@ -5,6 +5,7 @@
 #include <iostream>
 #include <nlohmann/json.hpp>
 
+#include "fixture_config.h"
 #include "test_util.h"
 
 namespace stwam {
@@ -41,40 +42,35 @@ void Randomize(VaeEncoderImpl& vae, uint64_t seed) {
   }
 }
 
-VaeConfig ConfigFromFixture(const SafetensorsFile& file) {
-  auto j = nlohmann::json::parse(file.metadata.at("config"));
-  VaeConfig c;
-  c.z_dim = j.at("z_dim").get<int>();
-  c.base_dim = j.at("dim").get<int>();
-  c.dim_mult = j.at("dim_mult").get<std::vector<int>>();
-  c.num_res_blocks = j.at("num_res_blocks").get<int>();
-  c.temporal_downsample = j.at("temperal_downsample").get<std::vector<bool>>();
-  return c;
-}
-
 class ParityVae : public ::testing::Test {
  protected:
   void SetUp() override {
-    STWAM_REQUIRE_PARITY();
+    STWAM_REQUIRE_FIXTURE("wan_vae_encoder.io.safetensors");
     weights_ = testing::LoadFixture("wan_vae_encoder.weights.safetensors");
     io_ = testing::LoadFixture("wan_vae_encoder.io.safetensors");
-    vae_ = VaeEncoder(ConfigFromFixture(io_));
+    config_ = testing::FixtureConfig(io_);
+    vae_ = VaeEncoder(testing::VaeFromFixture(config_));
     LoadVaeWeights(*vae_, weights_.tensors, "wan_vae_encoder.weights.safetensors");
   }
   const torch::Tensor& Io(const std::string& name) { return io_.tensors.at(name); }
 
+  // Latent shape [1, z, frames, H / spatial, W / spatial] of the fixture's image size.
+  std::vector<int64_t> LatentShape(int64_t frames) const {
+    const auto hw = config_.at("image_hw").get<std::vector<int64_t>>();
+    const int64_t s = config_.at("spatial_factor").get<int64_t>();
+    return {1, config_.at("z_dim").get<int64_t>(), frames, hw[0] / s, hw[1] / s};
+  }
+
   SafetensorsFile weights_, io_;
+  nlohmann::json config_;
   VaeEncoder vae_{nullptr};
 };
 
-TEST_F(ParityVae, FixtureConfigIsTheTinyPresetShape) {
-  const auto& c = vae_->config();
-  EXPECT_EQ(c.base_dim, 8);
-  EXPECT_EQ(c.z_dim, 48);
-  EXPECT_EQ(c.dim_mult, (std::vector<int>{1, 2, 4, 4}));
-  EXPECT_EQ(c.temporal_downsample, (std::vector<bool>{false, true, true}));
-  EXPECT_EQ(vae_->SpatialFactor(), 16);
-  EXPECT_EQ(vae_->TemporalFactor(), 4);
+TEST_F(ParityVae, DownsamplingFactorsMatchTheFixture) {
+  EXPECT_EQ(vae_->SpatialFactor(), config_.at("spatial_factor").get<int64_t>());
+  EXPECT_EQ(vae_->TemporalFactor(), config_.at("temporal_factor").get<int64_t>());
+  EXPECT_EQ(Io("image").size(2), config_.at("image_hw")[0].get<int64_t>());
+  EXPECT_EQ(Io("video").size(2), config_.at("video_frames").get<int64_t>());
 }
 
 TEST_F(ParityVae, ImagePatchified2x2) {
@@ -93,7 +89,7 @@ TEST_F(ParityVae, ImageMuUnnormalized) {
 
 TEST_F(ParityVae, ImageLatents) {
   auto latents = vae_->EncodeImages(Io("image"));
-  ASSERT_EQ(latents.sizes(), (std::vector<int64_t>{1, 48, 4, 6}));
+  ASSERT_EQ(latents.unsqueeze(2).sizes(), LatentShape(1));
   EXPECT_TRUE(Matches("image_latents", latents.unsqueeze(2), Io("image_latents")));
 }
 
@@ -108,7 +104,8 @@ TEST_F(ParityVae, VideoMuUnnormalized) {
 
 TEST_F(ParityVae, VideoLatents) {
   auto latents = vae_->EncodeVideo(Io("video"));
-  ASSERT_EQ(latents.sizes(), (std::vector<int64_t>{1, 48, 3, 4, 6}));
+  const int64_t frames = 1 + (config_.at("video_frames").get<int64_t>() - 1) / vae_->TemporalFactor();
+  ASSERT_EQ(latents.sizes(), LatentShape(frames));
   EXPECT_TRUE(Matches("video_latents", latents, Io("video_latents")));
 }
 
