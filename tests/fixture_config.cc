@@ -98,6 +98,7 @@ ModelConfig ActionPathModelConfig(const json& j) {
   c.text.weights.clear();
   c.text.dim = c.text.dim_attn = m.text_dim;
   c.text.num_heads = 1;
+  c.text.max_length = j.at("text_len").get<int>();
   const auto& cair = j.at("cair");
   c.cair = CairFromFixture(cair);
   c.cair.enabled = true;
