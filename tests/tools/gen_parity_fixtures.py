@@ -15,15 +15,14 @@ here. Its modules run on Debian's python3-torch 1.13 with the shims of tests/too
 Written (the default sizes differ from the public set in every dimension the issue names: layer and
 head counts, head dim 24, a 96x64 image (transposed grid), batch 3 where the code allows it, 7 flow
 steps at shift 3): scheduler, attention_mask, dino_encoder (io + native and timm weights),
-wan_vae_encoder, umt5_encoder, cair, stwam_action_path (io, weights, official save_checkpoint .pt).
-training_loss is not written (its tests skip).
+wan_vae_encoder, umt5_encoder, cair, stwam_action_path (io, weights, official save_checkpoint .pt),
+training_loss. Not written: qwen3_vl/ (made by Hugging Face transformers, which this machine lacks).
 """
 
 import argparse
 import json
 import math
 import sys
-import types
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -352,6 +351,26 @@ def run_action_path(model, inputs, cached, trace):
     return result["action"]
 
 
+def action_path_config(noise_seed):
+    """The `config` metadata of stwam_action_path.* (the layout of the public set)."""
+    return {"L_q": L_Q, "action_dim": ACTION_DIM, "action_dit": dict(zip(("hidden_dim", "ffn_dim"), EXPERTS["action"])),
+              "action_horizon": HORIZON, "attn_head_dim": MOT["attn_head_dim"],
+              "cair": {"d_q": CAIR["d_q"], "history_offsets": CAIR["history_offsets"],
+                       "max_history_frames": len(CAIR["history_offsets"]), "num_heads": CAIR["num_heads"],
+                       "num_output_tokens": CAIR["num_output_tokens"],
+                       "num_resampler_layers": CAIR["num_resampler_layers"], "resampler_dim": CAIR["resampler_dim"]},
+              "dino": dict(DINO, image_hw=[H, W]), "dino_dit": {"ffn_dim": EXPERTS["dino"][1],
+                                                                 "hidden_dim": EXPERTS["dino"][0],
+                                                                 "latent_patch_size": [1, 1, 1]},
+              "dtype": "float32", "eps": MOT["eps"], "freq_dim": MOT["freq_dim"], "image_hw": [H, W],
+              "noise_seed": noise_seed, "num_heads": MOT["num_heads"],
+              "num_layers": MOT["num_layers"], "proprio_dim": PROPRIO_DIM, "shift": ARGS.shift, "steps": ARGS.steps,
+              "text_dim": MOT["text_dim"], "text_len": TEXT_LEN, "text_valid": TEXT_VALID, "vae_dim": VAE_DIM,
+              "video": {"ffn_dim": EXPERTS["video"][1], "hidden_dim": EXPERTS["video"][0], "in_dim": 48,
+                        "out_dim": 48, "patch_size": [1, 2, 2]},
+              "video_attention_mask_mode": "first_frame_causal"}
+
+
 def gen_action_path(off, model):
     adapter = model.semantic_history_encoder
     hidden, mask = qwen_standin(1, [L_Q - 4])
@@ -394,22 +413,7 @@ def gen_action_path(off, model):
     out["velocity_step0_f64"] = f64["step_velocity"][0]
     model.float()
     model.torch_dtype = torch.float32
-    config = {"L_q": L_Q, "action_dim": ACTION_DIM, "action_dit": dict(zip(("hidden_dim", "ffn_dim"), EXPERTS["action"])),
-              "action_horizon": HORIZON, "attn_head_dim": MOT["attn_head_dim"],
-              "cair": {"d_q": CAIR["d_q"], "history_offsets": CAIR["history_offsets"],
-                       "max_history_frames": len(CAIR["history_offsets"]), "num_heads": CAIR["num_heads"],
-                       "num_output_tokens": CAIR["num_output_tokens"],
-                       "num_resampler_layers": CAIR["num_resampler_layers"], "resampler_dim": CAIR["resampler_dim"]},
-              "dino": dict(DINO, image_hw=[H, W]), "dino_dit": {"ffn_dim": EXPERTS["dino"][1],
-                                                                 "hidden_dim": EXPERTS["dino"][0],
-                                                                 "latent_patch_size": [1, 1, 1]},
-              "dtype": "float32", "eps": MOT["eps"], "freq_dim": MOT["freq_dim"], "image_hw": [H, W],
-              "noise_seed": int(inputs["noise_seed"][0]), "num_heads": MOT["num_heads"],
-              "num_layers": MOT["num_layers"], "proprio_dim": PROPRIO_DIM, "shift": ARGS.shift, "steps": ARGS.steps,
-              "text_dim": MOT["text_dim"], "text_len": TEXT_LEN, "text_valid": TEXT_VALID, "vae_dim": VAE_DIM,
-              "video": {"ffn_dim": EXPERTS["video"][1], "hidden_dim": EXPERTS["video"][0], "in_dim": 48,
-                        "out_dim": 48, "patch_size": [1, 2, 2]},
-              "video_attention_mask_mode": "first_frame_causal"}
+    config = action_path_config(int(inputs["noise_seed"][0]))
     ckpt = OUT / "stwam_action_path.ckpt.pt"
     model.save_checkpoint(str(ckpt))
     payload = torch.load(str(ckpt), map_location="cpu")
@@ -425,6 +429,84 @@ def gen_action_path(off, model):
     print(f"[gen] stwam_action_path.ckpt.pt: {ckpt.stat().st_size} bytes", flush=True)
 
 
+@torch.no_grad()
+def gen_training_loss(off, model):
+    """One official training_loss call on cached latents, its random draws replaced by recorded ones."""
+    b, frames, grid = ARGS.batch, 13, (H // 16, W // 16)  # action_T must split over the 12 transitions
+    vae_frames = 1 + (frames - 1) // 4
+    sample = {"vae_latents": randn(b, 48, vae_frames, *grid), "dino_latents": randn(b, DINO["embed_dim"], frames, *grid),
+              "action": randn(b, HORIZON, ACTION_DIM), "context": randn(b, TEXT_LEN, MOT["text_dim"]),
+              "context_mask": torch.ones(b, TEXT_LEN, dtype=torch.bool), "proprio": randn(b, 3, PROPRIO_DIM) * 0.5,
+              "action_is_pad": torch.zeros(b, HORIZON, dtype=torch.bool),
+              "image_is_pad": torch.zeros(b, frames, dtype=torch.bool),
+              "history_dino_latents": randn(b, DINO["embed_dim"], len(CAIR["history_offsets"]), *grid),
+              "semantic_image": torch.rand(b, 3, H, W, generator=GEN) * 2 - 1,
+              "semantic_prompt": ["pick up the black bowl"] * b}
+    pad_from = 7
+    sample["context_mask"][1:, 8:] = False
+    sample["action_is_pad"][1, -4:] = True
+    sample["image_is_pad"][1, pad_from:] = True
+    if b > 2:
+        sample["image_is_pad"][2, 2:] = True
+        sample["action_is_pad"][2, -9:] = True
+    lengths = [L_Q, 10, 6][:b] + [L_Q] * max(0, b - 3)
+    hidden, mask = qwen_standin(b, lengths)
+    model.semantic_history_encoder.encode_qwen_hidden = lambda prompts, image: (hidden, mask)
+    t_video = torch.tensor([700.0, 250.0, 42.5] + [500.0] * max(0, b - 3))[:b]
+    t_action = torch.tensor([930.5, 120.25, 611.0] + [500.0] * max(0, b - 3))[:b]
+    noises = [randn(*sample["vae_latents"].shape), randn(*sample["dino_latents"].shape), randn(*sample["action"].shape)]
+    draws_t, draws_n, seen = [t_video, t_action], list(noises), {}
+    for sched in (model.train_video_scheduler, model.train_action_scheduler):
+        sched.sample_training_t = lambda batch_size, device, dtype: draws_t.pop(0).to(dtype)
+    originals = {"randn_like": torch.randn_like}
+    torch.randn_like = lambda t, **k: draws_n.pop(0).to(t.dtype)
+
+    def record(obj, name, key):
+        fn = getattr(obj, name)
+        originals[(id(obj), name)] = (obj, name, fn)
+
+        def wrapper(*a, **k):
+            out = fn(*a, **k)
+            seen[key] = out
+            return out
+        setattr(obj, name, wrapper)
+    record(model, "build_inputs", "inputs")
+    record(model, "_build_tribranch_attention_mask", "attention_mask")
+    record(model.video_expert, "post_dit", "pred_vae")
+    record(model.dino_video_expert, "post_dit", "pred_dino")
+    record(model.action_expert, "post_dit", "pred_action")
+    try:
+        total, log = model.training_loss(sample)
+    finally:
+        torch.randn_like = originals.pop("randn_like")
+        for obj, name, fn in originals.values():
+            setattr(obj, name, fn)
+        for sched in (model.train_video_scheduler, model.train_action_scheduler):
+            del sched.sample_training_t
+    assert not draws_t and not draws_n, "training_loss drew a different number of random tensors"
+    lambdas = {"video": model.loss_lambda_video, "dino": model.loss_lambda_dino, "action": model.loss_lambda_action}
+    inputs = seen["inputs"]
+    out = {k: v for k, v in sample.items() if torch.is_tensor(v)}
+    out.update({"qwen_hidden_states": hidden, "qwen_attention_mask": mask, "timestep_video": t_video,
+                "timestep_action": t_action, "noise_vae": noises[0], "noise_dino": noises[1],
+                "noise_action": noises[2], "context_video_dino": inputs["context_video"],
+                "context_action": inputs["context_action"], "attention_mask": seen["attention_mask"],
+                "pred_vae": seen["pred_vae"], "pred_dino": seen["pred_dino"], "pred_action": seen["pred_action"],
+                "training_weight_video": model.train_video_scheduler.training_weight(t_video),
+                "training_weight_action": model.train_action_scheduler.training_weight(t_action),
+                "loss_total": total.reshape(1)})
+    for name, lam in lambdas.items():
+        out[f"loss_{name}_scaled"] = torch.tensor([log[f"loss_{name}"]], dtype=torch.float32)
+        out[f"loss_{name}"] = torch.tensor([log[f"loss_{name}"] / lam], dtype=torch.float32)
+    config = {"action_len": HORIZON, "action_pad_last": 4, "batch": b, "context_mask_false_from": 8,
+              "dino_frames": frames, "image_pad_from": pad_from, "lambda_action": lambdas["action"],
+              "lambda_dino": lambdas["dino"], "lambda_video": lambdas["video"],
+              "model_weights": "stwam_action_path.weights.safetensors", "proprio_T": 3,
+              "qwen_valid_last": lengths[-1], "t_action": t_action.tolist(), "t_video": t_video.tolist()}
+    save("training_loss.io.safetensors", out, config, "FastWAMVAEDinoMoT.training_loss on cached latents",
+         returned_log_dict=log)
+
+
 def main():
     OUT.mkdir(parents=True, exist_ok=True)
     off = official_shims.import_official(ARGS.official_dir)
@@ -437,6 +519,7 @@ def main():
     gen_umt5(off)
     gen_cair(off)
     gen_action_path(off, model)
+    gen_training_loss(off, model)
     (OUT / "README.md").write_text(
         "Parity fixtures at other sizes, written by tests/tools/gen_parity_fixtures.py (seed %d, official code "
         "at %s). Layout as ../shared/fixtures/parity/README.md; sizes in each file's `config` metadata.\n"
