@@ -223,6 +223,40 @@ TEST(Qwen3VlEncoder, BatchedEqualsOneByOneAndMaskMarksRealTokens) {
   EXPECT_GT((other.hidden - batch.hidden).abs().max().item<double>(), 1e-3);
 }
 
+// Several images of different sizes in one turn, text between them: batching turns of different
+// lengths and image counts gives each turn's own states on its real tokens.
+TEST(Qwen3VlEncoder, TurnsWithSeveralImagesOfDifferentSizes) {
+  auto model = RandomModel(Tiny(), 9);
+  auto enc = MakeEncoder(model);
+  torch::manual_seed(10);
+  auto image = [](int64_t h, int64_t w) { return torch::rand({3, h, w}) * 2 - 1; };
+  const std::vector<VisionLanguageTurn> turns = {
+      {{image(64, 96), ""}, {torch::Tensor(), "left view"}, {image(32, 48), ""}, {torch::Tensor(), "what moved?"}},
+      {{image(48, 48), ""}, {torch::Tensor(), "describe it"}}};
+  auto batch = enc.EncodeTurns(turns);
+  for (size_t i = 0; i < turns.size(); ++i) {
+    auto one = enc.EncodeTurns({turns[i]});
+    const int64_t len = one.hidden.size(1);
+    EXPECT_EQ(batch.mask[static_cast<int64_t>(i)].sum().item<int64_t>(), len);
+    EXPECT_TRUE(testing::AllClose(batch.hidden[static_cast<int64_t>(i)].slice(0, 0, len), one.hidden[0], 1e-5, 1e-4))
+        << "turn " << i;
+  }
+  // Token layout of turn 0: two image blocks whose sizes follow their grids (tiny: patch 8, merge 2,
+  // min_pixels 1024, so 64x96 -> 4x6 merged = 24 tokens and 32x48 -> 2x3 = 6 tokens).
+  std::vector<std::vector<Qwen3VlSegment>> segments = {
+      {{"", {1, 8, 12}}, {"left view", {1, 0, 0}}, {"", {1, 4, 6}}, {"what moved?", {1, 0, 0}}}};
+  auto in = enc.BuildInputs(segments);
+  EXPECT_EQ(in.image_mask.sum().item<int64_t>(), 24 + 6);
+  ASSERT_EQ(in.grids.size(), 2u);
+  EXPECT_EQ(in.mask[0].sum().item<int64_t>(), batch.mask[0].sum().item<int64_t>());
+  // The second image starts after "<|vision_end|>left view<|vision_start|>", one position past the
+  // first image's largest (max(4, 6) merged cells) plus that text.
+  const auto rows = in.image_mask[0].nonzero().squeeze(1);
+  const int64_t first = rows[0].item<int64_t>(), second = rows[24].item<int64_t>();
+  const int64_t text = second - (first + 24);
+  EXPECT_EQ(in.position_ids[0][0][second].item<int64_t>(), first + 6 + text);
+}
+
 TEST(Qwen3VlEncoder, ReducedPrecisionIsCloseToFloat32) {
   auto model = RandomModel(Tiny(), 4);
   auto enc = MakeEncoder(model);
@@ -341,6 +375,15 @@ TEST(Qwen3VlConfig, JsonRoundTripAndValidation) {
   bad = c;
   bad.vlm.deepstack_layers = {3, 1};
   expect_invalid(bad, "vlm.deepstack_layers");
+  bad = c;
+  bad.vlm.hidden_state = "middle";
+  expect_invalid(bad, "vlm.hidden_state");
+  bad = c;
+  bad.vlm.min_pixels = 0;  // Only with hf_dir, which supplies it.
+  expect_invalid(bad, "vlm.min_pixels");
+  EXPECT_EQ(ConfigFromJson(ConfigToJson(c)).vlm.hidden_state, "last_layer");
+  c.vlm.hidden_state = "final_norm";  // What a converted checkpoint trained under transformers 5 declares.
+  EXPECT_EQ(ConfigFromJson(ConfigToJson(c)).vlm.hidden_state, "final_norm");
   const auto paper = PresetConfig("paper-libero").vlm;
   EXPECT_EQ(paper.hidden_dim, 2560);
   EXPECT_EQ(paper.num_layers, 36);
