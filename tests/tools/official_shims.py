@@ -4,7 +4,7 @@ Each is installed only where the real package is missing, and none changes the a
 it stands in for: a plain-math F.scaled_dot_product_attention (what PyTorch documents as equivalent),
 an einops.rearrange/repeat subset (reshape/permute/expand), a minimal safetensors reader/writer, and
 import stubs for transformers and imageio (their users are not called). Shared by the generators in
-tests/tools/; scripts/bench-official.py carries the same shims inline.
+tests/tools/ and by scripts/bench-official.py.
 """
 
 import json
