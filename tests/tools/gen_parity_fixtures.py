@@ -16,7 +16,8 @@ Written (the default sizes differ from the public set in every dimension the iss
 head counts, head dim 24, a 96x64 image (transposed grid), batch 3 where the code allows it, 7 flow
 steps at shift 3): scheduler, attention_mask, dino_encoder (io + native and timm weights),
 wan_vae_encoder, umt5_encoder, cair, stwam_action_path (io, weights, official save_checkpoint .pt),
-training_loss. Not written: qwen3_vl/ (made by Hugging Face transformers, which this machine lacks).
+training_loss. Not written: qwen3_vl/, which tests/tools/gen_qwen3_vl_fixtures.py makes from Hugging Face
+transformers into the same --out folder.
 """
 
 import argparse
