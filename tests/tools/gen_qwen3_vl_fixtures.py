@@ -332,14 +332,14 @@ def hub_config(args):
             "hidden_act": "gelu_pytorch_tanh", "hidden_size": args.vision_hidden, "in_channels": 3,
             "initializer_range": 0.02, "intermediate_size": args.vision_ffn, "model_type": "qwen3_vl",
             "num_heads": args.vision_heads, "num_position_embeddings": args.position_table ** 2,
-            "out_hidden_size": args.hidden, "patch_size": 16, "spatial_merge_size": 2, "temporal_patch_size": 2,
+            "out_hidden_size": args.hidden, "patch_size": args.patch_size, "spatial_merge_size": 2, "temporal_patch_size": 2,
         },
         "vision_end_token_id": TOKEN_IDS["vision_end"],
         "vision_start_token_id": TOKEN_IDS["vision_start"],
     }
 
 
-# The real Qwen3-VL-4B-Instruct preprocessor_config.json.
+# The real Qwen3-VL-4B-Instruct preprocessor_config.json (patch_size follows --patch_size).
 PREPROCESSOR = {"image_mean": [0.5, 0.5, 0.5], "image_processor_type": "Qwen2VLImageProcessorFast",
                 "image_std": [0.5, 0.5, 0.5], "merge_size": 2, "patch_size": 16, "processor_class": "Qwen3VLProcessor",
                 "size": {"longest_edge": 16777216, "shortest_edge": 65536}, "temporal_patch_size": 2}
@@ -430,6 +430,7 @@ def make_image(h, w, gen):
 
 def processor(hf, min_pixels, max_pixels):
     kw = {k: v for k, v in PREPROCESSOR.items() if k not in ("image_processor_type", "processor_class", "size")}
+    assert kw["merge_size"] == 2 and kw["temporal_patch_size"] == 2
     return hf.image_processing.Qwen2VLImageProcessor(size={"shortest_edge": min_pixels, "longest_edge": max_pixels},
                                                      **kw)
 
@@ -591,7 +592,8 @@ def scenario_inputs(hf, tok, proc, turns):
 
 
 def smart_resize(hf, h, w, min_pixels, max_pixels):
-    return hf.image_processing.smart_resize(h, w, factor=32, min_pixels=min_pixels, max_pixels=max_pixels)
+    factor = PREPROCESSOR["patch_size"] * PREPROCESSOR["merge_size"]
+    return hf.image_processing.smart_resize(h, w, factor=factor, min_pixels=min_pixels, max_pixels=max_pixels)
 
 
 def pil_vs_torch(image, size):
@@ -628,6 +630,7 @@ def parse_args():
     p.add_argument("--vision_hidden", type=int, default=72)
     p.add_argument("--vision_heads", type=int, default=3)
     p.add_argument("--vision_ffn", type=int, default=112)
+    p.add_argument("--patch_size", type=int, default=16, help="vision and processor patch (the released 16)")
     p.add_argument("--position_table", type=int, default=8, help="side of the square position table")
     p.add_argument("--deepstack", default="0,2,3")
     p.add_argument("--min_pixels", type=int, default=4096, help="io scenarios' processor bounds")
@@ -689,6 +692,7 @@ def main():
         return check_mode(hf, args)
     folder = Path(args.out) / "qwen3_vl"
     folder.mkdir(parents=True, exist_ok=True)
+    PREPROCESSOR["patch_size"] = args.patch_size
     blobs, commit = source_blobs(hf.root), args.transformers_commit
     config_json = hub_config(args)
     model = build_model(hf, config_json)
@@ -746,7 +750,7 @@ def main():
         ip["image.%d" % i] = im
         ip["image_grid_thw.%d" % i] = grid
         ip["resized_hw.%d" % i] = torch.tensor([rh, rw], dtype=torch.int64)
-        full = pv.reshape(n, 3, 2, 16, 16)
+        full = pv.reshape(n, 3, 2, args.patch_size, args.patch_size)
         assert torch.equal(full[:, :, 0], full[:, :, 1])
         ip["pixel_values_t0.%d" % i] = full[:, :, 0].contiguous()
         mx, frac = pil_vs_torch(im, (rh, rw))
