@@ -58,8 +58,8 @@ std::vector<std::vector<LayerModulation>> ActionDenoiser::StepModulations(const 
     const LayerModulation m = action.block(layer).SplitModulation(all.t_mod);  // Each [steps * B, 1, D].
     for (int64_t i = 0; i < steps; ++i) {
       auto rows = [&](const torch::Tensor& t) { return t.narrow(0, i * batch, batch); };
-      out[static_cast<size_t>(i)].push_back({rows(m.shift_msa), rows(m.scale_msa), rows(m.gate_msa), rows(m.shift_mlp),
-                                             rows(m.scale_mlp), rows(m.gate_mlp)});
+      out[static_cast<size_t>(i)].push_back({rows(m.shift_msa), rows(m.gain_msa), rows(m.gate_msa), rows(m.shift_mlp),
+                                             rows(m.gain_mlp), rows(m.gate_mlp)});
     }
   }
   return out;

@@ -17,11 +17,11 @@ LayerModulation DiTBlockImpl::SplitModulation(const torch::Tensor& t_mod) const 
   auto m = base + t_mod;  // [B, 6, D] or [B, S, 6, D] (base broadcasts over B and S).
   auto chunks = m.chunk(6, per_token ? 2 : 1);
   for (auto& c : chunks) c = per_token ? c.squeeze(2) : c;  // [B, S, D] or [B, 1, D].
-  return {chunks[0], chunks[1], chunks[2], chunks[3], chunks[4], chunks[5]};
+  return {chunks[0], chunks[1] + 1, chunks[2], chunks[3], chunks[4] + 1, chunks[5]};
 }
 
 AttentionInputs DiTBlockImpl::BeginLayer(const torch::Tensor& x, const LayerModulation& mod, const RopeTable& rope) {
-  auto h = Modulate(PlainLayerNorm(x, eps_), mod.shift_msa, mod.scale_msa);
+  auto h = Modulate(PlainLayerNorm(x, eps_), mod.shift_msa, mod.gain_msa);
   auto q = self_attn_->norm_q->forward(self_attn_->q->forward(h));
   auto k = self_attn_->norm_k->forward(self_attn_->k->forward(h));
   auto v = self_attn_->v->forward(h);
@@ -34,13 +34,13 @@ CrossAttentionContext DiTBlockImpl::ProjectContext(const torch::Tensor& context,
 
 torch::Tensor DiTBlockImpl::FinishLayer(const torch::Tensor& x, const torch::Tensor& attention,
                                         const LayerModulation& mod, const CrossAttentionContext& context) {
-  auto out = x + mod.gate_msa * self_attn_->o->forward(attention);
+  auto out = torch::addcmul(x, mod.gate_msa, self_attn_->o->forward(attention));
   auto q = cross_attn_->norm_q->forward(cross_attn_->q->forward(norm3_->forward(out)));
   torch::Tensor mask;
   if (context.mask.defined()) mask = context.mask.unsqueeze(1);  // [B, 1, L]: same for every query.
   out = out + cross_attn_->o->forward(MultiHeadAttention(q, context.k, context.v, num_heads_, mask));
-  auto h = Modulate(PlainLayerNorm(out, eps_), mod.shift_mlp, mod.scale_mlp);
-  return out + mod.gate_mlp * ffn_->forward(h);
+  auto h = Modulate(PlainLayerNorm(out, eps_), mod.shift_mlp, mod.gain_mlp);
+  return torch::addcmul(out, mod.gate_mlp, ffn_->forward(h));
 }
 
 }  // namespace stwam

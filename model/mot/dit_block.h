@@ -10,8 +10,9 @@
 namespace stwam {
 
 // The six modulation chunks of a layer, each broadcastable to the expert's tokens [B, S, hidden].
+// The gains are 1 + the official scale chunks: what multiplies the normalised input.
 struct LayerModulation {
-  torch::Tensor shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp;
+  torch::Tensor shift_msa, gain_msa, gate_msa, shift_mlp, gain_mlp, gate_mlp;
 };
 
 // q/k/v of one expert for the joint attention: [B, S, heads*head_dim], q and k RMS-normalised

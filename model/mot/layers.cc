@@ -11,9 +11,12 @@ RmsNormImpl::RmsNormImpl(int64_t dim, double eps) : eps_(eps) {
 }
 
 torch::Tensor RmsNormImpl::forward(const torch::Tensor& x) {
-  auto xf = x.to(torch::kFloat32);
-  auto normed = xf * torch::rsqrt(xf.pow(2).mean(-1, /*keepdim=*/true) + eps_);
-  return normed.to(x.scalar_type()) * weight_;
+  // Few kernels: this runs three times per layer and flow step on a few dozen tokens, where each
+  // dispatch costs more than its arithmetic. add_ on the fresh mean is autograd-safe.
+  const bool f32 = x.scalar_type() == torch::kFloat32;
+  const auto xf = f32 ? x : x.to(torch::kFloat32);
+  auto normed = xf * torch::rsqrt(xf.square().mean(-1, /*keepdim=*/true).add_(eps_));
+  return (f32 ? normed : normed.to(x.scalar_type())) * weight_;
 }
 
 MlpImpl::MlpImpl(int64_t in_dim, int64_t hidden_dim, int64_t out_dim, Activation activation) : activation_(activation) {
@@ -44,8 +47,8 @@ AttentionProjectionsImpl::AttentionProjectionsImpl(int64_t hidden_dim, int64_t n
   norm_k = register_module("norm_k", RmsNorm(attn_dim, eps));
 }
 
-torch::Tensor Modulate(const torch::Tensor& x, const torch::Tensor& shift, const torch::Tensor& scale) {
-  return x * (1 + scale) + shift;
+torch::Tensor Modulate(const torch::Tensor& x, const torch::Tensor& shift, const torch::Tensor& gain) {
+  return torch::addcmul(shift, x, gain);
 }
 
 torch::Tensor PlainLayerNorm(const torch::Tensor& x, double eps) {

@@ -55,8 +55,8 @@ class AttentionProjectionsImpl : public torch::nn::Module {
 };
 TORCH_MODULE(AttentionProjections);
 
-// x * (1 + scale) + shift.
-torch::Tensor Modulate(const torch::Tensor& x, const torch::Tensor& shift, const torch::Tensor& scale);
+// x * gain + shift, in one kernel (gain = 1 + the official scale).
+torch::Tensor Modulate(const torch::Tensor& x, const torch::Tensor& shift, const torch::Tensor& gain);
 
 // LayerNorm without affine parameters over the last dimension.
 torch::Tensor PlainLayerNorm(const torch::Tensor& x, double eps);
