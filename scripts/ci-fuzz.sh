@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# CI fuzzing (issue 9): builds the libFuzzer targets of tests/fuzz with clang-14 (coverage + ASan + UBSan)
+# CI fuzzing (issue 9): builds the libFuzzer targets of tests/fuzz with the release's clang (14 on Debian 12, 19 on 13; coverage + ASan + UBSan)
 # in build/fuzz, compiling only what they need (no model library, no clients, no GoogleTest suites), and
 # runs each for a bounded time over its checked-in seeds and regressions (`ctest -L fuzz`). Fails on any
 # finding; the input that caused it is left in build/fuzz/fuzz-artifacts/<target>/.
@@ -16,16 +16,23 @@ SECONDS_PER_TARGET="${STWAM_FUZZ_CI_SECONDS:-20}"
 JOBS="${JOBS:-2}"
 TARGETS=(safetensors_fuzz checkpoint_fuzz observation_fuzz policy_service_fuzz piper_protocol_fuzz)
 
-for tool in clang-14 clang++-14; do
+# The clang that scripts/setup-debian.sh installs for this release; STWAM_FUZZ_CLANG_VERSION overrides it.
+. /etc/os-release
+case "${VERSION_ID:-}" in
+  13) default_clang=19 ;;
+  *) default_clang=14 ;;
+esac
+CLANG_VERSION="${STWAM_FUZZ_CLANG_VERSION:-$default_clang}"
+for tool in "clang-$CLANG_VERSION" "clang++-$CLANG_VERSION"; do
   if ! command -v "$tool" >/dev/null 2>&1; then
-    echo "[ci-fuzz] $tool not found: run scripts/setup-debian.sh (clang-14, libclang-rt-14-dev)" >&2
+    echo "[ci-fuzz] $tool not found: run scripts/setup-debian.sh (clang-$CLANG_VERSION, libclang-rt-$CLANG_VERSION-dev)" >&2
     exit 1
   fi
 done
 
 start=$(date +%s)
 echo "[ci-fuzz] configure $BUILD"
-CC=clang-14 CXX=clang++-14 cmake -S "$ROOT" -B "$BUILD" -G Ninja -DCMAKE_BUILD_TYPE=Release -DCMAKE_CXX_FLAGS_RELEASE="-O2 -DNDEBUG" \
+CC="clang-$CLANG_VERSION" CXX="clang++-$CLANG_VERSION" cmake -S "$ROOT" -B "$BUILD" -G Ninja -DCMAKE_BUILD_TYPE=Release -DCMAKE_CXX_FLAGS_RELEASE="-O2 -DNDEBUG" \
   -DSTWAM_BUILD_FUZZERS=ON -DSTWAM_BUILD_MODEL=OFF -DSTWAM_BUILD_CLIENTS=OFF -DSTWAM_BUILD_TESTS=OFF \
   -DSTWAM_FUZZ_CI_SECONDS="$SECONDS_PER_TARGET" >/dev/null
 echo "[ci-fuzz] build ${TARGETS[*]}"

@@ -1,7 +1,15 @@
 #!/usr/bin/env bash
-# Installs every Debian 12 package stwam-serve needs to build, test and run.
+# Installs every Debian package stwam-serve needs to build, test and run, on Debian 12 (bookworm) or
+# 13 (trixie; LibTorch 2.6 instead of 1.13, clang 19 instead of 14).
 # Idempotent: packages already present are left alone. Needs root (or sudo).
 set -euo pipefail
+
+# The release's clang for the fuzzers (scripts/ci-fuzz.sh finds it the same way).
+. /etc/os-release
+case "${VERSION_ID:-}" in
+  13) CLANG_VERSION=19 ;;
+  *) CLANG_VERSION=14 ;;
+esac
 
 PACKAGES=(
   build-essential cmake ninja-build ccache pkg-config git
@@ -15,9 +23,10 @@ PACKAGES=(
   libgtest-dev libgmock-dev
   libsentencepiece-dev
   libpcre2-dev libicu-dev
-  libmujoco-dev libqhull-dev libosmesa6-dev
-  # Fuzzing (scripts/ci-fuzz.sh, tests/fuzz): clang/clang++ 14 and its libFuzzer + sanitizer runtimes.
-  clang-14 libclang-rt-14-dev
+  # The simulator renders through OSMesa or EGL (client/sim/render.cc includes EGL/egl.h).
+  libmujoco-dev libqhull-dev libosmesa6-dev libegl-dev
+  # Fuzzing (scripts/ci-fuzz.sh, tests/fuzz): clang/clang++ and its libFuzzer + sanitizer runtimes.
+  "clang-$CLANG_VERSION" "libclang-rt-$CLANG_VERSION-dev"
   # Deployment checks (tests/deploy): promtool + a real Prometheus, nginx as the gRPC front proxy,
   # PyYAML for the manifest checks.
   prometheus nginx python3 python3-yaml

@@ -1,5 +1,7 @@
 #include "model/encoders/vae_encoder.h"
 
+#include <torch/version.h>
+
 #include <array>
 #include <cmath>
 #include <deque>
@@ -47,7 +49,8 @@ using torch::Tensor;
 // ATen's own heuristic sends single-image convs with small activations, 1x1 convs when
 // single-threaded and every 3D conv to its native im2col + BLAS kernels, which are 10-40x slower
 // (with Debian's reference BLAS: 3D 3x3x3 conv 269 ms vs 7 ms, a 64-channel 12x24 conv 23 ms vs
-// 0.3 ms). Other dtypes/devices (bf16/fp16 CPU, float64, CUDA) keep the regular dispatch.
+// 0.3 ms). bf16 on CPU runs channels-last under LibTorch 2.x (below); other dtypes/devices (fp16 CPU,
+// float64, CUDA) keep the regular dispatch.
 Tensor Conv(const Tensor& x, const Tensor& weight, const Tensor& bias, torch::IntArrayRef stride,
             torch::IntArrayRef padding) {
   if (x.device().is_cpu() && x.scalar_type() == torch::kFloat32 && at::hasMKLDNN() &&
@@ -55,6 +58,19 @@ Tensor Conv(const Tensor& x, const Tensor& weight, const Tensor& bias, torch::In
     const std::vector<int64_t> dilation(stride.size(), 1);
     return at::mkldnn_convolution(x, weight, bias, padding, stride, dilation, /*groups=*/1);
   }
+#if TORCH_VERSION_MAJOR >= 2
+  // The oneDNN inside LibTorch 2.6 computes bf16 convolutions wrongly in the channel-first layout
+  // when the output channels are not a multiple of 16 (errors of 0.2-0.3 on an AVX512-bf16 CPU);
+  // the channels-last kernels are right. LibTorch 1.13 is right in both layouts.
+  if (x.device().is_cpu() && x.scalar_type() == torch::kBFloat16) {
+    const auto format = x.dim() == 4 ? torch::MemoryFormat::ChannelsLast : torch::MemoryFormat::ChannelsLast3d;
+    const Tensor xl = x.contiguous(format);
+    const Tensor wl = weight.contiguous(format);
+    const Tensor y =
+        x.dim() == 4 ? torch::conv2d(xl, wl, bias, stride, padding) : torch::conv3d(xl, wl, bias, stride, padding);
+    return y.contiguous();
+  }
+#endif
   return x.dim() == 4 ? torch::conv2d(x, weight, bias, stride, padding)
                       : torch::conv3d(x, weight, bias, stride, padding);
 }

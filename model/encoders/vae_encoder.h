@@ -17,6 +17,11 @@ namespace stwam {
 namespace vae_detail {
 class EncoderBodyImpl;  // The `encoder.*` module tree, defined in the .cc.
 class CausalConvImpl;
+
+// The encoder's convolution: 2D for a 4-D `x`, 3D for a 5-D one; one group, no dilation. The result has the dtype of
+// `x` and the default contiguous layout, whichever kernel computed it.
+torch::Tensor Conv(const torch::Tensor& x, const torch::Tensor& weight, const torch::Tensor& bias,
+                   torch::IntArrayRef stride, torch::IntArrayRef padding);
 }  // namespace vae_detail
 
 // Parameters are named as in Wan2.2_VAE.safetensors (`encoder.*`, `conv1.*`; no decoder), so

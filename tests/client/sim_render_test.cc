@@ -2,6 +2,7 @@
 // changes them (deterministically).
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <memory>
 

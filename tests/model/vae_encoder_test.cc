@@ -203,6 +203,35 @@ TEST(VaeEncoder, Bfloat16ModelTracksFloat32) {
   EXPECT_TRUE(AllClose(clip.squeeze(2), reference, 0.05, 0.05));
 }
 
+// Output widths that are and are not multiples of 16: LibTorch 2.6's oneDNN got the latter wrong
+// in bf16 in the channel-first layout (vae_detail::Conv runs them channels-last).
+TEST(VaeEncoder, Bfloat16ConvTracksFloat32ForEveryOutputWidth) {
+  torch::manual_seed(11);
+  for (int64_t out : {12, 16, 20, 48}) {
+    const auto x2 = torch::randn({2, 24, 10, 14});
+    const auto w2 = torch::randn({out, 24, 3, 3}) * 0.1;
+    const auto x3 = torch::randn({1, 24, 3, 8, 10});
+    const auto w3 = torch::randn({out, 24, 3, 3, 3}) * 0.1;
+    const auto b = torch::randn({out}) * 0.1;
+    const auto bf = [](const torch::Tensor& t) { return t.to(torch::kBFloat16); };
+    // The float32 reference from the bf16-rounded inputs, so that only the kernel's own error remains.
+    const auto ref2 = vae_detail::Conv(bf(x2).to(torch::kFloat32), bf(w2).to(torch::kFloat32),
+                                       bf(b).to(torch::kFloat32), {1, 1}, {1, 1});
+    const auto got2 = vae_detail::Conv(bf(x2), bf(w2), bf(b), {1, 1}, {1, 1});
+    EXPECT_EQ(got2.scalar_type(), torch::kBFloat16);
+    EXPECT_TRUE(got2.is_contiguous());
+    EXPECT_EQ(got2.sizes(), ref2.sizes());
+    EXPECT_TRUE(AllClose(got2.to(torch::kFloat32), ref2, 0.03, 0.02)) << "2D, " << out << " output channels";
+    const auto ref3 = vae_detail::Conv(bf(x3).to(torch::kFloat32), bf(w3).to(torch::kFloat32),
+                                       bf(b).to(torch::kFloat32), {1, 1, 1}, {0, 1, 1});
+    const auto got3 = vae_detail::Conv(bf(x3), bf(w3), bf(b), {1, 1, 1}, {0, 1, 1});
+    EXPECT_EQ(got3.scalar_type(), torch::kBFloat16);
+    EXPECT_TRUE(got3.is_contiguous());
+    EXPECT_EQ(got3.sizes(), ref3.sizes());
+    EXPECT_TRUE(AllClose(got3.to(torch::kFloat32), ref3, 0.03, 0.02)) << "3D, " << out << " output channels";
+  }
+}
+
 TEST(VaeEncoder, NormalizeUsesPublishedConstants) {
   VaeEncoder vae(TinyConfig());
   auto mu = torch::randn({2, 48, 3, 4});

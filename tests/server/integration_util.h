@@ -7,6 +7,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdlib>
+#include <ctime>
 #include <fstream>
 #include <memory>
 #include <optional>
@@ -203,6 +204,16 @@ struct Pki {
 
 inline bool Run(const std::string& cmd) { return std::system((cmd + " >/dev/null 2>&1").c_str()) == 0; }
 
+// The UTC time `days` days ago in OpenSSL's YYYYMMDDHHMMSSZ form.
+inline std::string UtcDaysAgo(int days) {
+  const std::time_t t = std::time(nullptr) - static_cast<std::time_t>(days) * 86400;
+  std::tm tm{};
+  gmtime_r(&t, &tm);
+  char buf[32];
+  std::strftime(buf, sizeof(buf), "%Y%m%d%H%M%SZ", &tm);
+  return buf;
+}
+
 inline std::unique_ptr<Pki> MakePki() {
   auto pki = std::make_unique<Pki>();
   const std::string d = pki->dir.path();
@@ -219,13 +230,15 @@ inline std::unique_ptr<Pki> MakePki() {
                ".pem");
   };
   auto expired = [&](const std::string& name, const std::string& ca_name, const std::string& ext) {
-    // -days -1: valid until yesterday.
+    // Valid for a day that ended yesterday. OpenSSL >= 3.4 takes explicit dates (and refuses a
+    // negative -days); older ones only -days -1.
     std::ofstream(d + "/" + name + ".ext") << ext << "\n";
+    const std::string sign = "openssl x509 -req -in " + d + "/" + name + ".csr -CA " + d + "/" + ca_name +
+                             ".pem -CAkey " + d + "/" + ca_name + ".key -CAcreateserial -extfile " + d + "/" + name +
+                             ".ext -out " + d + "/" + name + ".pem";
     return Run("openssl req -newkey rsa:2048 -nodes -subj /CN=" + name + " -keyout " + d + "/" + name + ".key -out " +
                d + "/" + name + ".csr") &&
-           Run("openssl x509 -req -days -1 -in " + d + "/" + name + ".csr -CA " + d + "/" + ca_name + ".pem -CAkey " +
-               d + "/" + ca_name + ".key -CAcreateserial -extfile " + d + "/" + name + ".ext -out " + d + "/" + name +
-               ".pem");
+           (Run(sign + " -not_before " + UtcDaysAgo(2) + " -not_after " + UtcDaysAgo(1)) || Run(sign + " -days -1"));
   };
   pki->ok = ca("ca") && ca("other_ca") && leaf("server", "ca", "subjectAltName=IP:127.0.0.1,DNS:localhost") &&
             leaf("client", "ca", "extendedKeyUsage=clientAuth") &&
