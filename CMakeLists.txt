@@ -80,8 +80,9 @@ endif()
 if(STWAM_BUILD_SERVER)
   add_subdirectory(server)
 endif()
-# Clients (issue 5): the stwam_client library and the stwam-sim MuJoCo client; never LibTorch.
-if(STWAM_BUILD_CLIENTS)
+# Clients (issue 5): the stwam_client library and the stwam-sim MuJoCo client; never LibTorch. The
+# server build needs the library as well (stwam-loadgen).
+if(STWAM_BUILD_SERVER OR STWAM_BUILD_CLIENTS)
   add_subdirectory(client)
 endif()
 if(STWAM_BUILD_TESTS)

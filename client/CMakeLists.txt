@@ -1,6 +1,8 @@
 # Clients of the policy server. Nothing here may link LibTorch: thin clients run on a robot's
 # small computer (check: `ldd build/client/stwam-sim build/tests/stwam_client_tests | grep -E "libtorch|libc10"` is empty).
-find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio)
+# The library is built with the server too (stwam-loadgen is its client); the simulator and the
+# Piper client only with STWAM_BUILD_CLIENTS.
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
 
 # Library: PolicyClient (channel, sessions, streaming), image encoding, chunk executor.
 add_library(stwam_client STATIC policy_client.cc image_encoding.cc chunk_executor.cc)
@@ -8,6 +10,11 @@ target_include_directories(stwam_client PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(stwam_client PUBLIC stwam_proto gRPC::grpc++ absl::status absl::statusor
                       PRIVATE opencv_core opencv_imgproc opencv_imgcodecs)
 stwam_set_warnings(stwam_client)
+
+if(NOT STWAM_BUILD_CLIENTS)
+  return()
+endif()
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio)
 
 # The MuJoCo simulator client. Debian's libmujoco-dev ships a CMake config (target mujoco::mujoco);
 # fall back to a plain library search elsewhere. OSMesa comes through pkg-config; EGL is loaded at

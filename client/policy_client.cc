@@ -1,6 +1,7 @@
 #include "client/policy_client.h"
 
 #include <algorithm>
+#include <cstdio>
 #include <fstream>
 #include <random>
 #include <sstream>
@@ -46,6 +47,30 @@ absl::Status FromGrpc(const grpc::Status& status, const std::string& what) {
   return absl::Status(static_cast<absl::StatusCode>(status.error_code()), what + ": " + status.error_message());
 }
 
+std::string NewAffinityKey() {
+  // std::random_device reads the kernel's generator on Linux; one draw per session is cheap.
+  std::random_device rd;
+  std::uniform_int_distribution<uint32_t> word;
+  char buf[33];
+  std::snprintf(buf, sizeof(buf), "%08x%08x%08x%08x", word(rd), word(rd), word(rd), word(rd));
+  return std::string(buf, 32);
+}
+
+absl::Status ValidateAffinityHeader(const std::string& header) {
+  if (header.empty()) return absl::OkStatus();
+  auto bad = [&](const std::string& why) {
+    return absl::InvalidArgumentError("affinity_header '" + header + "': " + why);
+  };
+  for (char c : header) {
+    const bool ok = (c >= 'a' && c <= 'z') || (c >= '0' && c <= '9') || c == '-' || c == '_' || c == '.';
+    if (!ok) return bad("only lowercase letters, digits, '-', '_' and '.' are allowed");
+  }
+  if (header.rfind("grpc-", 0) == 0) return bad("the grpc- prefix is reserved");
+  if (header.size() >= 4 && header.compare(header.size() - 4, 4, "-bin") == 0) return bad("-bin marks binary values");
+  if (header == "authorization") return bad("carries the bearer token");
+  return absl::OkStatus();
+}
+
 std::chrono::milliseconds BackoffDelay(const ClientOptions& o, int attempt) {
   double ms = static_cast<double>(o.initial_backoff.count());
   for (int i = 1; i < attempt; ++i) ms *= o.backoff_multiplier;
@@ -61,6 +86,7 @@ PolicyClient::PolicyClient(std::shared_ptr<grpc::Channel> channel, const ClientO
 PolicyClient::~PolicyClient() = default;
 
 absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Connect(const ClientOptions& options) {
+  if (absl::Status st = ValidateAffinityHeader(options.affinity_header); !st.ok()) return st;
   std::shared_ptr<grpc::ChannelCredentials> creds;
   grpc::ChannelArguments args;
   args.SetMaxSendMessageSize(options.max_message_bytes);
@@ -97,11 +123,12 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Connect(const Client
 
 absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::ConnectChannel(std::shared_ptr<grpc::Channel> channel,
                                                                            const ClientOptions& options) {
+  if (absl::Status st = ValidateAffinityHeader(options.affinity_header); !st.ok()) return st;
   std::unique_ptr<PolicyClient> client(new PolicyClient(std::move(channel), options));
   const auto deadline = std::chrono::steady_clock::now() + options.connect_timeout;
   for (int attempt = 1;; ++attempt) {
     grpc::ClientContext ctx;
-    client->Prepare(&ctx, options.info_timeout);
+    client->Prepare(&ctx, options.info_timeout, /*affinity_key=*/"");
     ctx.set_wait_for_ready(true);  // Wait for the connection instead of failing fast.
     v1::GetPolicyInfoRequest req;
     grpc::Status st = client->stub_->GetPolicyInfo(&ctx, req, &client->info_);
@@ -116,16 +143,22 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::ConnectChannel(std::
   }
 }
 
-void PolicyClient::Prepare(grpc::ClientContext* ctx, std::chrono::milliseconds timeout) const {
+void PolicyClient::Prepare(grpc::ClientContext* ctx, std::chrono::milliseconds timeout,
+                           const std::string& affinity_key) const {
   ctx->set_deadline(std::chrono::system_clock::now() + timeout);
   if (!options_.auth_token.empty()) ctx->AddMetadata("authorization", "Bearer " + options_.auth_token);
+  if (!affinity_key.empty()) ctx->AddMetadata(options_.affinity_header, affinity_key);
+}
+
+std::string PolicyClient::DrawAffinityKey() const {
+  return options_.affinity_header.empty() ? std::string() : NewAffinityKey();
 }
 
 grpc::Status PolicyClient::WithRetry(const std::function<grpc::Status(grpc::ClientContext*)>& call,
-                                     std::chrono::milliseconds timeout) {
+                                     std::chrono::milliseconds timeout, const std::string& affinity_key) {
   for (int attempt = 1;; ++attempt) {
     grpc::ClientContext ctx;
-    Prepare(&ctx, timeout);
+    Prepare(&ctx, timeout, affinity_key);
     grpc::Status st = call(&ctx);
     if (!Retryable(st) || attempt >= options_.max_attempts) return st;
     retries_++;
@@ -137,7 +170,7 @@ absl::StatusOr<v1::PolicyInfo> PolicyClient::FetchPolicyInfo() {
   v1::PolicyInfo info;
   grpc::Status st =
       WithRetry([&](grpc::ClientContext* ctx) { return stub_->GetPolicyInfo(ctx, v1::GetPolicyInfoRequest(), &info); },
-                options_.info_timeout);
+                options_.info_timeout, /*affinity_key=*/"");
   if (!st.ok()) return FromGrpc(st, "GetPolicyInfo");
   return info;
 }
@@ -147,30 +180,37 @@ absl::StatusOr<std::unique_ptr<Session>> PolicyClient::CreateSession(const std::
   req.set_instruction(instruction);
   req.set_client_name(options_.client_name);
   v1::CreateSessionResponse resp;
+  // Drawn before the call: the proxy must route CreateSession itself to the replica that will hold it.
+  std::string key = DrawAffinityKey();
   grpc::Status st = WithRetry([&](grpc::ClientContext* ctx) { return stub_->CreateSession(ctx, req, &resp); },
-                              options_.session_timeout);
+                              options_.session_timeout, key);
   if (!st.ok()) return FromGrpc(st, "CreateSession");
-  return std::unique_ptr<Session>(new Session(this, resp.session_id(), instruction));
+  return std::unique_ptr<Session>(new Session(this, resp.session_id(), std::move(key), instruction));
 }
 
 // ---------------------------------------------------------------------------------------------
 // Session
 
-Session::Session(PolicyClient* client, std::string id, std::string instruction)
-    : client_(client), id_(std::move(id)), instruction_(std::move(instruction)) {}
+Session::Session(PolicyClient* client, std::string id, std::string affinity_key, std::string instruction)
+    : client_(client),
+      id_(std::move(id)),
+      affinity_key_(std::move(affinity_key)),
+      instruction_(std::move(instruction)) {}
 
 Session::~Session() {
-  std::string id;
+  std::string id, key;
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (closed_) return;
     closed_ = true;
     id = id_;
+    key = affinity_key_;
   }
   // One short attempt: the server evicts idle sessions anyway.
   grpc::ClientContext ctx;
   client_->Prepare(
-      &ctx, std::min<std::chrono::milliseconds>(client_->options_.session_timeout, std::chrono::milliseconds(2000)));
+      &ctx, std::min<std::chrono::milliseconds>(client_->options_.session_timeout, std::chrono::milliseconds(2000)),
+      key);
   v1::CloseSessionRequest req;
   req.set_session_id(id);
   v1::CloseSessionResponse resp;
@@ -182,6 +222,16 @@ std::string Session::id() const {
   return id_;
 }
 
+std::string Session::affinity_key() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return affinity_key_;
+}
+
+std::pair<std::string, std::string> Session::Route() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return {id_, affinity_key_};
+}
+
 bool Session::Reopen(const std::string& lost_id) {
   if (!client_->options_.reopen_lost_sessions) return false;
   std::lock_guard<std::mutex> lock(mu_);
@@ -191,11 +241,14 @@ bool Session::Reopen(const std::string& lost_id) {
   req.set_instruction(instruction_);
   req.set_client_name(client_->options_.client_name);
   v1::CreateSessionResponse resp;
+  // The new session may be placed on another replica: it gets a key of its own.
+  std::string key = client_->DrawAffinityKey();
   grpc::Status st =
       client_->WithRetry([&](grpc::ClientContext* ctx) { return client_->stub_->CreateSession(ctx, req, &resp); },
-                         client_->options_.session_timeout);
+                         client_->options_.session_timeout, key);
   if (!st.ok()) return false;
   id_ = resp.session_id();
+  affinity_key_ = std::move(key);
   episode_ = 0;
   reopened_++;
   return true;
@@ -203,14 +256,14 @@ bool Session::Reopen(const std::string& lost_id) {
 
 absl::Status Session::Reset(const std::optional<std::string>& instruction) {
   for (int pass = 0;; ++pass) {
-    const std::string sid = id();
+    const auto [sid, key] = Route();
     v1::ResetSessionRequest req;
     req.set_session_id(sid);
     if (instruction) req.set_instruction(*instruction);
     v1::ResetSessionResponse resp;
     grpc::Status st =
         client_->WithRetry([&](grpc::ClientContext* ctx) { return client_->stub_->ResetSession(ctx, req, &resp); },
-                           client_->options_.session_timeout);
+                           client_->options_.session_timeout, key);
     if (st.ok()) {
       if (instruction) {
         std::lock_guard<std::mutex> lock(mu_);
@@ -233,14 +286,14 @@ absl::Status Session::Reset(const std::optional<std::string>& instruction) {
 
 absl::StatusOr<v1::PushFramesResponse> Session::PushFrames(const std::vector<v1::Observation>& frames) {
   for (int pass = 0;; ++pass) {
-    const std::string sid = id();
+    const auto [sid, key] = Route();
     v1::PushFramesRequest req;
     req.set_session_id(sid);
     for (const auto& f : frames) *req.add_frames() = f;
     v1::PushFramesResponse resp;
     grpc::Status st =
         client_->WithRetry([&](grpc::ClientContext* ctx) { return client_->stub_->PushFrames(ctx, req, &resp); },
-                           client_->options_.push_timeout);
+                           client_->options_.push_timeout, key);
     if (st.ok()) return resp;
     if (st.error_code() == grpc::StatusCode::NOT_FOUND && pass == 0 && Reopen(sid)) continue;
     return FromGrpc(st, "PushFrames");
@@ -249,13 +302,14 @@ absl::StatusOr<v1::PushFramesResponse> Session::PushFrames(const std::vector<v1:
 
 absl::StatusOr<v1::ActionChunk> Session::Act(const v1::Observation& observation) {
   for (int pass = 0;; ++pass) {
-    const std::string sid = id();
+    const auto [sid, key] = Route();
     v1::ActRequest req;
     req.set_session_id(sid);
     *req.mutable_observation() = observation;
     v1::ActionChunk chunk;
-    grpc::Status st = client_->WithRetry(
-        [&](grpc::ClientContext* ctx) { return client_->stub_->Act(ctx, req, &chunk); }, client_->options_.act_timeout);
+    grpc::Status st =
+        client_->WithRetry([&](grpc::ClientContext* ctx) { return client_->stub_->Act(ctx, req, &chunk); },
+                           client_->options_.act_timeout, key);
     if (st.ok()) return chunk;
     if (st.error_code() == grpc::StatusCode::NOT_FOUND && pass == 0 && Reopen(sid)) continue;
     return FromGrpc(st, "Act");
@@ -263,24 +317,26 @@ absl::StatusOr<v1::ActionChunk> Session::Act(const v1::Observation& observation)
 }
 
 absl::Status Session::Close() {
-  std::string sid;
+  std::string sid, key;
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (closed_) return absl::FailedPreconditionError("session already closed");
     closed_ = true;
     sid = id_;
+    key = affinity_key_;
   }
   v1::CloseSessionRequest req;
   req.set_session_id(sid);
   v1::CloseSessionResponse resp;
   grpc::Status st =
       client_->WithRetry([&](grpc::ClientContext* ctx) { return client_->stub_->CloseSession(ctx, req, &resp); },
-                         client_->options_.session_timeout);
+                         client_->options_.session_timeout, key);
   return FromGrpc(st, "CloseSession");
 }
 
 absl::StatusOr<std::unique_ptr<SessionStream>> Session::OpenStream() {
-  std::unique_ptr<SessionStream> s(new SessionStream(client_, id()));
+  const auto [sid, key] = Route();
+  std::unique_ptr<SessionStream> s(new SessionStream(client_, sid, key));
   if (!s->stream_) return absl::UnavailableError("StreamSession: could not start the call");
   return s;
 }
@@ -288,9 +344,9 @@ absl::StatusOr<std::unique_ptr<SessionStream>> Session::OpenStream() {
 // ---------------------------------------------------------------------------------------------
 // SessionStream
 
-SessionStream::SessionStream(PolicyClient* client, std::string session_id)
+SessionStream::SessionStream(PolicyClient* client, std::string session_id, const std::string& affinity_key)
     : client_(client), session_id_(std::move(session_id)) {
-  client_->Prepare(&ctx_, client_->options_.stream_timeout);
+  client_->Prepare(&ctx_, client_->options_.stream_timeout, affinity_key);
   stream_ = client_->stub_->StreamSession(&ctx_);
   if (stream_) reader_ = std::thread([this] { ReaderLoop(); });
 }

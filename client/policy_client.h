@@ -8,13 +8,21 @@
 //   (*session)->Reset("push the puck");                            // next episode
 //   // ~Session closes it on the server.
 //
-// Every call carries a deadline (ClientOptions), the bearer token when one is set, and is retried
+// Every call carries a deadline (ClientOptions), the bearer token when one is set, the session's
+// affinity key (below), and is retried
 // with exponential backoff while the server answers UNAVAILABLE (connection lost, model still
 // loading, draining) or CANCELLED (this library never cancels its own calls, so that comes from a
 // server shutting down under the call). Retrying is safe for every RPC of this API: frames and queries at a step the
 // session already holds replace it. A session the server no longer knows (NOT_FOUND: evicted after
 // its idle timeout, or the server restarted) is re-created with the same instruction when
 // `reopen_lost_sessions` is set; its history then starts afresh.
+//
+// Session affinity: behind a proxy that spreads calls over several replicas, every call of a session
+// must reach the replica that holds it. Each Session draws a random routing key before its
+// CreateSession and sends it as `ClientOptions::affinity_header` on every call of the session
+// (streams included), so a proxy that hashes on that header (deploy/nginx) keeps the session on one
+// replica; a re-created session draws a new key, as it may land elsewhere. The key is not the session
+// id: that is a secret and exists only after CreateSession returns.
 #pragma once
 
 #include <grpcpp/grpcpp.h>
@@ -30,6 +38,7 @@
 #include <optional>
 #include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
 #include "absl/status/status.h"
@@ -54,6 +63,10 @@ struct ClientOptions {
 
   // Sent as `authorization: Bearer <token>` on every call when non-empty.
   std::string auth_token;
+
+  // Metadata key of the session-affinity routing key (lowercase, a legal gRPC header name); empty
+  // sends none. proto/stwam/v1/policy.proto names the default.
+  std::string affinity_header = "x-stwam-session";
 
   // Per-call deadlines.
   std::chrono::milliseconds info_timeout{5000};
@@ -86,6 +99,13 @@ absl::Status FromGrpc(const grpc::Status& status, const std::string& what);
 // The backoff before retry `attempt` (1-based) without jitter; exposed for tests.
 std::chrono::milliseconds BackoffDelay(const ClientOptions& options, int attempt);
 
+// A fresh session-affinity key: 128 random bits as 32 lowercase hex characters.
+std::string NewAffinityKey();
+
+// OK when `header` may carry the affinity key: empty, or a lowercase gRPC header name that is not
+// reserved (no leading ':' or "grpc-", no "-bin" suffix, not `authorization`). INVALID_ARGUMENT otherwise.
+absl::Status ValidateAffinityHeader(const std::string& header);
+
 class Session;
 class SessionStream;
 
@@ -94,7 +114,7 @@ class PolicyClient {
  public:
   // Builds the channel from `options` and fetches PolicyInfo, retrying UNAVAILABLE / DEADLINE_EXCEEDED
   // until options.connect_timeout. Errors: the last RPC status, or INVALID_ARGUMENT for unreadable
-  // TLS files.
+  // TLS files or a bad affinity_header.
   static absl::StatusOr<std::unique_ptr<PolicyClient>> Connect(const ClientOptions& options);
   // Same over an existing channel (in-process servers, tests).
   static absl::StatusOr<std::unique_ptr<PolicyClient>> ConnectChannel(std::shared_ptr<grpc::Channel> channel,
@@ -117,10 +137,13 @@ class PolicyClient {
   friend class Session;
   friend class SessionStream;
   PolicyClient(std::shared_ptr<grpc::Channel> channel, const ClientOptions& options);
-  void Prepare(grpc::ClientContext* ctx, std::chrono::milliseconds timeout) const;
-  // Runs `call` (which sets up its own context via Prepare) with the retry policy.
+  // Deadline, token and, when `affinity_key` is not empty, the affinity header.
+  void Prepare(grpc::ClientContext* ctx, std::chrono::milliseconds timeout, const std::string& affinity_key) const;
+  // Runs `call` in a fresh context per attempt (prepared as above) with the retry policy.
   grpc::Status WithRetry(const std::function<grpc::Status(grpc::ClientContext*)>& call,
-                         std::chrono::milliseconds timeout);
+                         std::chrono::milliseconds timeout, const std::string& affinity_key);
+  // A key for a new session: empty when no affinity header is configured.
+  std::string DrawAffinityKey() const;
 
   ClientOptions options_;
   std::shared_ptr<grpc::Channel> channel_;
@@ -139,6 +162,8 @@ class Session {
   Session& operator=(const Session&) = delete;
 
   std::string id() const;
+  // The affinity key sent with this session's calls (empty when ClientOptions names no header).
+  std::string affinity_key() const;
   uint64_t episode() const { return episode_.load(); }
   const std::string& instruction() const { return instruction_; }
   // Times the session was re-created after NOT_FOUND.
@@ -157,13 +182,17 @@ class Session {
 
  private:
   friend class PolicyClient;
-  Session(PolicyClient* client, std::string id, std::string instruction);
-  // Re-creates the session after NOT_FOUND (when allowed). True when a new id is in place.
+  Session(PolicyClient* client, std::string id, std::string affinity_key, std::string instruction);
+  // Re-creates the session after NOT_FOUND (when allowed), under a new affinity key. True when a new
+  // id is in place.
   bool Reopen(const std::string& lost_id);
+  // The id and the affinity key, read together.
+  std::pair<std::string, std::string> Route() const;
 
   PolicyClient* client_;
   mutable std::mutex mu_;
   std::string id_;
+  std::string affinity_key_;
   std::string instruction_;
   std::atomic<uint64_t> episode_{0};
   std::atomic<int> reopened_{0};
@@ -185,7 +214,7 @@ class SessionStream {
 
  private:
   friend class Session;
-  SessionStream(PolicyClient* client, std::string session_id);
+  SessionStream(PolicyClient* client, std::string session_id, const std::string& affinity_key);
   void ReaderLoop();
   void FailAll(const absl::Status& status);
 

@@ -35,9 +35,10 @@ if(TARGET stwam_model)
   target_compile_definitions(stwam-server PRIVATE STWAM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/default")
 endif()
 
+# The load generator is a client of the server (stwam_client, client/CMakeLists.txt): no LibTorch.
 add_executable(stwam-loadgen tools/loadgen.cc)
-target_link_libraries(stwam-loadgen PRIVATE stwam_proto gRPC::grpc++ absl::flags absl::flags_parse absl::flags_usage
-                      nlohmann_json::nlohmann_json opencv_core opencv_imgcodecs)
+target_link_libraries(stwam-loadgen PRIVATE stwam_client absl::flags absl::flags_parse absl::flags_usage
+                      nlohmann_json::nlohmann_json)
 stwam_set_warnings(stwam-loadgen)
 
 # grpc.health.v1 probe for container health checks (issue 8): gRPC + the health stub only.

@@ -44,6 +44,8 @@ ABSL_FLAG(std::string, tls_client_cert, "", "PEM client certificate (mutual TLS)
 ABSL_FLAG(std::string, tls_client_key, "", "PEM client private key (mutual TLS)");
 ABSL_FLAG(std::string, tls_server_name, "", "override of the server name checked against its certificate");
 ABSL_FLAG(std::string, auth_token_file, "", "file holding the bearer token");
+ABSL_FLAG(std::string, affinity_header, "x-stwam-session",
+          "metadata key of the session-affinity routing key sent on every call of a session (empty: none)");
 ABSL_FLAG(int, act_timeout_ms, 60000, "deadline of one Act call");
 ABSL_FLAG(int, connect_timeout_s, 60, "how long to wait for the server to become ready");
 ABSL_FLAG(std::string, transport, "unary", "unary (Act/PushFrames) or stream (StreamSession)");
@@ -282,6 +284,7 @@ int main(int argc, char** argv) {
     o.act_timeout = std::chrono::milliseconds(absl::GetFlag(FLAGS_act_timeout_ms));
     o.connect_timeout = std::chrono::seconds(absl::GetFlag(FLAGS_connect_timeout_s));
     o.client_name = "stwam-sim";
+    o.affinity_header = absl::GetFlag(FLAGS_affinity_header);
     if (!absl::GetFlag(FLAGS_auth_token_file).empty()) {
       auto tok = client::ReadTokenFile(absl::GetFlag(FLAGS_auth_token_file));
       if (!tok.ok()) Die(std::string(tok.status().message()));
@@ -505,6 +508,9 @@ int main(int argc, char** argv) {
       results.push_back(r);
     }
   }
+  // Sessions the server lost (NOT_FOUND) and the client re-created: behind a proxy, calls that
+  // reached a replica other than the session's.
+  const int sessions_reopened = session ? session->reopened() : 0;
   if (session) (void)session->Close();
 
   // Success-rate table.
@@ -560,8 +566,13 @@ int main(int argc, char** argv) {
     nlohmann::json tj = nlohmann::json::object();
     for (const auto& [t, ns] : per_task) tj[t] = {{"episodes", ns.first}, {"successes", ns.second}};
     j["tasks"] = tj;
-    j["totals"] = {{"episodes", total},  {"successes", ok},         {"steps", steps},
-                   {"queries", queries}, {"frames_pushed", frames}, {"chunks_executed", chunks}};
+    j["totals"] = {{"episodes", total},
+                   {"successes", ok},
+                   {"steps", steps},
+                   {"queries", queries},
+                   {"frames_pushed", frames},
+                   {"chunks_executed", chunks},
+                   {"sessions_reopened", sessions_reopened}};
     std::ofstream out(absl::GetFlag(FLAGS_summary_json));
     out << j.dump(2) << "\n";
     if (!out) Die("cannot write " + absl::GetFlag(FLAGS_summary_json));

@@ -1,20 +1,16 @@
 // stwam-loadgen: N concurrent robot sessions against a stwam-server. Each session pushes one frame
 // per control step at the control rate and asks for an action chunk every replan step, for a fixed
 // duration; prints latency percentiles, chunks/s, errors and the server-side time split.
-#include <grpcpp/grpcpp.h>
-
+// A client of the stwam_client library (channel, TLS, token, affinity key, image encoding), with
+// its retries and session re-creation turned off: every failure the server answers is counted.
 #include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cstdio>
-#include <fstream>
 #include <map>
 #include <mutex>
 #include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-#include <opencv2/imgcodecs.hpp>
 #include <random>
-#include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
@@ -22,7 +18,9 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
-#include "stwam/v1/policy.grpc.pb.h"
+#include "absl/status/status.h"
+#include "client/image_encoding.h"
+#include "client/policy_client.h"
 
 ABSL_FLAG(std::string, target, "127.0.0.1:50051", "Server address.");
 ABSL_FLAG(int32_t, sessions, 1, "Concurrent sessions (one thread each).");
@@ -46,18 +44,8 @@ ABSL_FLAG(std::string, affinity_header, "x-stwam-session",
 namespace {
 
 using Clock = std::chrono::steady_clock;
+namespace client = stwam::client;
 namespace v1 = stwam::v1;
-
-std::string ReadFileOrDie(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) {
-    std::fprintf(stderr, "stwam-loadgen: cannot read %s\n", path.c_str());
-    std::exit(2);
-  }
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
-}
 
 struct Sample {
   double client_ms, server_ms, inference_ms, queue_ms;
@@ -74,16 +62,6 @@ struct Shared {
   int sessions_failed = 0;  // Sessions with at least one failed call.
 };
 
-std::string CodeName(grpc::StatusCode c) {
-  static const char* kNames[] = {
-      "OK",        "CANCELLED",      "UNKNOWN",           "INVALID_ARGUMENT",   "DEADLINE_EXCEEDED",
-      "NOT_FOUND", "ALREADY_EXISTS", "PERMISSION_DENIED", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION",
-      "ABORTED",   "OUT_OF_RANGE",   "UNIMPLEMENTED",     "INTERNAL",           "UNAVAILABLE",
-      "DATA_LOSS", "UNAUTHENTICATED"};
-  const int i = static_cast<int>(c);
-  return i >= 0 && i < 17 ? kNames[i] : "CODE_" + std::to_string(i);
-}
-
 double Percentile(std::vector<double> v, double p) {
   if (v.empty()) return 0;
   std::sort(v.begin(), v.end());
@@ -99,82 +77,55 @@ double Mean(const std::vector<double>& v) {
   return v.empty() ? 0 : s / v.size();
 }
 
-// Synthetic camera images, one per camera, encoded once.
-std::vector<v1::CameraImage> MakeImages(const v1::PolicyInfo& info, const std::string& encoding, uint32_t seed) {
+// Synthetic camera images, one per camera at its announced size, encoded once.
+absl::StatusOr<std::vector<v1::CameraImage>> MakeImages(const v1::PolicyInfo& info, const client::EncodeOptions& encode,
+                                                        uint32_t seed) {
   std::mt19937 rng(seed);
   std::vector<v1::CameraImage> out;
   for (const auto& cam : info.cameras()) {
-    cv::Mat rgb(cam.height(), cam.width(), CV_8UC3);
-    for (int r = 0; r < rgb.rows; ++r)
-      for (int c = 0; c < rgb.cols; ++c)
-        rgb.at<cv::Vec3b>(r, c) =
-            cv::Vec3b(static_cast<uchar>((r * 3 + rng() % 16) & 255), static_cast<uchar>((c * 2 + rng() % 16) & 255),
-                      static_cast<uchar>(rng() & 255));
-    v1::CameraImage img;
-    img.set_camera(cam.name());
-    img.set_width(cam.width());
-    img.set_height(cam.height());
-    if (encoding == "raw") {
-      img.set_encoding(v1::RAW_RGB8);
-      img.set_data(reinterpret_cast<const char*>(rgb.data), rgb.total() * 3);
-    } else {
-      std::vector<uchar> buf;
-      cv::imencode(encoding == "png" ? ".png" : ".jpg", rgb, buf);  // Channel order does not matter here.
-      img.set_encoding(encoding == "png" ? v1::PNG : v1::JPEG);
-      img.set_data(reinterpret_cast<const char*>(buf.data()), buf.size());
+    std::vector<uint8_t> rgb(static_cast<size_t>(cam.width()) * cam.height() * 3);
+    for (int r = 0; r < cam.height(); ++r) {
+      for (int c = 0; c < cam.width(); ++c) {
+        uint8_t* px = &rgb[(static_cast<size_t>(r) * cam.width() + c) * 3];
+        px[0] = static_cast<uint8_t>((r * 3 + rng() % 16) & 255);
+        px[1] = static_cast<uint8_t>((c * 2 + rng() % 16) & 255);
+        px[2] = static_cast<uint8_t>(rng() & 255);
+      }
     }
-    out.push_back(std::move(img));
+    auto img = client::EncodeCameraImage(cam.name(), {rgb.data(), cam.width(), cam.height()}, cam.width(), cam.height(),
+                                         encode);
+    if (!img.ok()) return img.status();
+    out.push_back(std::move(*img));
   }
   return out;
 }
 
-void AddAuth(grpc::ClientContext* ctx, const std::string& token) {
-  if (!token.empty()) ctx->AddMetadata("authorization", "Bearer " + token);
-}
-
-// A client-chosen routing key: 128 random bits as 32 lowercase hex characters. Not the session id
-// (that is a secret and does not exist before CreateSession returns).
-std::string NewAffinityKey() {
-  std::random_device rd;
-  char buf[33];
-  std::snprintf(buf, sizeof(buf), "%08x%08x%08x%08x", rd(), rd(), rd(), rd());
-  return buf;
-}
-
-void RunSession(int index, v1::PolicyService::Stub* stub, const v1::PolicyInfo& info, const std::string& token,
-                double hz, int replan, Clock::time_point measure_from, Clock::time_point end, Shared* shared) {
+void RunSession(int index, client::PolicyClient* pc, const client::EncodeOptions& encode, double hz, int replan,
+                Clock::time_point measure_from, Clock::time_point end, Shared* shared) {
   bool failed = false;
-  auto record_error = [&](const grpc::Status& st, const char* rpc) {
+  auto record_error = [&](const absl::Status& st, const char* rpc) {
     std::lock_guard<std::mutex> lock(shared->mu);
-    shared->errors[std::string(rpc) + " " + CodeName(st.error_code()) + ": " + st.error_message()]++;
+    shared->errors[std::string(rpc) + " " + absl::StatusCodeToString(st.code()) + ": " + std::string(st.message())]++;
     if (!failed) shared->sessions_failed++;
     failed = true;
   };
-  // Every call of this session carries the same routing key, so a proxy that hashes on it keeps
-  // the whole session (CreateSession included) on one replica.
-  const std::string affinity_header = absl::GetFlag(FLAGS_affinity_header);
-  const std::string affinity_key = affinity_header.empty() ? "" : NewAffinityKey();
-  auto prepare = [&](grpc::ClientContext* ctx) {
-    AddAuth(ctx, token);
-    if (!affinity_header.empty()) ctx->AddMetadata(affinity_header, affinity_key);
-  };
-  const auto images = MakeImages(info, absl::GetFlag(FLAGS_encoding), static_cast<uint32_t>(index + 1));
-  v1::CreateSessionRequest creq;
-  creq.set_instruction(absl::GetFlag(FLAGS_instruction));
-  creq.set_client_name("loadgen-" + std::to_string(index));
-  v1::CreateSessionResponse cresp;
+  const v1::PolicyInfo& info = pc->info();
+  const auto images = MakeImages(info, encode, static_cast<uint32_t>(index + 1));
+  if (!images.ok()) {
+    record_error(images.status(), "EncodeCameraImage");
+    return;
+  }
+  // The session draws its affinity key before CreateSession and sends it on every call.
+  auto created = pc->CreateSession(absl::GetFlag(FLAGS_instruction));
+  if (!created.ok()) {
+    record_error(created.status(), "CreateSession");
+    return;
+  }
+  std::unique_ptr<client::Session> session = std::move(*created);
   {
-    grpc::ClientContext ctx;
-    prepare(&ctx);
-    grpc::Status st = stub->CreateSession(&ctx, creq, &cresp);
-    if (!st.ok()) {
-      record_error(st, "CreateSession");
-      return;
-    }
     std::lock_guard<std::mutex> lock(shared->mu);
     shared->sessions_created++;
   }
-  const std::string sid = cresp.session_id();
   std::mt19937 rng(static_cast<uint32_t>(index * 7919 + 1));
   std::uniform_real_distribution<float> state_dist(-1, 1);
   const auto period = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / hz));
@@ -184,58 +135,38 @@ void RunSession(int index, v1::PolicyService::Stub* stub, const v1::PolicyInfo& 
     next = std::max(next + period, Clock::now());  // When behind, run as fast as the server allows.
     v1::Observation obs;
     obs.set_step(step);
-    for (const auto& img : images) *obs.add_images() = img;
+    for (const auto& img : *images) *obs.add_images() = img;
     for (int i = 0; i < info.state_dim(); ++i) obs.add_state(state_dist(rng));
     const bool measured = Clock::now() >= measure_from;
     if (step % replan == 0) {
-      v1::ActRequest req;
-      req.set_session_id(sid);
-      *req.mutable_observation() = std::move(obs);
-      v1::ActionChunk chunk;
-      grpc::ClientContext ctx;
-      prepare(&ctx);
-      if (const double d = absl::GetFlag(FLAGS_deadline_ms); d > 0) {
-        ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::microseconds(static_cast<int64_t>(d * 1e3)));
-      }
       const auto t0 = Clock::now();
-      grpc::Status st = stub->Act(&ctx, req, &chunk);
+      auto chunk = session->Act(obs);
       const double ms = std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
-      if (!st.ok()) {
-        if (measured) record_error(st, "Act");
+      if (!chunk.ok()) {
+        if (measured) record_error(chunk.status(), "Act");
         continue;
       }
       if (measured) {
         std::lock_guard<std::mutex> lock(shared->mu);
-        shared->samples.push_back({ms, chunk.timings().server_ms(), chunk.timings().inference_ms(),
-                                   chunk.timings().queue_ms(), chunk.timings().batch_size()});
+        shared->samples.push_back({ms, chunk->timings().server_ms(), chunk->timings().inference_ms(),
+                                   chunk->timings().queue_ms(), chunk->timings().batch_size()});
         shared->steps++;
         shared->frames++;
       }
     } else if (absl::GetFlag(FLAGS_push_frames)) {
-      v1::PushFramesRequest req;
-      req.set_session_id(sid);
-      *req.add_frames() = std::move(obs);
-      v1::PushFramesResponse resp;
-      grpc::ClientContext ctx;
-      prepare(&ctx);
-      grpc::Status st = stub->PushFrames(&ctx, req, &resp);
+      auto pushed = session->PushFrames({obs});
       if (measured) {
         std::lock_guard<std::mutex> lock(shared->mu);
         shared->steps++;
-        if (st.ok()) shared->frames++;
+        if (pushed.ok()) shared->frames++;
       }
-      if (!st.ok() && measured) record_error(st, "PushFrames");
+      if (!pushed.ok() && measured) record_error(pushed.status(), "PushFrames");
     } else if (measured) {
       std::lock_guard<std::mutex> lock(shared->mu);
       shared->steps++;
     }
   }
-  grpc::ClientContext ctx;
-  prepare(&ctx);
-  v1::CloseSessionRequest close;
-  close.set_session_id(sid);
-  v1::CloseSessionResponse close_resp;
-  if (grpc::Status st = stub->CloseSession(&ctx, close, &close_resp); !st.ok()) record_error(st, "CloseSession");
+  if (absl::Status st = session->Close(); !st.ok()) record_error(st, "CloseSession");
 }
 
 }  // namespace
@@ -249,39 +180,48 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "stwam-loadgen: --sessions must be >= 1 and --encoding raw, jpeg or png\n");
     return 2;
   }
-  std::string token;
-  if (const auto path = absl::GetFlag(FLAGS_auth_token_file); !path.empty()) {
-    token = ReadFileOrDie(path);
-    token.erase(token.find_last_not_of(" \t\r\n") + 1);
+  auto enc = client::ParseEncoding(encoding);
+  if (!enc.ok()) {
+    std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(enc.status().message()).c_str());
+    return 2;
   }
-  std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
-  if (const auto ca = absl::GetFlag(FLAGS_tls_ca); !ca.empty()) {
-    grpc::SslCredentialsOptions o;
-    o.pem_root_certs = ReadFileOrDie(ca);
-    if (!absl::GetFlag(FLAGS_tls_cert).empty()) {
-      o.pem_cert_chain = ReadFileOrDie(absl::GetFlag(FLAGS_tls_cert));
-      o.pem_private_key = ReadFileOrDie(absl::GetFlag(FLAGS_tls_key));
-    }
-    creds = grpc::SslCredentials(o);
-  }
-  grpc::ChannelArguments args;
-  args.SetMaxReceiveMessageSize(64 << 20);
-  args.SetMaxSendMessageSize(64 << 20);
-  auto channel = grpc::CreateCustomChannel(absl::GetFlag(FLAGS_target), creds, args);
-  auto stub = v1::PolicyService::NewStub(channel);
+  client::EncodeOptions encode;
+  encode.encoding = *enc;
 
-  v1::PolicyInfo info;
-  {
-    grpc::ClientContext ctx;
-    AddAuth(&ctx, token);
-    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
-    grpc::Status st = stub->GetPolicyInfo(&ctx, v1::GetPolicyInfoRequest(), &info);
-    if (!st.ok()) {
-      std::fprintf(stderr, "stwam-loadgen: GetPolicyInfo failed: %s %s\n", CodeName(st.error_code()).c_str(),
-                   st.error_message().c_str());
-      return 1;
+  client::ClientOptions o;
+  o.target = absl::GetFlag(FLAGS_target);
+  o.client_name = "stwam-loadgen";
+  o.affinity_header = absl::GetFlag(FLAGS_affinity_header);
+  if (const auto path = absl::GetFlag(FLAGS_auth_token_file); !path.empty()) {
+    auto token = client::ReadTokenFile(path);
+    if (!token.ok()) {
+      std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(token.status().message()).c_str());
+      return 2;
     }
+    o.auth_token = *token;
   }
+  if (const auto ca = absl::GetFlag(FLAGS_tls_ca); !ca.empty()) {
+    o.use_tls = true;
+    o.tls_root_certs_file = ca;
+    o.tls_client_cert_file = absl::GetFlag(FLAGS_tls_cert);
+    o.tls_client_key_file = absl::GetFlag(FLAGS_tls_key);
+  }
+  // A load generator measures the server: one attempt per call, no re-created sessions.
+  o.max_attempts = 1;
+  o.reopen_lost_sessions = false;
+  if (const double d = absl::GetFlag(FLAGS_deadline_ms); d > 0) {
+    o.act_timeout = std::chrono::milliseconds(std::max<int64_t>(1, static_cast<int64_t>(d)));
+  } else {
+    o.act_timeout = std::chrono::hours(1);
+  }
+  o.connect_timeout = std::chrono::seconds(30);
+  auto connected = client::PolicyClient::Connect(o);
+  if (!connected.ok()) {
+    std::fprintf(stderr, "stwam-loadgen: %s\n", connected.status().ToString().c_str());
+    return connected.status().code() == absl::StatusCode::kInvalidArgument ? 2 : 1;
+  }
+  std::unique_ptr<client::PolicyClient> pc = std::move(*connected);
+  const v1::PolicyInfo& info = pc->info();
   const double hz = absl::GetFlag(FLAGS_control_hz) > 0 ? absl::GetFlag(FLAGS_control_hz) : info.control_hz();
   const int replan = absl::GetFlag(FLAGS_replan_steps) > 0 ? absl::GetFlag(FLAGS_replan_steps) : info.replan_steps();
   const double duration = absl::GetFlag(FLAGS_duration_s);
@@ -293,8 +233,8 @@ int main(int argc, char** argv) {
   Shared shared;
   std::vector<std::thread> threads;
   for (int i = 0; i < n; ++i) {
-    threads.emplace_back(RunSession, i, stub.get(), std::cref(info), std::cref(token), hz, std::max(1, replan),
-                         measure_from, end, &shared);
+    threads.emplace_back(RunSession, i, pc.get(), std::cref(encode), hz, std::max(1, replan), measure_from, end,
+                         &shared);
   }
   for (auto& t : threads) t.join();
   const double measured_s = std::chrono::duration<double>(Clock::now() - measure_from).count();
