@@ -107,6 +107,9 @@ if(STWAM_BUILD_SERVER)
     if(TARGET stwam-server)
       list(APPEND STWAM_DEPLOY_ENV "STWAM_SERVER_BINARY=$<TARGET_FILE:stwam-server>")
     endif()
+    if(TARGET stwam-sim)  # nginx_affinity runs the simulator through the proxy.
+      list(APPEND STWAM_DEPLOY_ENV "STWAM_SIM_BINARY=$<TARGET_FILE:stwam-sim>")
+    endif()
     foreach(check promtool-config promtool-rules yaml dashboard metric-names nginx-config)
       add_test(NAME deploy.config.${check} COMMAND ${STWAM_DEPLOY_PYTHON} ${STWAM_DEPLOY_DIR}/config_check.py ${check})
       set_tests_properties(deploy.config.${check} PROPERTIES LABELS "unit" TIMEOUT 120 SKIP_RETURN_CODE 77

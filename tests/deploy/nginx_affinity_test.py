@@ -10,11 +10,15 @@ answers NOT_FOUND), so:
   - nginx's access log must show every key on exactly one replica, and both replicas in use;
   - each replica's own counters (CreateSession OK) must match the keys the log puts on it, and no
     replica may have answered NOT_FOUND.
-Control: the same load WITHOUT the header (nginx then balances round-robin) must produce NOT_FOUND,
-which shows the checks above can fail.
+Then stwam-sim itself (the stwam_client library's own key, issue 21) runs episodes through the
+proxy, over unary calls and over a stream: no replica may answer NOT_FOUND and the simulator must
+re-create no session.
+Controls: the same load, and the same simulator run, WITHOUT the header (nginx then balances
+round-robin) must produce NOT_FOUND, which shows the checks above can fail.
 """
 
 import collections
+import json
 import os
 import re
 import sys
@@ -111,6 +115,45 @@ def main():
         d.check(created == per_replica[addr], f"{s.name}: {created} sessions created, the proxy routed {per_replica[addr]}")
         d.check(not_found == 0, f"{s.name} answered NOT_FOUND {not_found} times")
         d.check(d.metric(m, "stwam_sessions_active") == 0, f"{s.name}: sessions left open")
+
+    # stwam-sim through the proxy: a session across episodes (ResetSession between them), then a stream.
+    sim = os.environ.get("STWAM_SIM_BINARY", "")
+    if sim and os.path.exists(sim):
+        def not_found_total():
+            return sum(d.metric(s.metrics(), "stwam_requests_total", code="NOT_FOUND") for s in servers)
+
+        def run_sim(tag, extra):
+            summary = os.path.join(work, f"sim-{tag}.json")
+            rc, out, err = d.run([sim, f"--server={target}", "--task=pick_place", "--episodes=2", "--max_steps=12",
+                                  "--replan_steps=5", "--act_seed=1", "--connect_timeout_s=60",
+                                  f"--summary_json={summary}", *extra], 180)
+            j = {}
+            if rc == 0 and os.path.exists(summary):
+                with open(summary) as f:
+                    j = json.load(f)
+            return rc, j, out + err
+
+        for transport in ("unary", "stream"):
+            before = not_found_total()
+            rc, j, out = run_sim(transport, [f"--transport={transport}"])
+            d.check(rc == 0, f"stwam-sim --transport={transport} through the proxy failed (rc {rc}):\n{out[-3000:]}")
+            t = j["totals"]
+            nf = not_found_total() - before
+            d.log(f"stwam-sim ({transport}) through nginx: {t['episodes']} episodes, {t['queries']} queries, "
+                  f"{t['frames_pushed']} frames pushed, {t['sessions_reopened']} sessions re-created, {nf:.0f} NOT_FOUND")
+            d.check(t["episodes"] == 2 and t["queries"] == 6, f"stwam-sim ({transport}): unexpected totals {t}")
+            d.check(t["sessions_reopened"] == 0, f"stwam-sim ({transport}) re-created its session")
+            d.check(nf == 0, f"stwam-sim ({transport}): the replicas answered NOT_FOUND {nf:.0f} times")
+
+        before = not_found_total()
+        rc, j, out = run_sim("control", ["--affinity_header="])
+        nf = not_found_total() - before
+        reopened = j.get("totals", {}).get("sessions_reopened", 0)
+        d.log(f"stwam-sim control without the header: rc {rc}, {reopened} sessions re-created, {nf:.0f} NOT_FOUND")
+        d.check(nf > 0 and (rc != 0 or reopened > 0),
+                f"without x-stwam-session stwam-sim's session should break (rc {rc}, NOT_FOUND {nf})")
+    else:
+        d.log("no STWAM_SIM_BINARY (a build without MuJoCo): the stwam-sim runs through the proxy are skipped")
 
     # Control: no affinity header -> round-robin -> per-session calls reach the wrong replica.
     rc, lg = d.loadgen(target, ["--sessions=4", "--duration_s=2", "--warmup_s=0", "--affinity_header="], 120)
