@@ -1,10 +1,11 @@
 # stwam-server (CPU image, demo preset) + Prometheus (alert rules loaded) + Grafana (data source and
-# dashboard provisioned). From the repository root:
-#   docker compose -f docker/compose.yaml up --build
+# dashboard provisioned). From the repository root (-p names the project; docker-compose 1.29 has no
+# top-level `name:`):
+#   docker compose -p stwam-serve -f docker/compose.yaml up --build
 #   grpc: localhost:50051   metrics: localhost:9091/metrics   Prometheus: localhost:9092   Grafana: localhost:3000
-# GPU instead of CPU: docker compose -f docker/compose.yaml --profile gpu up --build stwam-server-gpu prometheus grafana
-# (set STWAM_MODEL_DIR to a model directory on the host). NOTE: not run in CI (no Docker there).
-name: stwam-serve
+# GPU instead of CPU: docker compose -p stwam-serve -f docker/compose.yaml --profile gpu up --build stwam-server-gpu prometheus grafana
+# (set STWAM_MODEL_DIR to a model directory on the host). Without a registry or a bridge network:
+# compose.local.yaml (scripts/docker-compose-check.sh). Not run in CI (no Docker there).
 
 services:
   stwam-server:

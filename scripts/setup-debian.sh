@@ -21,6 +21,9 @@ PACKAGES=(
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   libopencv-dev libabsl-dev prometheus-cpp-dev libspdlog-dev nlohmann-json3-dev libcpp-httplib-dev
   libgtest-dev libgmock-dev
+  # The TLS tests make their certificates with the openssl tool (not installed by the above in a
+  # minimal system).
+  openssl
   libsentencepiece-dev
   libpcre2-dev libicu-dev
   # The simulator renders through OSMesa or EGL (client/sim/render.cc includes EGL/egl.h).

@@ -6,7 +6,11 @@
 # targets for a bounded time each (scripts/ci-fuzz.sh, build/fuzz).
 #   STWAM_PARITY_DIR  parity fixtures (default ../shared/fixtures/parity; parity tests skip without them)
 #   BUILD_DIR         build folder (default build/ci)
-#   STAGES            stages to run (default "main sanitize fuzz")
+#   STAGES            stages to run (default "main sanitize fuzz"). Opt-in, with Docker (issue 21;
+#                     deploy/README.md): docker (scripts/docker-smoke.sh: the CPU image built, run and
+#                     checked), debian13 (scripts/docker-test.sh: the whole build and ctest suite on
+#                     Debian 13 / LibTorch 2.6 in a container), compose (scripts/docker-compose-check.sh),
+#                     e.g. STAGES="main docker".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-debian.sh
@@ -30,7 +34,10 @@ for stage in $STAGES; do
       ;;
     sanitize) bash scripts/ci-sanitize.sh || status=1 ;;
     fuzz) bash scripts/ci-fuzz.sh || status=1 ;;
-    *) echo "[test] unknown stage '$stage' (main, sanitize, fuzz)" >&2; exit 2 ;;
+    docker) BUILD_DIR="$BUILD_DIR" bash scripts/docker-smoke.sh || status=1 ;;
+    debian13) STWAM_DEBIAN_RELEASE=13 bash scripts/docker-test.sh || status=1 ;;
+    compose) BUILD_DIR="$BUILD_DIR" bash scripts/docker-compose-check.sh || status=1 ;;
+    *) echo "[test] unknown stage '$stage' (main, sanitize, fuzz, docker, debian13, compose)" >&2; exit 2 ;;
   esac
   echo "[test] stage $stage took $(( $(date +%s) - stage_start )) s"
 done
