@@ -87,8 +87,7 @@ class FakeService final : public v1::PolicyService::Service {
     const auto& md = ctx->client_metadata();
     auto it = md.find(header_);
     std::lock_guard<std::mutex> lock(mu_);
-    calls_.push_back({method, it == md.end() ? "" : std::string(it->second.data(), it->second.size()),
-                      it != md.end()});
+    calls_.push_back({method, it == md.end() ? "" : std::string(it->second.data(), it->second.size()), it != md.end()});
   }
   grpc::Status Known(const std::string& id) {
     std::lock_guard<std::mutex> lock(mu_);
@@ -199,8 +198,8 @@ TEST_F(PolicyClientAffinity, EverySessionCallCarriesTheSessionsKey) {
       ADD_FAILURE() << c.method << " carried key '" << c.key << "'";
     }
   }
-  EXPECT_EQ(methods_a, (std::vector<std::string>{"CreateSession", "PushFrames", "Act", "ResetSession",
-                                                 "StreamSession", "CloseSession"}));
+  EXPECT_EQ(methods_a, (std::vector<std::string>{"CreateSession", "PushFrames", "Act", "ResetSession", "StreamSession",
+                                                 "CloseSession"}));
   EXPECT_EQ(methods_b, (std::vector<std::string>{"CreateSession", "Act", "CloseSession"}));
 }
 
@@ -224,10 +223,8 @@ TEST_F(PolicyClientAffinity, ARecreatedSessionDrawsANewKey) {
   for (const Call& c : service_->calls()) {
     if (c.method != "GetPolicyInfo") seen.emplace_back(c.method, c.key);
   }
-  const std::vector<std::pair<std::string, std::string>> expected = {{"CreateSession", first_key},
-                                                                     {"Act", first_key},
-                                                                     {"CreateSession", second_key},
-                                                                     {"Act", second_key}};
+  const std::vector<std::pair<std::string, std::string>> expected = {
+      {"CreateSession", first_key}, {"Act", first_key}, {"CreateSession", second_key}, {"Act", second_key}};
   EXPECT_EQ(seen, expected);
 }
 
