@@ -72,6 +72,21 @@ step "docker build"
 size=$(docker image inspect -f '{{.Size}}' "$IMAGE")
 size_mb=$((size / 1000000))
 echo "[docker-smoke] image $IMAGE: $size_mb MB"
+# Size by package (bytes of the files each one really has in the image, after the runtime stage's
+# exclusions), marked `base` when the base image already has it: build/docker/smoke/packages.tsv.
+docker run --rm --network=none debian:12 dpkg-query -W -f='${Package}\n' >"$OUT/base-packages.txt"
+docker run --rm --network=none --entrypoint bash "$IMAGE" -c '
+  dpkg-query -W -f="\${Package}\n" | while read -r p; do
+    bytes=$(dpkg -L "$p" | xargs -d "\n" stat -c "%s %F" 2>/dev/null | awk "\$2 == \"regular\" {s += \$1} END {print s + 0}")
+    echo "$bytes $p"
+  done
+  echo "$(du -sb /opt/stwam | cut -f1) /opt/stwam"' \
+  | sort -rn | awk 'NR == FNR {base[$1] = 1; next} {printf "%.1f\t%s\t%s\n", $1 / 1e6, $2, ($2 in base) ? "base" : ""}' \
+    "$OUT/base-packages.txt" - >"$OUT/packages.tsv"
+awk -F'\t' '{t += $1; if ($3 == "base") b += $1; else a += $1} END {
+  printf "[docker-smoke] files by package: %.0f MB in all, %.0f MB in the base image'"'"'s packages, %.0f MB added\n", t, b, a}' \
+  "$OUT/packages.tsv"
+head -15 "$OUT/packages.tsv" | sed 's/^/[docker-smoke]   /'
 
 # ---- Run ---------------------------------------------------------------------------------------------------
 docker run -d --name "$NAME" --network=none --stop-timeout=45 "$IMAGE" >/dev/null
