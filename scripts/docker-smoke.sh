@@ -2,7 +2,9 @@
 # Smoke test of the CPU image (issue 21): builds docker/Dockerfile.cpu, runs the container with the
 # bundled model and checks it from outside as a deployment would:
 #   - stwam-health (host-built) waits for SERVING;
-#   - a host-built stwam-sim runs a few episodes against it, losing no session;
+#   - the image's own stwam-loadgen runs two sessions against it with no error;
+#   - a host-built stwam-sim runs a few open_drawer episodes (seeds the README's results use; the
+#     bundled model succeeds in about 80% of them), losing no session and succeeding at least once;
 #   - /metrics is scraped: the Act histogram counts exactly the simulator's queries;
 #   - the server process runs as uid 10001;
 #   - Docker's HEALTHCHECK (the image's own) reports healthy;
@@ -15,7 +17,7 @@
 # Debian's docker.io. Opt-in stage of scripts/test.sh: STAGES="main docker".
 #
 # Environment: BUILD_DIR (host build with stwam-health and stwam-sim, default build/ci; built when
-# missing), STWAM_SMOKE_EPISODES (per task, default 1), STWAM_IMAGE (default stwam-serve:cpu),
+# missing), STWAM_SMOKE_EPISODES (default 3), STWAM_IMAGE (default stwam-serve:cpu),
 # STWAM_SMOKE_KEEP=1 keeps the stopped container.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -24,7 +26,7 @@ cd "$ROOT"
 
 BUILD_DIR=${BUILD_DIR:-build/ci}
 IMAGE=${STWAM_IMAGE:-stwam-serve:cpu}
-EPISODES=${STWAM_SMOKE_EPISODES:-1}
+EPISODES=${STWAM_SMOKE_EPISODES:-3}
 OUT="$ROOT/build/docker/smoke"
 NAME="stwam-smoke-$$"
 mkdir -p "$OUT"
@@ -97,18 +99,30 @@ in_container_net "$HEALTH" --target=127.0.0.1:50051 --wait_s=300 --timeout_ms=30
   || fail "stwam-health: not SERVING within 300 s"
 step "container start to SERVING"
 
+# ---- Load from inside the image ------------------------------------------------------------------------
+docker exec "$NAME" stwam-loadgen --sessions=2 --duration_s=3 --warmup_s=0 --json >"$OUT/loadgen.json" \
+  || { cat "$OUT/loadgen.json" >&2; fail "the image's stwam-loadgen"; }
+python3 - "$OUT/loadgen.json" <<'EOF'
+import json, sys
+j = json.load(open(sys.argv[1]))
+print(f"[docker-smoke] stwam-loadgen: {j['sessions_created']} sessions, {j['chunks']} chunks, "
+      f"Act p50 {j['latency_ms']['p50']:.0f} ms, p99 {j['latency_ms']['p99']:.0f} ms, {j['errors']} errors")
+EOF
+step "stwam-loadgen in the container"
+
 # ---- Episodes -------------------------------------------------------------------------------------------
-in_container_net "$SIM" --server=127.0.0.1:50051 --task=all --episodes="$EPISODES" \
-  --summary_json="$OUT/sim.json" --connect_timeout_s=60 >"$OUT/sim.log" 2>&1 \
+in_container_net "$SIM" --server=127.0.0.1:50051 --task=open_drawer --episodes="$EPISODES" --seed=100000 \
+  --act_seed=777 --max_steps=250 --summary_json="$OUT/sim.json" --connect_timeout_s=60 >"$OUT/sim.log" 2>&1 \
   || { tail -20 "$OUT/sim.log" >&2; fail "stwam-sim"; }
-tail -6 "$OUT/sim.log"
-step "stwam-sim, $((EPISODES * 3)) episodes"
+tail -4 "$OUT/sim.log"
+step "stwam-sim, $EPISODES episodes"
 
 # ---- /metrics -------------------------------------------------------------------------------------------
-in_container_net python3 - "$OUT/sim.json" "$((EPISODES * 3))" <<'EOF' || fail "/metrics"
+in_container_net python3 - "$OUT/sim.json" "$EPISODES" "$OUT/loadgen.json" <<'EOF' || fail "/metrics"
 import json, re, sys, urllib.request
 summary = json.load(open(sys.argv[1]))
 episodes = int(sys.argv[2])
+loadgen = json.load(open(sys.argv[3]))
 text = urllib.request.urlopen("http://127.0.0.1:9090/metrics", timeout=10).read().decode()
 def value(name, **labels):
     total = 0.0
@@ -126,13 +140,18 @@ count = value("stwam_request_duration_seconds_count", rpc="Act", code="OK")
 inf = value("stwam_request_duration_seconds_bucket", rpc="Act", code="OK", le="+Inf")
 total_s = value("stwam_request_duration_seconds_sum", rpc="Act", code="OK")
 not_found = value("stwam_requests_total", code="NOT_FOUND")
-print(f"[docker-smoke] {t['episodes']} episodes, {t['successes']} successes, {queries} queries, "
-      f"{t['frames_pushed']} frames pushed; Act histogram: count {count:.0f}, +Inf bucket {inf:.0f}, "
+print(f"[docker-smoke] stwam-sim: {t['episodes']} episodes, {t['successes']} successes, {queries} queries, "
+      f"{t['frames_pushed']} frames pushed; Act histogram: count {count:.0f} (= {queries} + {loadgen['chunks']} "
+      f"of stwam-loadgen), +Inf bucket {inf:.0f}, "
       f"mean {1000 * total_s / max(count, 1):.1f} ms")
 assert t["episodes"] == episodes, f"{t['episodes']} episodes, expected {episodes}"
 assert queries > 0, "no Act call"
 assert t.get("sessions_reopened", 0) == 0, "the session was lost and re-created"
-assert count == queries, f"Act histogram counts {count}, the simulator made {queries} queries"
+assert loadgen["errors"] == 0, f"stwam-loadgen: {loadgen['error_kinds']}"
+assert t["successes"] >= 1, f"the bundled model opened no drawer in {episodes} episodes"
+# Every Act call so far: the simulator's queries and the load generator's chunks.
+assert count == queries + loadgen["chunks"], \
+    f"Act histogram counts {count}, the simulator made {queries} queries and stwam-loadgen {loadgen['chunks']}"
 assert inf == count, f"+Inf bucket {inf} != count {count}"
 assert total_s > 0, "Act durations sum to 0"
 assert not_found == 0, f"{not_found} NOT_FOUND answers"
