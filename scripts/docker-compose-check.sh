@@ -1,20 +1,20 @@
 #!/usr/bin/env bash
 # Runs docker/compose.yaml with the docker/compose.local.yaml override (issue 21): stwam-server (the
-# CPU image) and Prometheus built from Debian's package, both on the host's loopback. Checks that the
-# server turns healthy, that Prometheus loaded the alert rules and scrapes the server (target up,
-# and the Act requests of a short stwam-loadgen run arrive in Prometheus), then takes the stack down.
-# Grafana stays out (no image without a registry), and so does the GPU service.
+# CPU image) and Prometheus built from Debian's package, on the compose project's own network.
+# Checks that the server turns healthy, that Prometheus scrapes it by name (target up, the recording
+# rules of alerts.yml evaluated, and the Act requests of a short stwam-loadgen run counted), then takes
+# the stack down. Grafana stays out (no image without a registry), and so does the GPU service.
+# The checks run inside the containers (docker exec): the host sends no traffic into the network.
 #
 #   scripts/docker-compose-check.sh        (or STAGES=compose scripts/test.sh)
 #
-# Needs root, Debian's docker.io and docker-compose, ports 50051, 9091 and 9092 free on loopback, and
-# a host build with stwam-loadgen (BUILD_DIR, default build/ci; built when missing).
+# Needs root, Debian's docker.io and docker-compose, and the host ports 50051, 9091 and 9092 free
+# (compose.yaml publishes them).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 . scripts/docker-lib.sh
 
-BUILD_DIR=${BUILD_DIR:-build/ci}
 OUT="$ROOT/build/docker/compose"
 PROJECT=stwam-serve-check
 mkdir -p "$OUT"
@@ -41,11 +41,6 @@ for port in 50051 9091 9092; do
     exit 1
   fi
 done
-LOADGEN="$BUILD_DIR/server/stwam-loadgen"
-if [ ! -x "$LOADGEN" ]; then
-  cmake -S . -B "$BUILD_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
-  nice -n 10 cmake --build "$BUILD_DIR" --target stwam-loadgen
-fi
 
 docker_ensure_daemon "$ROOT/build/docker/dockerd.log"
 docker_ensure_debian_image 12
@@ -68,34 +63,25 @@ done
 [ "$health" = healthy ] || fail "stwam-server is '$health'"
 step "stack up, stwam-server healthy"
 
-"$LOADGEN" --target=127.0.0.1:50051 --sessions=2 --duration_s=5 --warmup_s=0 --json >"$OUT/loadgen.json" \
-  || fail "stwam-loadgen against the compose server"
+docker exec "$server" stwam-loadgen --target=127.0.0.1:50051 --sessions=2 --duration_s=5 --warmup_s=0 --json \
+  >"$OUT/loadgen.json" || fail "stwam-loadgen in the server container"
 step "stwam-loadgen"
 
-python3 - "$OUT/loadgen.json" <<'EOF' || fail "Prometheus"
-import json, sys, time, urllib.parse, urllib.request
-lg = json.loads(open(sys.argv[1]).read().strip().splitlines()[-1])
-def api(path):
-    return json.load(urllib.request.urlopen("http://127.0.0.1:9092/api/v1/" + path, timeout=10))["data"]
-def query(q):
-    r = api("query?query=" + urllib.parse.quote(q))["result"]
-    return float(r[0]["value"][1]) if r else None
-rules = sum(len(g["rules"]) for g in api("rules")["groups"])
-assert rules > 0, "no alert rules loaded"
-acts = None
-deadline = time.time() + 60
-while time.time() < deadline:
-    targets = api("targets")["activeTargets"]
-    up = [t for t in targets if t["labels"].get("job") == "stwam-server" and t["health"] == "up"]
-    acts = query('sum(stwam_requests_total{job="stwam-server",rpc="Act",code="OK"})')
-    if up and acts is not None and acts >= lg["chunks"]:
-        break
-    time.sleep(2)
-assert up, f"stwam-server target not up: {targets}"
-print(f"[compose-check] Prometheus: target {up[0]['scrapeUrl']} up, {rules} alert rules loaded, "
-      f"Act OK in Prometheus {acts:.0f} (stwam-loadgen measured {lg['chunks']} chunks, {lg['errors']} errors)")
-assert acts is not None and acts >= lg["chunks"], f"Prometheus has {acts} Act requests, loadgen made {lg['chunks']}"
-EOF
+prometheus=$(compose ps -q prometheus)
+query() { docker exec "$prometheus" promtool query instant http://127.0.0.1:9090 "$1" 2>/dev/null; }
+chunks=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["chunks"])' "$OUT/loadgen.json")
+up="" acts="" record=""
+for _ in $(seq 45); do
+  up=$(query 'up{job="stwam-server"}' | sed -n 's/.* => \([0-9.]*\) @.*/\1/p')
+  acts=$(query 'sum(stwam_requests_total{job="stwam-server",rpc="Act",code="OK"})' | sed -n 's/.* => \([0-9.]*\) @.*/\1/p')
+  record=$(query 'stwam:act_requests:rate5m' | sed -n 's/.* => \([0-9.e+-]*\) @.*/\1/p' | head -1)
+  if [ "$up" = 1 ] && [ -n "$acts" ] && [ "${acts%.*}" -ge "$chunks" ] && [ -n "$record" ]; then break; fi
+  sleep 2
+done
+echo "[compose-check] Prometheus: up{job=\"stwam-server\"} = ${up:-none}, Act OK = ${acts:-none} (stwam-loadgen: $chunks chunks), stwam:act_requests:rate5m = ${record:-none}"
+[ "$up" = 1 ] || fail "Prometheus does not scrape stwam-server"
+[ -n "$acts" ] && [ "${acts%.*}" -ge "$chunks" ] || fail "Prometheus has ${acts:-no} Act requests, stwam-loadgen made $chunks"
+[ -n "$record" ] || fail "the recording rules of alerts.yml were not evaluated"
 step "Prometheus scrapes the server"
 
 compose down -v >/dev/null 2>&1

@@ -26,7 +26,7 @@ PROM_DIR = d.source("deploy", "prometheus")
 
 def promtool_config():
     promtool = d.require_tool("promtool", "prometheus")
-    for cfg in ("prometheus-k8s.yml", "prometheus-compose.yml", "prometheus-compose-local.yml"):
+    for cfg in ("prometheus-k8s.yml", "prometheus-compose.yml"):
         rc, out, err = d.run([promtool, "check", "config", os.path.join(PROM_DIR, cfg)], 60)
         print(out + err)
         d.check(rc == 0, f"promtool check config {cfg} failed")
