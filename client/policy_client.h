@@ -8,14 +8,13 @@
 //   (*session)->Reset("push the puck");                            // next episode
 //   // ~Session closes it on the server.
 //
-// Every call carries a deadline (ClientOptions), the bearer token when one is set, the session's
-// affinity key (below), and is retried
-// with exponential backoff while the server answers UNAVAILABLE (connection lost, model still
-// loading, draining) or CANCELLED (this library never cancels its own calls, so that comes from a
-// server shutting down under the call). Retrying is safe for every RPC of this API: frames and queries at a step the
-// session already holds replace it. A session the server no longer knows (NOT_FOUND: evicted after
-// its idle timeout, or the server restarted) is re-created with the same instruction when
-// `reopen_lost_sessions` is set; its history then starts afresh.
+// Every call carries a deadline (ClientOptions), the bearer token when one is set and the session's
+// affinity key (below), and is retried with exponential backoff while the server answers UNAVAILABLE
+// (connection lost, model still loading, draining) or CANCELLED (this library never cancels its own
+// calls, so that comes from a server shutting down under the call). Retrying is safe for every RPC of
+// this API: frames and queries at a step the session already holds replace it. A session the server
+// no longer knows (NOT_FOUND: evicted after its idle timeout, or the server restarted) is re-created
+// with the same instruction when `reopen_lost_sessions` is set; its history then starts afresh.
 //
 // Session affinity: behind a proxy that spreads calls over several replicas, every call of a session
 // must reach the replica that holds it. Each Session draws a random routing key before its

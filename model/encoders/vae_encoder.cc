@@ -59,9 +59,10 @@ Tensor Conv(const Tensor& x, const Tensor& weight, const Tensor& bias, torch::In
     return at::mkldnn_convolution(x, weight, bias, padding, stride, dilation, /*groups=*/1);
   }
 #if TORCH_VERSION_MAJOR >= 2
-  // The oneDNN inside LibTorch 2.6 computes bf16 convolutions wrongly in the channel-first layout
-  // when the output channels are not a multiple of 16 (errors of 0.2-0.3 on an AVX512-bf16 CPU);
-  // the channels-last kernels are right. LibTorch 1.13 is right in both layouts.
+  // The oneDNN inside LibTorch 2.6 was seen computing bf16 convolutions wrongly in the channel-first
+  // layout when the output channels are not a multiple of 16 (errors of 0.2-0.3 on an AVX512-bf16
+  // CPU; not on every machine), while its channels-last kernels were right; LibTorch 1.13 is right
+  // in both layouts. So on 2.x bf16 always takes the channels-last kernels.
   if (x.device().is_cpu() && x.scalar_type() == torch::kBFloat16) {
     const auto format = x.dim() == 4 ? torch::MemoryFormat::ChannelsLast : torch::MemoryFormat::ChannelsLast3d;
     const Tensor xl = x.contiguous(format);

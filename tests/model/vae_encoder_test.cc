@@ -203,8 +203,8 @@ TEST(VaeEncoder, Bfloat16ModelTracksFloat32) {
   EXPECT_TRUE(AllClose(clip.squeeze(2), reference, 0.05, 0.05));
 }
 
-// Output widths that are and are not multiples of 16: LibTorch 2.6's oneDNN got the latter wrong
-// in bf16 in the channel-first layout (vae_detail::Conv runs them channels-last).
+// Output widths that are and are not multiples of 16: LibTorch 2.6's oneDNN was seen getting the
+// latter wrong in bf16 in the channel-first layout (vae_detail::Conv runs them channels-last there).
 TEST(VaeEncoder, Bfloat16ConvTracksFloat32ForEveryOutputWidth) {
   torch::manual_seed(11);
   for (int64_t out : {12, 16, 20, 48}) {
