@@ -23,6 +23,7 @@
 #include "client/piper/can_bus.h"
 #include "client/piper/piper_controller.h"
 #include "client/piper/sim_piper.h"
+#include "client/piper_test_rig.h"
 #include "client/policy_client.h"
 #include "server/server_process.h"
 
@@ -164,35 +165,9 @@ struct Trace {
   }
 };
 
-std::vector<Joints> SentJointTargets(const std::vector<RecordingBus::Sent>& sent) {
-  std::vector<Joints> out;
-  Joints q{};
-  for (const auto& s : sent) {
-    if (s.frame.id < kIdJointTarget12 || s.frame.id > kIdJointTarget12 + 2) continue;
-    auto p = DecodeJointPair(kIdJointTarget12, s.frame);
-    EXPECT_TRUE(p.ok());
-    q[2 * p->pair] = p->first;
-    q[2 * p->pair + 1] = p->second;
-    if (p->pair == 2) out.push_back(q);
-  }
-  return out;
-}
-
-std::vector<EndPose> SentPoseTargets(const std::vector<RecordingBus::Sent>& sent) {
-  std::vector<EndPose> out;
-  EndPose p;
-  for (const auto& s : sent) {
-    if (s.frame.id < kIdEndPoseXY || s.frame.id > kIdEndPoseXY + 2) continue;
-    EXPECT_TRUE(DecodeEndPoseFrame(kIdEndPoseXY, s.frame, &p).ok());
-    if (s.frame.id == kIdEndPoseXY + 2) out.push_back(p);
-  }
-  return out;
-}
-
-bool IsMotionFrame(const CanFrame& f) {
-  return f.id == kIdMotionControl || (f.id >= kIdEndPoseXY && f.id <= kIdJointTarget12 + 2) ||
-         f.id == kIdGripperCommand || (f.id == kIdMotorEnable && f.data[1] == 0x02);
-}
+using testing::IsMotionFrame;
+using testing::SentJointTargets;
+using testing::SentPoseTargets;
 
 // Disable frames were sent, no motion frame after the first, and the arm's motors are all off.
 void ExpectDisabledAtEnd(const Rig& rig, const RunResult& r) {
