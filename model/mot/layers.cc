@@ -74,11 +74,17 @@ torch::Tensor RopeAngles(int64_t length, int64_t dim, double theta) {
   return torch::outer(torch::arange(length, f64), inv_freq);
 }
 
+RopeTable RopeFromAngles(const torch::Tensor& angles) {
+  RopeTable t{torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32), {}};
+  t.cis = torch::complex(t.cos, t.sin);
+  return t;
+}
+
 }  // namespace
 
 RopeTable Rope1D(int64_t length, int64_t head_dim, double theta) {
   auto angles = RopeAngles(length, head_dim, theta);
-  return RopeTable{torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32), {}}.To(torch::kCPU);
+  return RopeFromAngles(angles);
 }
 
 RopeTable Rope3D(int64_t frames, int64_t height, int64_t width, int64_t head_dim, double theta) {
@@ -88,7 +94,7 @@ RopeTable Rope3D(int64_t frames, int64_t height, int64_t width, int64_t head_dim
   auto ah = RopeAngles(height, hw_dim, theta).view({1, height, 1, -1}).expand({frames, height, width, -1});
   auto aw = RopeAngles(width, hw_dim, theta).view({1, 1, width, -1}).expand({frames, height, width, -1});
   auto angles = torch::cat({af, ah, aw}, -1).reshape({frames * height * width, head_dim / 2});
-  return RopeTable{torch::cos(angles).to(torch::kFloat32), torch::sin(angles).to(torch::kFloat32), {}}.To(torch::kCPU);
+  return RopeFromAngles(angles);
 }
 
 torch::Tensor ApplyRope(const torch::Tensor& x, const RopeTable& rope, int64_t num_heads) {
@@ -97,8 +103,7 @@ torch::Tensor ApplyRope(const torch::Tensor& x, const RopeTable& rope, int64_t n
   // (the action expert runs this twice per layer and flow step).
   const auto b = x.size(0), s = x.size(1);
   auto xc = torch::view_as_complex(x.to(torch::kFloat32).contiguous().view({b, s, num_heads, -1, 2}));
-  auto cis = rope.cis.defined() ? rope.cis : torch::complex(rope.cos, rope.sin);
-  return torch::view_as_real(xc * cis.view({1, s, 1, -1})).view({b, s, -1}).to(x.scalar_type());
+  return torch::view_as_real(xc * rope.cis.view({1, s, 1, -1})).view({b, s, -1}).to(x.scalar_type());
 }
 
 torch::Tensor MultiHeadAttention(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v,

@@ -67,12 +67,8 @@ torch::Tensor SinusoidalEmbedding(int64_t dim, const torch::Tensor& positions);
 // Rotary tables for adjacent-pair (complex) RoPE: cos and sin, each [S, head_dim / 2], float32.
 struct RopeTable {
   torch::Tensor cos, sin;  // float32 [S, head_dim/2].
-  torch::Tensor cis;       // cos + i sin (complex64), made by Rope1D/Rope3D/To; ApplyRope builds it when undefined.
-  RopeTable To(const torch::Device& device) const {
-    RopeTable t{cos.to(device), sin.to(device), {}};
-    t.cis = torch::complex(t.cos, t.sin);
-    return t;
-  }
+  torch::Tensor cis;       // cos + i sin (complex64), what ApplyRope multiplies by.
+  RopeTable To(const torch::Device& device) const { return {cos.to(device), sin.to(device), cis.to(device)}; }
 };
 
 // 1D RoPE over positions 0..length-1 using all head_dim channels (action expert).
