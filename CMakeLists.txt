@@ -53,7 +53,7 @@ if(STWAM_BUILD_TESTS)
   find_package(GTest REQUIRED)
 endif()
 
-# ---- Fuzzing (issue 9) -------------------------------------------------------------------------------------
+# ---- Fuzzing -------------------------------------------------------------------------------------
 # -DSTWAM_BUILD_FUZZERS=ON (clang only; scripts/ci-fuzz.sh) adds the libFuzzer targets of tests/fuzz and
 # compiles EVERY target of the build with coverage instrumentation, ASan and UBSan (UB aborts), so the
 # product code the fuzzers reach is checked as well. Use a build folder of its own (build/fuzz).
@@ -71,7 +71,8 @@ if(STWAM_BUILD_FUZZERS)
 endif()
 # ---- end of fuzzing -----------------------------------------------------------------------------------------
 
-if(STWAM_BUILD_MODEL)
+# model/ also holds the torch-free stwam_config that the server core links.
+if(STWAM_BUILD_MODEL OR STWAM_BUILD_SERVER)
   add_subdirectory(model)
 endif()
 if(STWAM_BUILD_SERVER OR STWAM_BUILD_CLIENTS)
@@ -80,7 +81,7 @@ endif()
 if(STWAM_BUILD_SERVER)
   add_subdirectory(server)
 endif()
-# Clients (issue 5): the stwam_client library and the stwam-sim MuJoCo client; never LibTorch. The
+# Clients: the stwam_client library and the stwam-sim MuJoCo client; never LibTorch. The
 # server build needs the library as well (stwam-loadgen).
 if(STWAM_BUILD_SERVER OR STWAM_BUILD_CLIENTS)
   add_subdirectory(client)

@@ -46,5 +46,5 @@ else()
   message(STATUS "stwam-sim disabled: MuJoCo (libmujoco-dev) or OSMesa (pkg-config osmesa) not found")
 endif()
 
-# ---- The Agilex Piper real-robot client (issue 7): library stwam_piper, binary stwam-piper. ----
+# ---- The Agilex Piper real-robot client: library stwam_piper, binary stwam-piper. ----
 add_subdirectory(piper)

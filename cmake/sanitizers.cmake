@@ -1,4 +1,4 @@
-# Sanitizer builds (issue 9): -DSTWAM_SANITIZE=address,undefined (presets `asan`) or thread (`tsan`).
+# Sanitizer builds: -DSTWAM_SANITIZE=address,undefined (presets `asan`) or thread (`tsan`).
 #
 # The flags go to the project's torch-free targets only: the server core, the clients, the proto
 # libraries, the binaries and the test binaries. Targets that precompile or reuse the LibTorch

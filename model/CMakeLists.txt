@@ -1,16 +1,25 @@
+# stwam_config: the hyper-parameter structs and their config.json I/O. Torch-free, so the server core and the
+# sanitizer and fuzz trees link it without LibTorch.
+add_library(stwam_config STATIC config.cc)
+target_include_directories(stwam_config PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(stwam_config PRIVATE nlohmann_json::nlohmann_json)
+stwam_set_warnings(stwam_config)
+if(NOT STWAM_BUILD_MODEL)
+  return()
+endif()
+
 # stwam_model: the ST-WAM action path in LibTorch. Knows nothing of gRPC, sessions or clients.
 file(GLOB STWAM_MODEL_SOURCES CONFIGURE_DEPENDS
   ${CMAKE_CURRENT_SOURCE_DIR}/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/io/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/encoders/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/encoders/qwen3_vl/*.cc
-  ${CMAKE_CURRENT_SOURCE_DIR}/mot/*.cc
-  ${CMAKE_CURRENT_SOURCE_DIR}/training/*.cc)
-
+  ${CMAKE_CURRENT_SOURCE_DIR}/mot/*.cc)
+list(REMOVE_ITEM STWAM_MODEL_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/config.cc)
 add_library(stwam_model ${STWAM_MODEL_SOURCES})
 target_include_directories(stwam_model PUBLIC ${PROJECT_SOURCE_DIR})
 target_include_directories(stwam_model SYSTEM PUBLIC ${TORCH_INCLUDE_DIRS})
-target_link_libraries(stwam_model PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
+target_link_libraries(stwam_model PUBLIC stwam_config ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
 # The Qwen tokenizer's pre-tokenizer regex has a look-ahead (PCRE2) and NFC normalisation (ICU).
 pkg_check_modules(PCRE2 REQUIRED IMPORTED_TARGET libpcre2-8)
 pkg_check_modules(ICU_UC REQUIRED IMPORTED_TARGET icu-uc)
@@ -18,6 +27,13 @@ target_link_libraries(stwam_model PRIVATE PkgConfig::PCRE2 PkgConfig::ICU_UC)
 target_compile_options(stwam_model PUBLIC ${TORCH_CXX_FLAGS})
 stwam_set_warnings(stwam_model)
 stwam_torch_pch(stwam_model)
+
+# stwam_training: datasets, the joint flow loss and the trainer; linked by stwam-train and the tests only.
+file(GLOB STWAM_TRAINING_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/training/*.cc)
+add_library(stwam_training STATIC ${STWAM_TRAINING_SOURCES})
+target_link_libraries(stwam_training PUBLIC stwam_model)
+target_precompile_headers(stwam_training REUSE_FROM stwam_model)
+stwam_set_warnings(stwam_training)
 
 file(GLOB STWAM_MODEL_TOOLS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/tools/*.cc)
 foreach(tool_src ${STWAM_MODEL_TOOLS})
@@ -31,6 +47,7 @@ endforeach()
 
 # stwam-train draws its loss curve with OpenCV when it is available (it is on Debian; a model-only
 # CUDA build may lack it and then writes losses.csv only).
+target_link_libraries(stwam-train PRIVATE stwam_training)
 find_package(OpenCV QUIET COMPONENTS core imgproc imgcodecs)
 if(OpenCV_FOUND)
   target_link_libraries(stwam-train PRIVATE opencv_core opencv_imgproc opencv_imgcodecs)

@@ -45,8 +45,8 @@ class StwamPolicy final : public Policy {
         scheduler_(config_.num_train_timesteps, config_.sigma_shift) {
     model_->To(options_.device, options_.dtype);
     for (auto* m : model_->AllModules()) m->eval();
-    if (model_->vlm) vlm_ = std::make_unique<Qwen3VlEncoder>(model_->vlm, *model_->vlm_tokenizer);
-    denoiser_ = std::make_unique<ActionDenoiser>(model_->mot, config_.action_horizon);
+    if (model_->vlm()) vlm_ = std::make_unique<Qwen3VlEncoder>(model_->vlm(), *model_->vlm_tokenizer());
+    denoiser_ = std::make_unique<ActionDenoiser>(model_->mot(), config_.action_horizon);
     schedule_ = scheduler_.Inference(config_.num_inference_steps,
                                      torch::TensorOptions().device(options_.device).dtype(options_.dtype));
   }
@@ -57,17 +57,17 @@ class StwamPolicy final : public Policy {
   const PolicyOptions& options() const override { return options_; }
 
   std::shared_ptr<const TextContext> EncodeInstruction(const std::string& instruction) override {
-    if (!model_->text) throw std::runtime_error("this model has no text encoder (config.text.weights is empty)");
+    if (!model_->text()) throw std::runtime_error("this model has no text encoder (config.text.weights is empty)");
     auto ctx = std::make_shared<TextContext>();
     ctx->instruction = instruction;
-    ctx->context = model_->text->Encode(instruction).to(options_.device, options_.dtype);
+    ctx->context = model_->text()->Encode(instruction).to(options_.device, options_.dtype);
     return ctx;
   }
 
   torch::Tensor EncodeHistoryFrames(const torch::Tensor& images) override {
     torch::NoGradGuard no_grad;
     CheckImages(images, "images");
-    return model_->dino->EncodeFrames(images.to(options_.device, options_.dtype)).to(torch::kCPU, torch::kFloat32);
+    return model_->dino()->EncodeFrames(images.to(options_.device, options_.dtype)).to(torch::kCPU, torch::kFloat32);
   }
 
   PolicyOutput Act(const std::vector<PolicyQuery>& batch) override {
@@ -90,25 +90,25 @@ class StwamPolicy final : public Policy {
 
     auto t0 = Clock::now();
     ActionConditioning c;
-    c.vae_latents = model_->vae->EncodeImages(image).unsqueeze(2);
+    c.vae_latents = model_->vae()->EncodeImages(image).unsqueeze(2);
     SyncDevice(device);
     auto t1 = Clock::now();
-    auto dino = model_->dino->EncodeFrames(image);  // [B, D, h, w]
+    auto dino = model_->dino()->EncodeFrames(image);  // [B, D, h, w]
     c.dino_latents = dino.unsqueeze(2);
     SyncDevice(device);
     auto t2 = Clock::now();
     out.timings.vae = Millis(t0, t1);
     out.timings.dino = Millis(t1, t2);
 
-    auto state = model_->normalizer->NormalizeState(torch::stack(states).to(device)).to(options_.dtype);
+    auto state = model_->normalizer().NormalizeState(torch::stack(states).to(device)).to(options_.dtype);
     c.context_video_dino = model_->VideoDinoContext(torch::stack(contexts), state);
     c.context_action = c.context_video_dino;
-    if (model_->cair) {
+    if (model_->cair()) {
       auto t3 = Clock::now();
       auto [vlm_hidden, vlm_mask] = VisionLanguageStates(batch, image);
       SyncDevice(device);
       auto t4 = Clock::now();
-      auto intent = model_->cair->Forward(vlm_hidden, vlm_mask, HistoryLatents(batch, dino));
+      auto intent = model_->cair()->Forward(vlm_hidden, vlm_mask, HistoryLatents(batch, dino));
       c.context_action = torch::cat({c.context_video_dino, intent.to(options_.dtype)}, 1);
       SyncDevice(device);
       out.timings.vlm = Millis(t3, t4);
@@ -121,7 +121,7 @@ class StwamPolicy final : public Policy {
     auto t6 = Clock::now();
     auto noise = torch::cat(noises).to(model);
     auto actions = denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas);
-    out.actions = model_->normalizer->UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
+    out.actions = model_->normalizer().UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
     out.current_dino = dino.to(torch::kCPU, torch::kFloat32).contiguous();
     auto end = Clock::now();
     out.timings.prefill = Millis(t5, t6);
@@ -247,7 +247,7 @@ class StwamPolicy final : public Policy {
 
 }  // namespace
 
-std::unique_ptr<Policy> Policy::FromConfig(const ModelConfig& config, uint64_t seed, const PolicyOptions& options) {
+std::unique_ptr<Policy> Policy::Random(const ModelConfig& config, uint64_t seed, const PolicyOptions& options) {
   return std::make_unique<StwamPolicy>(StwamModel::Random(config, seed), options);
 }
 

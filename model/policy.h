@@ -65,8 +65,7 @@ class Policy {
   // A model with deterministic random weights (from `seed`), identity normalization and a
   // character-level tokenizer, for tests, benchmarks and serving before training. Throws
   // std::invalid_argument for an invalid config.
-  static std::unique_ptr<Policy> FromConfig(const ModelConfig& config, uint64_t seed,
-                                            const PolicyOptions& options = {});
+  static std::unique_ptr<Policy> Random(const ModelConfig& config, uint64_t seed, const PolicyOptions& options = {});
 
   // Serves an already built model (e.g. one the trainer just optimised); takes ownership and moves
   // it to options.device/dtype. Throws std::invalid_argument for a null model.

@@ -84,19 +84,19 @@ void Freeze(torch::nn::Module& module) {
 }  // namespace
 
 StwamModel::StwamModel(const ModelConfig& config)
-    : vae(config.vae),
-      dino(config.dino),
-      proprio_encoder(config.state_dim, config.mot.text_dim),
-      mot(config.mot),
-      config_(config) {
+    : config_(config),
+      vae_(config.vae),
+      dino_(config.dino),
+      proprio_encoder_(config.state_dim, config.mot.text_dim),
+      mot_(config.mot) {
   config_.Validate();
   if (config_.cair.enabled) {
-    cair = CairAdapter(config_.cair, config_.dino.embed_dim, config_.mot.text_dim, config_.HistoryFrames());
-    vlm = Qwen3VlModel(config_.vlm);
-    Freeze(*vlm);
+    cair_ = CairAdapter(config_.cair, config_.dino.embed_dim, config_.mot.text_dim, config_.HistoryFrames());
+    vlm_ = Qwen3VlModel(config_.vlm);
+    Freeze(*vlm_);
   }
-  Freeze(*vae);
-  Freeze(*dino);
+  Freeze(*vae_);
+  Freeze(*dino_);
 }
 
 std::unique_ptr<StwamModel> StwamModel::Random(const ModelConfig& config, uint64_t seed) {
@@ -120,15 +120,15 @@ std::unique_ptr<StwamModel> StwamModel::Load(const std::string& model_dir) {
 void StwamModel::InitRandom(uint64_t seed) {
   torch::manual_seed(seed);
   for (auto* m : AllModules()) InitRandomModule(*m);
-  if (vlm)
-    vlm_tokenizer =
+  if (vlm_)
+    vlm_tokenizer_ =
         std::make_unique<BpeTokenizer>(BpeTokenizer::FromJson(ByteLevelTestTokenizerJson(), "test tokenizer"));
-  spm_model = CharacterLevelSentencePieceModel(config_.text.vocab_size);
-  auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model, "character vocabulary");
+  spm_model_ = CharacterLevelSentencePieceModel(config_.text.vocab_size);
+  auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model_, "character vocabulary");
   TextEncoder encoder(config_.text);
   InitRandomModule(*encoder);
-  text = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), StateDict(*encoder), "random init");
-  normalizer = std::make_unique<ActionStateNormalizer>(
+  text_ = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), StateDict(*encoder), "random init");
+  normalizer_ = std::make_unique<ActionStateNormalizer>(
       ActionStateNormalizer::Identity(config_.action_dim, config_.state_dim, config_.normalization));
 }
 
@@ -138,7 +138,7 @@ void StwamModel::LoadWeights(const std::string& dir) {
   std::vector<std::string> unknown;
   for (const auto& [name, t] : tensors) {
     const bool known = name.rfind("mot.", 0) == 0 || name.rfind("proprio_encoder.", 0) == 0 ||
-                       (cair && name.rfind("semantic_history_encoder.", 0) == 0);
+                       (cair_ && name.rfind("semantic_history_encoder.", 0) == 0);
     if (!known) unknown.push_back(name);
   }
   if (!unknown.empty()) {
@@ -149,52 +149,52 @@ void StwamModel::LoadWeights(const std::string& dir) {
     }
     throw WeightError(msg);
   }
-  LoadStrict(*mot, SubMap(tensors, "mot."), checkpoint, {}, "mot.");
-  LoadStrict(*proprio_encoder, SubMap(tensors, "proprio_encoder."), checkpoint, {}, "proprio_encoder.");
-  if (cair) {
-    LoadCairWeights(*cair, SubMap(tensors, "semantic_history_encoder."), checkpoint + " (semantic_history_encoder.*)");
+  LoadStrict(*mot_, SubMap(tensors, "mot."), checkpoint, {}, "mot.");
+  LoadStrict(*proprio_encoder_, SubMap(tensors, "proprio_encoder."), checkpoint, {}, "proprio_encoder.");
+  if (cair_) {
+    LoadCairWeights(*cair_, SubMap(tensors, "semantic_history_encoder."), checkpoint + " (semantic_history_encoder.*)");
   }
 
   const std::string dino_path = Resolve(dir, config_.dino.weights);
-  LoadDinoWeights(*dino, ReadSafetensors(dino_path).tensors, dino_path);
+  LoadDinoWeights(*dino_, ReadSafetensors(dino_path).tensors, dino_path);
   const std::string vae_path = Resolve(dir, config_.vae.weights);
-  LoadVaeWeights(*vae, ReadSafetensors(vae_path).tensors, vae_path);
-  Freeze(*vae);
-  Freeze(*dino);
-  if (vlm && !fs::exists(Resolve(dir, config_.vlm.weights))) {
+  LoadVaeWeights(*vae_, ReadSafetensors(vae_path).tensors, vae_path);
+  Freeze(*vae_);
+  Freeze(*dino_);
+  if (vlm_ && !fs::exists(Resolve(dir, config_.vlm.weights))) {
     // CAIR without the vision-language model's files (e.g. the official checkpoint alone): the
     // adapter then reads PolicyQuery::vlm_hidden, and Policy::Act says so when a query lacks it.
-    vlm = Qwen3VlModel(nullptr);
+    vlm_ = Qwen3VlModel(nullptr);
   }
-  if (vlm) {
-    LoadQwen3VlWeights(*vlm, Resolve(dir, config_.vlm.weights));
-    Freeze(*vlm);
-    vlm_tokenizer = std::make_unique<BpeTokenizer>(BpeTokenizer::FromFile(Resolve(dir, config_.vlm.tokenizer)));
+  if (vlm_) {
+    LoadQwen3VlWeights(*vlm_, Resolve(dir, config_.vlm.weights));
+    Freeze(*vlm_);
+    vlm_tokenizer_ = std::make_unique<BpeTokenizer>(BpeTokenizer::FromFile(Resolve(dir, config_.vlm.tokenizer)));
   }
   if (!config_.text.weights.empty()) {
     const std::string spm_path = Resolve(dir, config_.text.tokenizer);
-    spm_model = ReadFile(spm_path);
-    auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model, spm_path);
+    spm_model_ = ReadFile(spm_path);
+    auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model_, spm_path);
     const std::string text_path = Resolve(dir, config_.text.weights);
-    text = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), ReadSafetensors(text_path).tensors,
-                                          text_path);
+    text_ = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), ReadSafetensors(text_path).tensors,
+                                           text_path);
   }
-  normalizer = std::make_unique<ActionStateNormalizer>(ActionStateNormalizer::FromJsonFile(
+  normalizer_ = std::make_unique<ActionStateNormalizer>(ActionStateNormalizer::FromJsonFile(
       Resolve(dir, config_.dataset_stats), config_.normalization, config_.action_dim, config_.state_dim));
 }
 
 void StwamModel::Save(const std::string& dir) const {
   fs::create_directories(dir);
   SaveConfigFile(config_, (fs::path(dir) / "config.json").string());
-  WriteFile(Resolve(dir, config_.dataset_stats), normalizer->ToJson());
+  WriteFile(Resolve(dir, config_.dataset_stats), normalizer_->ToJson());
   TensorMap flat;
   // Saved in float32 on the CPU whatever the training device/dtype, like the official checkpoints.
   auto add = [&flat](const std::string& prefix, const torch::nn::Module& m) {
     for (auto& [k, t] : CpuFloatState(m)) flat[prefix + k] = std::move(t);
   };
-  add("mot.", *mot);
-  add("proprio_encoder.", *proprio_encoder);
-  if (cair) add("semantic_history_encoder.", *cair);
+  add("mot.", *mot_);
+  add("proprio_encoder.", *proprio_encoder_);
+  if (cair_) add("semantic_history_encoder.", *cair_);
   const std::string checkpoint = Resolve(dir, config_.checkpoint);
   if (EndsWith(checkpoint, ".safetensors")) {
     WriteSafetensors(checkpoint, flat);
@@ -202,46 +202,46 @@ void StwamModel::Save(const std::string& dir) const {
     nlohmann::ordered_json extra = {{"step", nullptr}, {"torch_dtype", "torch.float32"}};
     WriteTorchCheckpoint(checkpoint, flat, extra);
   }
-  WriteSafetensors(Resolve(dir, config_.dino.weights), CpuFloatState(*dino));
-  WriteSafetensors(Resolve(dir, config_.vae.weights), CpuFloatState(*vae));
-  if (vlm && config_.vlm.hf_dir.empty()) {  // A Hugging Face folder stays where it is.
-    SaveQwen3VlWeights(*vlm, Resolve(dir, config_.vlm.weights));
+  WriteSafetensors(Resolve(dir, config_.dino.weights), CpuFloatState(*dino_));
+  WriteSafetensors(Resolve(dir, config_.vae.weights), CpuFloatState(*vae_));
+  if (vlm_ && config_.vlm.hf_dir.empty()) {  // A Hugging Face folder stays where it is.
+    SaveQwen3VlWeights(*vlm_, Resolve(dir, config_.vlm.weights));
     const std::string tokenizer_path = Resolve(dir, config_.vlm.tokenizer);
     if (!fs::path(tokenizer_path).parent_path().empty()) fs::create_directories(fs::path(tokenizer_path).parent_path());
-    WriteFile(tokenizer_path, vlm_tokenizer->json());
+    WriteFile(tokenizer_path, vlm_tokenizer_->json());
   }
-  if (text) {
-    WriteSafetensors(Resolve(dir, config_.text.weights), CpuFloatState(*text->encoder()));
-    WriteFile(Resolve(dir, config_.text.tokenizer), spm_model);
+  if (text_) {
+    WriteSafetensors(Resolve(dir, config_.text.weights), CpuFloatState(*text_->encoder()));
+    WriteFile(Resolve(dir, config_.text.tokenizer), spm_model_);
   }
 }
 
 void StwamModel::To(const torch::Device& device, torch::ScalarType dtype) {
   for (auto* m : AllModules()) m->to(device, dtype);
-  if (text) text->To(device, dtype);
-  if (normalizer) *normalizer = normalizer->To(device);
+  if (text_) text_->To(device, dtype);
+  if (normalizer_) *normalizer_ = normalizer_->To(device);
 }
 
 std::vector<torch::nn::Module*> StwamModel::TrainableModules() {
-  std::vector<torch::nn::Module*> mods = {mot.get(), proprio_encoder.get()};
-  if (cair) mods.push_back(cair.get());
+  std::vector<torch::nn::Module*> mods = {mot_.get(), proprio_encoder_.get()};
+  if (cair_) mods.push_back(cair_.get());
   return mods;
 }
 
 std::vector<torch::nn::Module*> StwamModel::AllModules() {
-  std::vector<torch::nn::Module*> mods = {vae.get(), dino.get(), proprio_encoder.get(), mot.get()};
-  if (cair) mods.push_back(cair.get());
-  if (vlm) mods.push_back(vlm.get());
+  std::vector<torch::nn::Module*> mods = {vae_.get(), dino_.get(), proprio_encoder_.get(), mot_.get()};
+  if (cair_) mods.push_back(cair_.get());
+  if (vlm_) mods.push_back(vlm_.get());
   return mods;
 }
 
 torch::Tensor StwamModel::VideoDinoContext(const torch::Tensor& text_context, const torch::Tensor& normalized_state) {
-  auto proprio = proprio_encoder->forward(normalized_state.to(text_context.scalar_type())).unsqueeze(1);
+  auto proprio = proprio_encoder_->forward(normalized_state.to(text_context.scalar_type())).unsqueeze(1);
   return torch::cat({text_context, proprio}, 1);
 }
 
 void StwamModel::SetNormalizer(ActionStateNormalizer n, const torch::Device& device) {
-  normalizer = std::make_unique<ActionStateNormalizer>(n.To(device));
+  normalizer_ = std::make_unique<ActionStateNormalizer>(n.To(device));
 }
 
 }  // namespace stwam

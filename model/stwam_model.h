@@ -59,16 +59,20 @@ class StwamModel {
 
   const ModelConfig& config() const { return config_; }
 
-  VaeEncoder vae;
-  DinoEncoder dino;
-  torch::nn::Linear proprio_encoder{nullptr};
-  MixtureOfTransformers mot;
-  CairAdapter cair{nullptr};                    // Null when config.cair.enabled is false.
-  Qwen3VlModel vlm{nullptr};                    // Frozen Qwen3-VL for CAIR; null when config.cair.enabled is false.
-  std::unique_ptr<BpeTokenizer> vlm_tokenizer;  // Its tokenizer; null exactly when `vlm` is.
-  std::unique_ptr<TextPipeline> text;           // Null when the model directory has no text encoder.
-  std::string spm_model;                        // Serialized sentencepiece model of `text`.
-  std::unique_ptr<ActionStateNormalizer> normalizer;
+  // The modules. Each accessor returns a LibTorch holder, a shared handle to the model's own module (not a
+  // copy): calls through it see and change the model's weights. Thread safety as for the model.
+  VaeEncoder vae() const { return vae_; }
+  DinoEncoder dino() const { return dino_; }
+  MixtureOfTransformers mot() const { return mot_; }
+  // Null holders when config().cair.enabled is false; vlm() also when the model directory has no VLM weights.
+  CairAdapter cair() const { return cair_; }
+  Qwen3VlModel vlm() const { return vlm_; }
+  // The VLM's tokenizer: null exactly when vlm() is. Owned by the model.
+  const BpeTokenizer* vlm_tokenizer() const { return vlm_tokenizer_.get(); }
+  // The text encoder with its tokenizer: null when the model directory has none. Owned by the model.
+  const TextPipeline* text() const { return text_.get(); }
+  // Never null once Load or Random returned. Owned by the model; SetNormalizer replaces it.
+  const ActionStateNormalizer& normalizer() const { return *normalizer_; }
 
  private:
   explicit StwamModel(const ModelConfig& config);
@@ -76,6 +80,16 @@ class StwamModel {
   void InitRandom(uint64_t seed);
 
   ModelConfig config_;
+  VaeEncoder vae_;
+  DinoEncoder dino_;
+  torch::nn::Linear proprio_encoder_{nullptr};
+  MixtureOfTransformers mot_;
+  CairAdapter cair_{nullptr};
+  Qwen3VlModel vlm_{nullptr};
+  std::unique_ptr<BpeTokenizer> vlm_tokenizer_;
+  std::unique_ptr<TextPipeline> text_;
+  std::string spm_model_;  // The serialized sentencepiece model of text_, written back by Save.
+  std::unique_ptr<ActionStateNormalizer> normalizer_;
 };
 
 }  // namespace stwam

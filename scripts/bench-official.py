@@ -3,7 +3,7 @@
 
 Builds the official model (classes from a checkout of
 github.com/Thu-WangMX/ST-WAM-Semantic-Temporal-World-Action-Model, never vendored here) at the
-"official demo size" of issue 19 -- 4 layers, 4 heads of dim 32, video/DINO/action hidden
+"official demo size" -- 4 layers, 4 heads of dim 32, video/DINO/action hidden
 256/128/128, two 96x96 views side by side (96x192), Wan2.2 VAE base dim 32, "Dual-Space w/o CAIR" --
 with random weights from --seed, writes a model directory that stwam-serve loads (config.json,
 dataset_stats.json, model.pt written by the official save_checkpoint, dino.safetensors,
@@ -102,7 +102,7 @@ def parse_args():
     p.add_argument("--sequential", action="store_true")
     p.add_argument("--rounds", type=int, default=1,
                    help="alternate Python and C++ timing this many times; the ratio uses the medians over rounds")
-    # Sizes (defaults: the official demo size of issue 19; the unspecified ones follow our demo preset).
+    # Sizes (defaults: the official demo size; the unspecified ones follow our demo preset).
     p.add_argument("--layers", type=int, default=4)
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--head_dim", type=int, default=32)

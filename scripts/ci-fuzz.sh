@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# CI fuzzing (issue 9): builds the libFuzzer targets of tests/fuzz with the release's clang (14 on Debian 12, 19 on 13; coverage + ASan + UBSan)
+# CI fuzzing: builds the libFuzzer targets of tests/fuzz with the release's clang (14 on Debian 12, 19 on 13; coverage + ASan + UBSan)
 # in build/fuzz, compiling only what they need (no model library, no clients, no GoogleTest suites), and
 # runs each for a bounded time over its checked-in seeds and regressions (`ctest -L fuzz`). Fails on any
 # finding; the input that caused it is left in build/fuzz/fuzz-artifacts/<target>/.

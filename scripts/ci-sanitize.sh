@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Sanitizer stage of CI (issue 9), run after the main build of scripts/test.sh:
+# Sanitizer stage of CI, run after the main build of scripts/test.sh:
 #   asan  AddressSanitizer + UndefinedBehaviorSanitizer (+ LeakSanitizer): the server and client unit
 #         and integration tests, which start the sanitized stwam-server, stwam-sim and stwam-piper.
 #   tsan  ThreadSanitizer: the batcher, session store, frame history and shared cache tests.

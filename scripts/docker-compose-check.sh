@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Runs docker/compose.yaml with the docker/compose.local.yaml override (issue 21): stwam-server (the
+# Runs docker/compose.yaml with the docker/compose.local.yaml override: stwam-server (the
 # CPU image) and Prometheus built from Debian's package, on the compose project's own network.
 # Checks that the server turns healthy, that Prometheus scrapes it by name (target up, the recording
 # rules of alerts.yml evaluated, and the Act requests of a short stwam-loadgen run counted), then takes

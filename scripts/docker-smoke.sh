@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Smoke test of the CPU image (issue 21): builds docker/Dockerfile.cpu, runs the container with the
+# Smoke test of the CPU image: builds docker/Dockerfile.cpu, runs the container with the
 # bundled model and checks it from outside as a deployment would:
 #   - stwam-health (host-built) waits for SERVING;
 #   - the image's own stwam-loadgen runs two sessions against it with no error;

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The Debian 13 lane (issue 21): builds the whole project against that release's LibTorch (2.6; 1.13 on
+# The Debian 13 lane: builds the whole project against that release's LibTorch (2.6; 1.13 on
 # Debian 12) in a container of docker/Dockerfile.cpu's `deps` stage and runs the full ctest suite there.
 # The checkout is mounted read-only; the build folder and ccache live in Docker volumes, so a second
 # run rebuilds only what changed. The tests run with no network but the container's own loopback.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Longer fuzzing runs (issue 9):
+# Longer fuzzing runs:
 #
 #   scripts/fuzz.sh [seconds] [target...]
 #

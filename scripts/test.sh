@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Builds everything and runs the whole test suite. This is the README's test command and what CI runs.
-# Stages: the Release build and every ctest suite (build/ci); then, issue 9, the AddressSanitizer +
+# Stages: the Release build and every ctest suite (build/ci); then the AddressSanitizer +
 # UBSan build running the server and client unit/integration tests and the ThreadSanitizer build of
 # the batcher/session-store tests (scripts/ci-sanitize.sh, build/asan, build/tsan); then the libFuzzer
 # targets for a bounded time each (scripts/ci-fuzz.sh, build/fuzz).
 #   STWAM_PARITY_DIR  parity fixtures (default ../shared/fixtures/parity; parity tests skip without them)
 #   BUILD_DIR         build folder (default build/ci)
-#   STAGES            stages to run (default "main sanitize fuzz"). Opt-in, with Docker (issue 21;
+#   STAGES            stages to run (default "main sanitize fuzz"). Opt-in, with Docker (see
 #                     deploy/README.md): docker (scripts/docker-smoke.sh: the CPU image built, run and
 #                     checked), debian13 (scripts/docker-test.sh: the whole build and ctest suite on
 #                     Debian 13 / LibTorch 2.6 in a container), compose (scripts/docker-compose-check.sh),

@@ -16,7 +16,7 @@ add_library(stwam_server_core STATIC
   session_store.cc)
 target_include_directories(stwam_server_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(stwam_server_core
-  PUBLIC stwam_proto gRPC::grpc++ absl::status absl::statusor prometheus-cpp::core spdlog::spdlog
+  PUBLIC stwam_config stwam_proto gRPC::grpc++ absl::status absl::statusor prometheus-cpp::core spdlog::spdlog
   PRIVATE opencv_core opencv_imgcodecs PkgConfig::HTTPLIB)
 stwam_set_warnings(stwam_server_core)
 
@@ -41,7 +41,7 @@ target_link_libraries(stwam-loadgen PRIVATE stwam_client absl::flags absl::flags
                       nlohmann_json::nlohmann_json)
 stwam_set_warnings(stwam-loadgen)
 
-# grpc.health.v1 probe for container health checks (issue 8): gRPC + the health stub only.
+# grpc.health.v1 probe for container health checks: gRPC + the health stub only.
 add_executable(stwam-health tools/health_probe.cc)
 target_link_libraries(stwam-health PRIVATE stwam_health_proto gRPC::grpc++)
 stwam_set_warnings(stwam-health)

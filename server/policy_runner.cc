@@ -196,7 +196,7 @@ absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunn
   try {
     std::unique_ptr<Policy> policy = options.preset.empty()
                                          ? Policy::Load(options.model_dir, po)
-                                         : Policy::FromConfig(PresetConfig(options.preset), options.seed, po);
+                                         : Policy::Random(PresetConfig(options.preset), options.seed, po);
     return std::unique_ptr<ModelWorker>(
         std::make_unique<PolicyWorker>(std::move(policy), po.device.str(), DtypeName(po.dtype)));
   } catch (const std::invalid_argument& e) {

@@ -5,7 +5,7 @@ include(GoogleTest)
 file(GLOB STWAM_MODEL_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/model/*_test.cc)
 add_executable(stwam_model_tests ${STWAM_MODEL_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/test_util.cc
                ${CMAKE_CURRENT_SOURCE_DIR}/fixture_config.cc)
-target_link_libraries(stwam_model_tests PRIVATE stwam_model GTest::gtest GTest::gtest_main)
+target_link_libraries(stwam_model_tests PRIVATE stwam_training GTest::gtest GTest::gtest_main)
 target_include_directories(stwam_model_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_precompile_headers(stwam_model_tests REUSE_FROM stwam_model)
 stwam_set_warnings(stwam_model_tests)
@@ -32,8 +32,7 @@ gtest_discover_tests(stwam_model_tests TEST_FILTER "Parity*" PROPERTIES LABELS "
 # start a real `stwam-server --preset tiny` process and carry the `integration` label.
 if(STWAM_BUILD_SERVER)
   file(GLOB STWAM_SERVER_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/server/*_test.cc)
-  add_executable(stwam_server_tests ${STWAM_SERVER_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/server/server_process.cc
-                 ${PROJECT_SOURCE_DIR}/model/config.cc)
+  add_executable(stwam_server_tests ${STWAM_SERVER_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/server/server_process.cc)
   target_link_libraries(stwam_server_tests PRIVATE stwam_server_core stwam_health_proto nlohmann_json::nlohmann_json
                         opencv_core opencv_imgproc opencv_imgcodecs PkgConfig::HTTPLIB GTest::gtest GTest::gtest_main)
   target_include_directories(stwam_server_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
@@ -52,7 +51,7 @@ if(STWAM_BUILD_SERVER)
                        DISCOVERY_TIMEOUT 60 TEST_LIST stwam_server_integration_tests)
 endif()
 
-# Client tests (issue 5): a separate, torch-free binary. ClientIntegration* suites start a real
+# Client tests: a separate, torch-free binary. ClientIntegration* suites start a real
 # `stwam-server --preset tiny` process and run stwam-sim against it; they carry the `integration`
 # label, all others `unit`.
 if(STWAM_BUILD_CLIENTS AND TARGET stwam_client)
@@ -91,7 +90,7 @@ if(STWAM_BUILD_CLIENTS AND TARGET stwam_client)
                        DISCOVERY_TIMEOUT 60 TEST_LIST stwam_client_integration_tests)
 endif()
 
-# Deployment checks (issue 8): Python scripts in tests/deploy/ (standard library + PyYAML), run with
+# Deployment checks: Python scripts in tests/deploy/ (standard library + PyYAML), run with
 # the system interpreter. `unit`: promtool/YAML/JSON/nginx -t checks of deploy/ and docker/;
 # `integration`: real Prometheus, nginx and stwam-server processes. Each exits 77 (reported as
 # skipped, with the reason) when prometheus, nginx or a binary is missing.
@@ -121,7 +120,7 @@ if(STWAM_BUILD_SERVER)
       set_tests_properties(deploy.${test} PROPERTIES LABELS "integration" TIMEOUT 240 SKIP_RETURN_CODE 77
                            ENVIRONMENT "${STWAM_DEPLOY_ENV}")
     endforeach()
-    # Soak (issue 9): 64 sessions through stwam-loadgen against the tiny preset; CI runs 30 s,
+    # Soak: 64 sessions through stwam-loadgen against the tiny preset; CI runs 30 s,
     # scripts/soak.py --duration_s=N runs it longer. Checks errors, p99 and flat resident memory.
     if(TARGET stwam-server)
       add_test(NAME soak.short COMMAND ${STWAM_DEPLOY_PYTHON} ${PROJECT_SOURCE_DIR}/scripts/soak.py
@@ -134,7 +133,7 @@ if(STWAM_BUILD_SERVER)
   endif()
 endif()
 
-# ThreadSanitizer tree (issue 9, preset `tsan`): only the concurrent server parts and their tests,
+# ThreadSanitizer tree (preset `tsan`): only the concurrent server parts and their tests,
 # built from source without gRPC, OpenCV or the model, so the tsan build stays small and what TSan
 # sees is (nearly) all instrumented.
 if(STWAM_BUILD_SERVER AND STWAM_SANITIZE MATCHES "thread")
@@ -144,9 +143,9 @@ if(STWAM_BUILD_SERVER AND STWAM_SANITIZE MATCHES "thread")
   add_executable(stwam_concurrency_tests ${STWAM_CONCURRENCY_TEST_SOURCES}
                  ${PROJECT_SOURCE_DIR}/server/batch_policy.cc ${PROJECT_SOURCE_DIR}/server/dynamic_batcher.cc
                  ${PROJECT_SOURCE_DIR}/server/frame_history.cc ${PROJECT_SOURCE_DIR}/server/model_worker.cc
-                 ${PROJECT_SOURCE_DIR}/server/session_store.cc ${PROJECT_SOURCE_DIR}/model/config.cc)
+                 ${PROJECT_SOURCE_DIR}/server/session_store.cc)
   target_include_directories(stwam_concurrency_tests PRIVATE ${PROJECT_SOURCE_DIR} ${CMAKE_CURRENT_SOURCE_DIR})
-  target_link_libraries(stwam_concurrency_tests PRIVATE absl::status absl::statusor nlohmann_json::nlohmann_json
+  target_link_libraries(stwam_concurrency_tests PRIVATE stwam_config absl::status absl::statusor nlohmann_json::nlohmann_json
                         GTest::gtest GTest::gtest_main)
   stwam_set_warnings(stwam_concurrency_tests)
   gtest_discover_tests(stwam_concurrency_tests PROPERTIES LABELS "concurrency" DISCOVERY_TIMEOUT 60)

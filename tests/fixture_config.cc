@@ -1,5 +1,10 @@
 #include "fixture_config.h"
 
+#include <fstream>
+
+#include "model/normalizer.h"
+#include "test_util.h"
+
 namespace stwam::testing {
 
 using nlohmann::json;
@@ -106,6 +111,34 @@ ModelConfig ActionPathModelConfig(const json& j) {
   c.vlm.hidden_dim = c.cair.vlm_dim;
   c.Validate();
   return c;
+}
+
+std::string ActionPathModelDir(const std::string& checkpoint_file) {
+  const std::string fixtures = ParityDir();
+  ModelConfig c = ActionPathModelConfig(FixtureConfig(LoadFixture("stwam_action_path.weights.safetensors")));
+  c.checkpoint = fixtures + "/" + checkpoint_file;
+  c.dino.weights = fixtures + "/dino_encoder.timm.weights.safetensors";
+  c.vae.weights = fixtures + "/wan_vae_encoder.weights.safetensors";
+  auto dir = MakeTempDir("fixture-model");
+  SaveConfigFile(c, dir + "/config.json");
+  std::ofstream(dir + "/dataset_stats.json")
+      << ActionStateNormalizer::Identity(c.action_dim, c.state_dim, "min_max").ToJson();
+  return dir;
+}
+
+PolicyQuery ActionPathQuery(const TensorMap& io) {
+  PolicyQuery q;
+  q.image = io.at("input_image")[0];
+  q.state = io.at("proprio")[0];
+  q.history_dino = io.at("history_dino_latents")[0];
+  auto text = std::make_shared<TextContext>();
+  text->instruction = "pick up the black bowl";
+  text->context = io.at("context")[0];
+  q.text = text;
+  q.noise_seed = static_cast<uint64_t>(io.at("noise_seed").item<int64_t>());
+  q.vlm_hidden = io.at("qwen_hidden_states")[0];
+  q.vlm_mask = io.at("qwen_attention_mask")[0];
+  return q;
 }
 
 }  // namespace stwam::testing

@@ -7,6 +7,7 @@
 
 #include "model/config.h"
 #include "model/io/safetensors.h"
+#include "model/policy.h"
 
 namespace stwam::testing {
 
@@ -22,5 +23,15 @@ CairConfig CairFromFixture(const nlohmann::json& config);       // cair.* or the
 // The whole model of stwam_action_path.* (also used by training_loss.*): MoT experts, DINO and VAE
 // sizes, CAIR, image size, horizon, state size, flow steps and shift; CAIR on, no text encoder.
 ModelConfig ActionPathModelConfig(const nlohmann::json& config);
+
+// A fresh model directory for the action-path fixture: config.json (ActionPathModelConfig of
+// stwam_action_path.weights.safetensors) pointing at the fixture `checkpoint_file` and at the fixtures'
+// DINO (timm naming) and VAE weights, and identity dataset stats. Call after STWAM_REQUIRE_FIXTURE; the
+// caller removes the directory.
+std::string ActionPathModelDir(const std::string& checkpoint_file);
+
+// The action-path fixture's query: its image, state, DINO history, precomputed text context and Qwen
+// hidden states, and noise seed (`io` is stwam_action_path.io.safetensors).
+PolicyQuery ActionPathQuery(const TensorMap& io);
 
 }  // namespace stwam::testing

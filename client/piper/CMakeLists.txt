@@ -1,4 +1,4 @@
-# stwam-piper (issue 7): the Agilex Piper real-robot client. Torch-free like the rest of client/.
+# stwam-piper: the Agilex Piper real-robot client. Torch-free like the rest of client/.
 find_package(Threads REQUIRED)
 add_library(stwam_piper STATIC piper_protocol.cc can_bus.cc sim_piper.cc cameras.cc arm_link.cc target_mailbox.cc
             safety_monitor.cc clamps.cc piper_controller.cc)

@@ -177,7 +177,7 @@ int main(int argc, char** argv) {
     if (!flags.json)
       std::fprintf(stderr, "loading %s on %s (%s)...\n", config.name.c_str(), flags.device.c_str(),
                    flags.dtype.c_str());
-    auto policy = flags.model_dir.empty() ? stwam::Policy::FromConfig(config, /*seed=*/0, options)
+    auto policy = flags.model_dir.empty() ? stwam::Policy::Random(config, /*seed=*/0, options)
                                           : stwam::Policy::Load(flags.model_dir, options);
 
     // Text is encoded once per instruction (cached by the server), so it is timed on its own.

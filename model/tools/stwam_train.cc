@@ -308,7 +308,7 @@ int Run(const Flags& f) {
   if (!f.resume.empty()) ResumeSettings(f, &options);
   if (options.train_dino) {
     int64_t dino = 0;
-    for (const auto& p : model->dino->parameters()) dino += p.numel();
+    for (const auto& p : model->dino()->parameters()) dino += p.numel();
     std::cerr << "the DINO encoder is trained too: " << dino << " more parameters\n";
   }
   stwam::Trainer trainer(std::move(model), data, options);

@@ -27,7 +27,7 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
       options_(std::move(options)),
       generator_(at::detail::createCPUGenerator(options_.seed)) {
   const auto& config = model_->config();
-  if (model_->cair) {
+  if (model_->cair()) {
     throw std::invalid_argument(
         "training with CAIR enabled needs the vision-language encoder's hidden states, which the trainer does not "
         "compute yet; set cair.enabled = false in config.json");
@@ -49,11 +49,11 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
   if (options_.batch_size < 1 || options_.steps < 1 || options_.video_stride < 1) {
     throw std::invalid_argument("batch_size, steps and video_stride must be >= 1");
   }
-  if (!model_->text) throw std::invalid_argument("the model has no text encoder to encode the instructions");
+  if (!model_->text()) throw std::invalid_argument("the model has no text encoder to encode the instructions");
   model_->To(options_.device, torch::kFloat32);
   for (auto* m : model_->AllModules()) m->eval();  // No dropout anywhere; eval keeps the encoders frozen.
   auto modules = model_->TrainableModules();
-  if (options_.train_dino) modules.push_back(model_->dino.get());
+  if (options_.train_dino) modules.push_back(model_->dino().get());
   for (auto* m : modules) {
     m->train();
     for (auto& p : m->parameters()) {
@@ -62,7 +62,7 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
     }
   }
   loss_ = std::make_unique<JointFlowLoss>(
-      model_->mot, FlowMatchScheduler(config.num_train_timesteps, config.sigma_shift), options_.loss_weights);
+      model_->mot(), FlowMatchScheduler(config.num_train_timesteps, config.sigma_shift), options_.loss_weights);
   optimizer_ = std::make_unique<torch::optim::AdamW>(
       parameters_, torch::optim::AdamWOptions(options_.lr).weight_decay(options_.weight_decay));
   if (options_.ema_decay < 0 || options_.ema_decay >= 1) {
@@ -92,7 +92,7 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
     const auto& ep = episodes[e];
     EncodedEpisode enc;
     auto [it, inserted] = text_index.emplace(ep.instruction, static_cast<int64_t>(text_contexts_.size()));
-    if (inserted) text_contexts_.push_back(model_->text->Encode(ep.instruction).to(options_.device));
+    if (inserted) text_contexts_.push_back(model_->text()->Encode(ep.instruction).to(options_.device));
     enc.text = it->second;
     const int64_t steps = ep.steps();
     std::vector<int64_t> all(steps);
@@ -103,7 +103,7 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
       enc.images = images.to(torch::kHalf);  // Encoded per batch: the weights change every step.
     } else {
       for (int64_t s = 0; s < steps; s += kEncodeBatch) {
-        dino.push_back(model_->dino->EncodeFrames(images.slice(0, s, std::min(steps, s + kEncodeBatch))));
+        dino.push_back(model_->dino()->EncodeFrames(images.slice(0, s, std::min(steps, s + kEncodeBatch))));
       }
       enc.dino = torch::cat(dino);
     }
@@ -116,11 +116,11 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
           idx.push_back(std::min(steps - 1, t + k * options_.video_stride));
         clips.push_back(images.index_select(0, torch::tensor(idx, torch::kLong).to(options_.device)).transpose(0, 1));
       }
-      vae.push_back(model_->vae->EncodeVideo(torch::stack(clips)));
+      vae.push_back(model_->vae()->EncodeVideo(torch::stack(clips)));
     }
     enc.vae_clips = torch::cat(vae);
-    enc.actions = model_->normalizer->NormalizeAction(ep.actions.to(options_.device));
-    enc.states = model_->normalizer->NormalizeState(ep.states.to(options_.device));
+    enc.actions = model_->normalizer().NormalizeAction(ep.actions.to(options_.device));
+    enc.states = model_->normalizer().NormalizeState(ep.states.to(options_.device));
     encoded_.push_back(std::move(enc));
     total += steps;
     cumulative_steps_.push_back(total);
@@ -184,11 +184,11 @@ torch::Tensor Trainer::EncodeDinoClips(const torch::Tensor& frames) {
   // The current frame conditions the policy: the encoder learns from it. The future frames are the
   // DINO stream's targets; gradients through them would reward features that are easy to predict
   // (collapse), so they are detached.
-  auto current = model_->dino->EncodeFrames(pixels.select(1, 0)).unsqueeze(2);  // [B, D, 1, h, w]
+  auto current = model_->dino()->EncodeFrames(pixels.select(1, 0)).unsqueeze(2);  // [B, D, 1, h, w]
   torch::Tensor future;
   {
     torch::NoGradGuard no_grad;
-    future = model_->dino->EncodeFrames(pixels.slice(1, 1).flatten(0, 1));  // [B*(T-1), D, h, w]
+    future = model_->dino()->EncodeFrames(pixels.slice(1, 1).flatten(0, 1));  // [B*(T-1), D, h, w]
   }
   future = future.unflatten(0, {b, t - 1}).transpose(1, 2);  // [B, D, T-1, h, w]
   return torch::cat({current, future}, 2);

@@ -10,7 +10,7 @@ answers NOT_FOUND), so:
   - nginx's access log must show every key on exactly one replica, and both replicas in use;
   - each replica's own counters (CreateSession OK) must match the keys the log puts on it, and no
     replica may have answered NOT_FOUND.
-Then stwam-sim itself (the stwam_client library's own key, issue 21) runs episodes through the
+Then stwam-sim itself (the stwam_client library's own key) runs episodes through the
 proxy, over unary calls and over a stream: no replica may answer NOT_FOUND and the simulator must
 re-create no session.
 Controls: the same load, and the same simulator run, WITHOUT the header (nginx then balances

@@ -1,4 +1,4 @@
-# libFuzzer targets (issue 9), configured with -DSTWAM_BUILD_FUZZERS=ON and clang (scripts/ci-fuzz.sh).
+# libFuzzer targets, configured with -DSTWAM_BUILD_FUZZERS=ON and clang (scripts/ci-fuzz.sh).
 # The root CMakeLists compiles every target of such a build with -fsanitize=fuzzer-no-link,address,undefined,
 # so the product code the fuzzers reach is coverage-instrumented and sanitized; here each <name>_fuzz links
 # libFuzzer's main. Each fuzzer is a ctest test (label `fuzz`) that runs it for STWAM_FUZZ_CI_SECONDS over
@@ -60,12 +60,8 @@ target_precompile_headers(checkpoint_fuzz REUSE_FROM stwam_fuzz_model_io)
 
 # ---- Server: observation decoding, and the whole PolicyServiceImpl over the FakeWorker. ----
 if(STWAM_BUILD_SERVER)
-  add_library(stwam_fuzz_config STATIC ${PROJECT_SOURCE_DIR}/model/config.cc)  # Torch-free; compiled once.
-  target_include_directories(stwam_fuzz_config PUBLIC ${PROJECT_SOURCE_DIR})
-  target_link_libraries(stwam_fuzz_config PUBLIC nlohmann_json::nlohmann_json)
-  stwam_set_warnings(stwam_fuzz_config)
-  stwam_add_fuzzer(observation MAX_LEN 16384 LIBS stwam_server_core stwam_fuzz_config opencv_core opencv_imgcodecs)
-  stwam_add_fuzzer(policy_service MAX_LEN 16384 SEEDS observation LIBS stwam_server_core stwam_fuzz_config
+  stwam_add_fuzzer(observation MAX_LEN 16384 LIBS stwam_server_core stwam_config opencv_core opencv_imgcodecs)
+  stwam_add_fuzzer(policy_service MAX_LEN 16384 SEEDS observation LIBS stwam_server_core stwam_config
                    spdlog::spdlog)
 endif()
 
@@ -80,7 +76,7 @@ if(STWAM_BUILD_SERVER)
   add_executable(stwam_fuzz_make_seeds EXCLUDE_FROM_ALL ${STWAM_FUZZ_SRC}/make_seeds.cc
                  ${PROJECT_SOURCE_DIR}/client/piper/piper_protocol.cc)
   target_include_directories(stwam_fuzz_make_seeds PRIVATE ${PROJECT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/tests)
-  target_link_libraries(stwam_fuzz_make_seeds PRIVATE stwam_fuzz_model_io stwam_server_core stwam_fuzz_config opencv_core
+  target_link_libraries(stwam_fuzz_make_seeds PRIVATE stwam_fuzz_model_io stwam_server_core stwam_config opencv_core
                         opencv_imgproc opencv_imgcodecs absl::str_format)
   stwam_set_warnings(stwam_fuzz_make_seeds)
 endif()

@@ -22,34 +22,6 @@ ModelConfig FixtureModelConfig() {
       testing::FixtureConfig(testing::LoadFixture("stwam_action_path.weights.safetensors")));
 }
 
-std::string FixtureModelDir(const std::string& checkpoint_file) {
-  const std::string fixtures = testing::ParityDir();
-  ModelConfig c = FixtureModelConfig();
-  c.checkpoint = fixtures + "/" + checkpoint_file;
-  c.dino.weights = fixtures + "/dino_encoder.timm.weights.safetensors";
-  c.vae.weights = fixtures + "/wan_vae_encoder.weights.safetensors";
-  auto dir = testing::MakeTempDir("fixture-model");
-  SaveConfigFile(c, dir + "/config.json");
-  std::ofstream(dir + "/dataset_stats.json")
-      << ActionStateNormalizer::Identity(c.action_dim, c.state_dim, "min_max").ToJson();
-  return dir;
-}
-
-PolicyQuery FixtureQuery(const TensorMap& io) {
-  PolicyQuery q;
-  q.image = io.at("input_image")[0];
-  q.state = io.at("proprio")[0];
-  q.history_dino = io.at("history_dino_latents")[0];
-  auto text = std::make_shared<TextContext>();
-  text->instruction = "pick up the black bowl";
-  text->context = io.at("context")[0];
-  q.text = text;
-  q.noise_seed = static_cast<uint64_t>(io.at("noise_seed").item<int64_t>());
-  q.vlm_hidden = io.at("qwen_hidden_states")[0];
-  q.vlm_mask = io.at("qwen_attention_mask")[0];
-  return q;
-}
-
 TEST(ParityPolicy, OfficialCheckpointGivesOfficialActions) {
   STWAM_REQUIRE_FIXTURE("stwam_action_path.io.safetensors");
   auto io = testing::LoadFixture("stwam_action_path.io.safetensors").tensors;
@@ -57,12 +29,12 @@ TEST(ParityPolicy, OfficialCheckpointGivesOfficialActions) {
   ASSERT_LT(io.at("proprio").abs().max().item<float>(), 5.0f);  // The identity normaliser clamps at 5.
   for (const char* file : {"stwam_action_path.ckpt.pt", "stwam_action_path.weights.safetensors"}) {
     SCOPED_TRACE(file);
-    auto dir = FixtureModelDir(file);
+    auto dir = testing::ActionPathModelDir(file);
     for (bool cache : {true, false}) {
       PolicyOptions options;
       options.static_cache = cache;
       auto policy = Policy::Load(dir, options);
-      auto out = policy->Act({FixtureQuery(io)});
+      auto out = policy->Act({testing::ActionPathQuery(io)});
       ASSERT_EQ(out.actions.sizes(), (std::vector<int64_t>{1, config.action_horizon, config.action_dim}));
       EXPECT_TRUE(testing::AllClose(out.actions[0], io.at(cache ? "action" : "action_uncached"), 1e-4, 1e-4));
       EXPECT_TRUE(testing::AllClose(out.current_dino.unsqueeze(2), io.at("first_frame_dino_latents"), 1e-4, 1e-4));
@@ -84,7 +56,7 @@ PolicyQuery RandomQuery(Policy& policy, const std::shared_ptr<const TextContext>
 }
 
 TEST(Policy, BatchedEqualsOneByOneAndSeedsAreDeterministic) {
-  auto policy = Policy::FromConfig(PresetConfig("tiny"), 42);
+  auto policy = Policy::Random(PresetConfig("tiny"), 42);
   auto a = policy->EncodeInstruction("open the drawer");
   auto b = policy->EncodeInstruction("push the cube to the green target");
   std::vector<PolicyQuery> batch = {RandomQuery(*policy, a, 1), RandomQuery(*policy, b, 2), RandomQuery(*policy, a, 3)};
@@ -108,7 +80,7 @@ TEST(Policy, ActionNoiseScaleScalesTheStartingNoise) {
   auto chunk = [](double scale, uint64_t seed) {
     ModelConfig c = PresetConfig("tiny");
     c.action_noise_scale = scale;
-    auto policy = Policy::FromConfig(c, 42);
+    auto policy = Policy::Random(c, 42);
     auto q = RandomQuery(*policy, policy->EncodeInstruction("open the drawer"), 1);
     q.noise_seed = seed;
     return policy->Act({q}).actions[0];
@@ -126,7 +98,7 @@ TEST(Policy, SavedDirectoryLoadsBackToTheSameModel) {
     SCOPED_TRACE(checkpoint);
     ModelConfig config = PresetConfig("tiny");
     config.checkpoint = checkpoint;
-    auto policy = Policy::FromConfig(config, 7);
+    auto policy = Policy::Random(config, 7);
     auto dir = testing::MakeTempDir("saved-model");
     policy->Save(dir);
     auto loaded = Policy::Load(dir);
@@ -142,7 +114,7 @@ TEST(Policy, SavedDirectoryLoadsBackToTheSameModel) {
 }
 
 TEST(Policy, BadCheckpointsAreNamedErrors) {
-  auto policy = Policy::FromConfig(PresetConfig("tiny"), 1);
+  auto policy = Policy::Random(PresetConfig("tiny"), 1);
   auto dir = testing::MakeTempDir("bad-model");
   policy->Save(dir);
   const std::string ckpt = dir + "/model.safetensors";
@@ -181,7 +153,7 @@ TEST(Policy, BadCheckpointsAreNamedErrors) {
 }
 
 TEST(Policy, MalformedQueriesNameTheQueryAndField) {
-  auto policy = Policy::FromConfig(PresetConfig("tiny"), 1);
+  auto policy = Policy::Random(PresetConfig("tiny"), 1);
   auto text = policy->EncodeInstruction("lift the cube");
   auto good = RandomQuery(*policy, text, 1);
   auto bad_image = good;
@@ -206,7 +178,7 @@ TEST(Policy, MalformedQueriesNameTheQueryAndField) {
 }
 
 TEST(Policy, HistoryFramesMatchTheCurrentFrameEncoding) {
-  auto policy = Policy::FromConfig(PresetConfig("tiny"), 3);
+  auto policy = Policy::Random(PresetConfig("tiny"), 3);
   auto text = policy->EncodeInstruction("pick");
   auto q = RandomQuery(*policy, text, 4);
   auto out = policy->Act({q});

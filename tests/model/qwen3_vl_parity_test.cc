@@ -405,7 +405,7 @@ TEST_F(ParityQwen3Vl, ModelDirectoryReadsAHuggingFaceFolder) {
   fs::remove(dir + "/" + PresetConfig("tiny").vlm.tokenizer);
 
   auto model = StwamModel::Load(dir);
-  ASSERT_TRUE(model->vlm);
+  ASSERT_TRUE(model->vlm());
   const auto& v = model->config().vlm;
   EXPECT_EQ(v.num_layers, f.config.num_layers);
   EXPECT_EQ(v.vision_dim, f.config.vision_dim);
@@ -413,8 +413,8 @@ TEST_F(ParityQwen3Vl, ModelDirectoryReadsAHuggingFaceFolder) {
   EXPECT_EQ(v.min_pixels, ReadHfQwen3VlConfig(FixtureDir()).min_pixels);
   EXPECT_EQ(v.max_pixels, c.vlm.max_pixels);  // Set explicitly, so kept.
   EXPECT_EQ(v.hidden_state, "final_norm");
-  for (const auto& [k, t] : StateDict(*f.model)) EXPECT_TRUE(torch::equal(t, StateDict(*model->vlm).at(k))) << k;
-  Qwen3VlEncoder enc(model->vlm, *model->vlm_tokenizer);
+  for (const auto& [k, t] : StateDict(*f.model)) EXPECT_TRUE(torch::equal(t, StateDict(*model->vlm()).at(k))) << k;
+  Qwen3VlEncoder enc(model->vlm(), *model->vlm_tokenizer());
   Scenario s("single");
   auto exact = enc.Forward(s.inputs(), s.Io("pixel_values"));
   EXPECT_TRUE(Near("hf_dir model last_hidden_state", Real(exact.text.last_hidden_state, s.Mask()),

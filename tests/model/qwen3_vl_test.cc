@@ -308,8 +308,8 @@ TEST(Qwen3VlPolicy, FullStwamWithCairRunsTheVlm) {
   ModelConfig config = PresetConfig("tiny");
   config.cair.enabled = true;
   auto model = StwamModel::Random(config, 7);
-  ASSERT_TRUE(model->vlm);
-  Qwen3VlEncoder enc(model->vlm, *model->vlm_tokenizer);
+  ASSERT_TRUE(model->vlm());
+  Qwen3VlEncoder enc(model->vlm(), *model->vlm_tokenizer());
   auto policy = Policy::FromModel(std::move(model), PolicyOptions{});
   torch::manual_seed(8);
   std::vector<PolicyQuery> batch(2);

@@ -113,7 +113,7 @@ TEST(Trainer, LossFallsOnATinyDataset) {
   auto batch = trainer.SampleBatch();
   batch.context_video_dino = batch.context_video_dino.detach();
   batch.context_action = batch.context_video_dino;
-  JointFlowLoss probe(trainer.model().mot, FlowMatchScheduler(1000, 5.0));
+  JointFlowLoss probe(trainer.model().mot(), FlowMatchScheduler(1000, 5.0));
   auto eval = [&] {
     torch::NoGradGuard no_grad;
     auto gen = at::detail::createCPUGenerator(17);
@@ -148,10 +148,10 @@ TEST(Trainer, CheckpointLoadsAsAModelAndResumes) {
 
   // The saved directory is a servable model with the trained weights and the computed statistics.
   auto loaded = StwamModel::Load(out);
-  auto trained = StateDict(*trainer.model().mot);
-  auto reloaded = StateDict(*loaded->mot);
+  auto trained = StateDict(*trainer.model().mot());
+  auto reloaded = StateDict(*loaded->mot());
   for (const auto& [name, t] : trained) EXPECT_TRUE(t.equal(reloaded.at(name))) << name;
-  const auto& stats = loaded->normalizer->stats();
+  const auto& stats = loaded->normalizer().stats();
   EXPECT_NEAR(stats.action.max.defined() ? stats.action.max[6].item<double>() : 0.0, 1.0, 1e-6);
   auto policy = Policy::FromModel(std::move(loaded));
   PolicyQuery q;
@@ -181,10 +181,10 @@ TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {
 
   Trainer frozen(StwamModel::Random(PresetConfig("tiny"), 6), data, options);
   frozen.Prepare(false, nullptr);
-  auto initial = StateDict(*frozen.model().dino);
+  auto initial = StateDict(*frozen.model().dino());
   for (auto& [name, t] : initial) t = t.clone();
   frozen.Train(nullptr);
-  for (const auto& [name, t] : StateDict(*frozen.model().dino)) EXPECT_TRUE(t.equal(initial.at(name))) << name;
+  for (const auto& [name, t] : StateDict(*frozen.model().dino())) EXPECT_TRUE(t.equal(initial.at(name))) << name;
 
   const auto out = testing::MakeTempDir("trained_dino");
   options.train_dino = true;
@@ -195,7 +195,7 @@ TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {
   ASSERT_EQ(batch.dino_latents.size(2), 5);
   EXPECT_TRUE(batch.dino_latents.requires_grad());
   // Only the current frame (latent frame 0) carries gradients into the encoder; the targets do not.
-  const auto patch_weight = trainer.model().dino->named_parameters()["embeddings.patch_embeddings.weight"];
+  const auto patch_weight = trainer.model().dino()->named_parameters()["embeddings.patch_embeddings.weight"];
   batch.dino_latents.slice(2, 1).sum().backward({}, /*retain_graph=*/true);
   EXPECT_FALSE(patch_weight.grad().defined() && patch_weight.grad().abs().sum().item<double>() > 0);
   batch.dino_latents.slice(2, 0, 1).pow(2).sum().backward();
@@ -203,11 +203,11 @@ TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {
   EXPECT_GT(patch_weight.grad().abs().sum().item<double>(), 0.0);
   trainer.Train(nullptr);
   double changed = 0;
-  for (const auto& [name, t] : StateDict(*trainer.model().dino))
+  for (const auto& [name, t] : StateDict(*trainer.model().dino()))
     changed += (t - initial.at(name)).abs().sum().item<double>();
   EXPECT_GT(changed, 0.0);
-  const auto reloaded = StateDict(*StwamModel::Load(out)->dino);
-  for (const auto& [name, t] : StateDict(*trainer.model().dino)) EXPECT_TRUE(t.equal(reloaded.at(name))) << name;
+  const auto reloaded = StateDict(*StwamModel::Load(out)->dino());
+  for (const auto& [name, t] : StateDict(*trainer.model().dino())) EXPECT_TRUE(t.equal(reloaded.at(name))) << name;
   std::ifstream state_file(fs::path(out) / "trainer_state.json");
   EXPECT_TRUE(nlohmann::json::parse(state_file).at("train_dino").get<bool>());
 }

@@ -1,4 +1,4 @@
-// Hardening (issue 9) against a real `stwam-server --preset tiny` process: sessions bound to the
+// Hardening against a real `stwam-server --preset tiny` process: sessions bound to the
 // authenticated identity, size limits, certificates that must be refused, and injected faults
 // (a model that throws, clients that vanish or stop reading, SIGTERM under load).
 #include <gtest/gtest.h>
