@@ -1,6 +1,7 @@
 #include "model/action_denoiser.h"
 
 #include "model/mot/attention_mask.h"
+#include "model/rtc.h"
 
 namespace stwam {
 
@@ -105,6 +106,30 @@ torch::Tensor ActionDenoiser::Denoise(const Prepared& p, const torch::Tensor& no
       trace->latents_out.push_back(next);
     }
     x = next;
+  }
+  return x;
+}
+
+torch::Tensor ActionDenoiser::DenoiseGuided(const Prepared& p, const torch::Tensor& noise,
+                                            const torch::Tensor& timesteps, const torch::Tensor& deltas,
+                                            const RtcGuidance& g) {
+  auto x = noise;
+  auto step_mods = StepModulations(timesteps, noise.size(0));
+  for (int64_t i = 0; i < timesteps.size(0); ++i) {
+    const double sigma = g.sigmas.at(static_cast<size_t>(i));
+    torch::Tensor v, correction;
+    {
+      torch::AutoGradMode grad(true);
+      auto xi = x.detach().requires_grad_(true);
+      v = VelocityWith(p, xi, std::move(step_mods[static_cast<size_t>(i)]));
+      auto x0 = xi - v * sigma;
+      auto error = (g.target - x0.detach()) * g.weights;
+      correction = torch::autograd::grad({(x0 * error).sum()}, {xi})[0];
+    }
+    // In this convention the flow runs towards sigma = 0 with negative deltas, so the correction that
+    // moves the estimate towards the target enters the velocity with a minus sign.
+    v = v.detach() - correction * RtcGuidanceWeight(sigma, g.beta);
+    x = x + v * deltas[i];
   }
   return x;
 }

@@ -21,6 +21,15 @@ struct ActionConditioning {
   torch::Tensor context_action_mask;  // Optional bool [B, L'] for the action context.
 };
 
+// Guided real-time chunking for a batch (model/rtc.h): per query, a target chunk and a soft mask that
+// pull the one-step estimate of the clean chunk towards the frozen prefix at every flow step.
+struct RtcGuidance {
+  torch::Tensor target;        // [B, H, A] normalised prefix actions, model device/dtype (0 where weights are 0).
+  torch::Tensor weights;       // [B, H, 1] soft masks, model device/dtype; a zero row samples that query plainly.
+  std::vector<double> sigmas;  // Noise level fed at each step (the schedule's sigmas 0..N-1).
+  double beta = 5.0;           // Clip of the guidance weight (RtcGuidanceWeight).
+};
+
 // Per-step tensors, recorded only when asked for (parity tests, debugging).
 struct DenoiseTrace {
   std::vector<torch::Tensor> latents_in, velocity, latents_out;
@@ -50,6 +59,13 @@ class ActionDenoiser {
   // model dtype): x <- x + v(x, t_i) * delta_i. No host synchronisation inside the loop.
   torch::Tensor Denoise(const Prepared& prepared, const torch::Tensor& noise, const torch::Tensor& timesteps,
                         const torch::Tensor& deltas, DenoiseTrace* trace = nullptr);
+
+  // Denoise with guided RTC (Black et al. 2025, Algorithm 1): each step's velocity is corrected by the
+  // vector-Jacobian product, through the action expert only (the prefix K/V are constants), of the
+  // weighted error between the target and the one-step clean estimate x - sigma v. Queries whose weight
+  // row is zero get exactly the plain sampler's result. Needs autograd (it enables grad mode itself).
+  torch::Tensor DenoiseGuided(const Prepared& prepared, const torch::Tensor& noise, const torch::Tensor& timesteps,
+                              const torch::Tensor& deltas, const RtcGuidance& guidance);
 
  private:
   // The action expert's per-layer modulation for each of the `timesteps` ([N]) at batch `batch`,

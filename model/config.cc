@@ -25,11 +25,12 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VlmConfig, vocab_size, hidden_di
                                                 temporal_patch_size, spatial_merge_size, num_position_embeddings,
                                                 deepstack_layers, min_pixels, max_pixels, hidden_state, weights,
                                                 tokenizer, hf_dir)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(RtcConfig, beta)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CameraConfig, name, width, height, x, y, rotate_180)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(ModelConfig, name, version, preset, image_height, image_width, cameras,
                                                 action_dim, state_dim, action_horizon, normalization, control_hz,
                                                 replan_steps, history_offsets, num_inference_steps, sigma_shift,
-                                                action_noise_scale, num_train_timesteps, mot, dino, vae, text, cair,
+                                                action_noise_scale, num_train_timesteps, rtc, mot, dino, vae, text, cair,
                                                 vlm, checkpoint, dataset_stats)
 
 namespace {
@@ -287,6 +288,7 @@ void ModelConfig::Validate() const {
   Require(normalization == "min_max" || normalization == "z_score", "normalization must be min_max or z_score");
   Require(num_inference_steps > 0 && sigma_shift > 0, "num_inference_steps and sigma_shift must be > 0");
   Require(action_noise_scale >= 0 && action_noise_scale <= 2, "action_noise_scale must be in [0, 2]");
+  Require(rtc.beta >= 0 && rtc.beta <= 100, "rtc.beta must be in [0, 100]");
   Require(control_hz > 0 && replan_steps > 0 && replan_steps <= action_horizon,
           "control_hz > 0 and 0 < replan_steps <= action_horizon");
   for (const auto& cam : cameras) {

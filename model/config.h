@@ -138,6 +138,14 @@ struct CameraConfig {
   bool rotate_180 = false;  // LIBERO renders upside down.
 };
 
+// Real-time chunking (Black, Galliker, Levine 2025): how the sampler keeps a new chunk consistent
+// with the actions that run while it is computed (PolicyQuery::rtc).
+struct RtcConfig {
+  // Guided RTC: the guidance weight min(beta, ((1-sigma)^2 + sigma^2) / ((1-sigma) sigma)) is clipped
+  // at beta (the paper's 5). 0 turns guidance off: the plain sampler, the frozen prefix still returned.
+  double beta = 5.0;
+};
+
 struct ModelConfig {
   std::string name = "stwam";
   std::string version = "0";
@@ -163,6 +171,7 @@ struct ModelConfig {
   // depends on the noise seed). Not used in training.
   double action_noise_scale = 1.0;
   int num_train_timesteps = 1000;
+  RtcConfig rtc;
 
   MoTConfig mot;
   DinoConfig dino;

@@ -120,8 +120,16 @@ class StwamPolicy final : public Policy {
     SyncDevice(device);
     auto t6 = Clock::now();
     auto noise = torch::cat(noises).to(model);
-    auto actions = denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas);
+    auto actions = std::any_of(batch.begin(), batch.end(), [](const PolicyQuery& q) { return q.rtc.has_value(); })
+                       ? denoiser_->DenoiseGuided(prepared, noise, schedule_.timesteps, schedule_.deltas,
+                                                  Guidance(batch, model))
+                       : denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas);
     out.actions = model_->normalizer().UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
+    for (size_t i = 0; i < batch.size(); ++i) {
+      if (const auto& rtc = batch[i].rtc) {
+        out.actions[static_cast<int64_t>(i)].narrow(0, 0, rtc->delay).copy_(rtc->prefix.narrow(0, 0, rtc->delay));
+      }
+    }
     out.current_dino = dino.to(torch::kCPU, torch::kFloat32).contiguous();
     auto end = Clock::now();
     out.timings.prefill = Millis(t5, t6);
@@ -185,6 +193,33 @@ class StwamPolicy final : public Policy {
       throw std::invalid_argument(
           QueryError(i, "vlm_hidden must be [L, " + std::to_string(config_.cair.vlm_dim) + "] with a [L] vlm_mask"));
     }
+    if (q.rtc) {
+      const auto error = RtcRequestError(*q.rtc, config_.action_horizon, config_.action_dim);
+      if (!error.empty()) throw std::invalid_argument(QueryError(i, error));
+    }
+  }
+
+  // The guided-RTC targets and soft masks of a batch, in the model's normalised action space; a query
+  // without rtc gets a zero mask row.
+  RtcGuidance Guidance(const std::vector<PolicyQuery>& batch, const torch::TensorOptions& model) const {
+    const int64_t b = static_cast<int64_t>(batch.size()), h = config_.action_horizon;
+    RtcGuidance g;
+    auto target = torch::zeros({b, h, config_.action_dim}, torch::kFloat32);
+    auto weights = torch::zeros({b, h, 1}, torch::kFloat32);
+    for (int64_t i = 0; i < b; ++i) {
+      const auto& rtc = batch[static_cast<size_t>(i)].rtc;
+      if (!rtc) continue;
+      const int64_t n = rtc->prefix.size(0);
+      auto normalized = model_->normalizer().NormalizeAction(rtc->prefix.to(options_.device, torch::kFloat32));
+      target[i].narrow(0, 0, n).copy_(normalized.to(torch::kCPU));
+      weights[i].select(1, 0).copy_(RtcPrefixWeights(h, rtc->delay, rtc->exec_horizon, n));
+    }
+    g.target = target.to(model);
+    g.weights = weights.to(model);
+    const auto sigmas = schedule_.sigmas.accessor<float, 1>();
+    for (int64_t i = 0; i + 1 < schedule_.sigmas.size(0); ++i) g.sigmas.push_back(sigmas[i]);
+    g.beta = config_.rtc.beta;
+    return g;
   }
 
   // [B, D, T, h, w] history latents; a query without history uses its current frame in every slot

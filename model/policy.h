@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "model/config.h"
+#include "model/rtc.h"
 
 namespace stwam {
 
@@ -40,6 +41,10 @@ struct PolicyQuery {
   // undefined and CAIR is on, the policy runs its vision-language encoder.
   torch::Tensor vlm_hidden;
   torch::Tensor vlm_mask;
+  // Real-time chunking: sample this chunk consistent with the one still executing (config().rtc). The
+  // returned chunk's first rtc->delay actions are rtc->prefix's, exactly. Queries with and without it
+  // may share a batch; each gets what it would get alone.
+  std::optional<RtcRequest> rtc;
 };
 
 // Wall time per stage in milliseconds for one Act call (the whole batch).

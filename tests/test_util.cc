@@ -45,4 +45,16 @@ std::string MakeTempDir(const std::string& tag) {
   return ::testing::AssertionFailure() << out.str();
 }
 
+PolicyQuery RandomQuery(const Policy& policy, const std::shared_ptr<const TextContext>& text, uint64_t seed) {
+  const auto& c = policy.config();
+  torch::manual_seed(seed);
+  PolicyQuery q;
+  q.image = torch::rand({3, c.image_height, c.image_width}) * 2 - 1;
+  q.state = torch::randn({c.state_dim});
+  q.history_dino = torch::randn({c.dino.embed_dim, c.HistoryFrames(), c.DinoGridHeight(), c.DinoGridWidth()});
+  q.text = text;
+  q.noise_seed = seed;
+  return q;
+}
+
 }  // namespace stwam::testing

@@ -8,6 +8,7 @@
 #include <string>
 
 #include "model/io/safetensors.h"
+#include "model/policy.h"
 
 namespace stwam::testing {
 
@@ -24,6 +25,10 @@ std::string MakeTempDir(const std::string& tag);
 // Max |a - b| / (atol + rtol * |b|) <= 1 elementwise, with a readable failure message.
 ::testing::AssertionResult AllClose(const torch::Tensor& actual, const torch::Tensor& expected, double atol = 1e-4,
                                     double rtol = 1e-4);
+
+// A random query for `policy`'s config from `seed` (image, state, DINO history; noise seed = seed) with
+// the given text context.
+PolicyQuery RandomQuery(const Policy& policy, const std::shared_ptr<const TextContext>& text, uint64_t seed);
 
 }  // namespace stwam::testing
 

@@ -43,23 +43,11 @@ TEST(ParityPolicy, OfficialCheckpointGivesOfficialActions) {
   }
 }
 
-PolicyQuery RandomQuery(Policy& policy, const std::shared_ptr<const TextContext>& text, uint64_t seed) {
-  const auto& c = policy.config();
-  torch::manual_seed(seed);
-  PolicyQuery q;
-  q.image = torch::rand({3, c.image_height, c.image_width}) * 2 - 1;
-  q.state = torch::randn({c.state_dim});
-  q.history_dino = torch::randn({c.dino.embed_dim, c.HistoryFrames(), c.DinoGridHeight(), c.DinoGridWidth()});
-  q.text = text;
-  q.noise_seed = seed;
-  return q;
-}
-
 TEST(Policy, BatchedEqualsOneByOneAndSeedsAreDeterministic) {
   auto policy = Policy::Random(PresetConfig("tiny"), 42);
   auto a = policy->EncodeInstruction("open the drawer");
   auto b = policy->EncodeInstruction("push the cube to the green target");
-  std::vector<PolicyQuery> batch = {RandomQuery(*policy, a, 1), RandomQuery(*policy, b, 2), RandomQuery(*policy, a, 3)};
+  std::vector<PolicyQuery> batch = {testing::RandomQuery(*policy, a, 1), testing::RandomQuery(*policy, b, 2), testing::RandomQuery(*policy, a, 3)};
   auto batched = policy->Act(batch);
   ASSERT_EQ(batched.actions.sizes(), (std::vector<int64_t>{3, 32, 7}));
   for (size_t i = 0; i < batch.size(); ++i) {
@@ -81,7 +69,7 @@ TEST(Policy, ActionNoiseScaleScalesTheStartingNoise) {
     ModelConfig c = PresetConfig("tiny");
     c.action_noise_scale = scale;
     auto policy = Policy::Random(c, 42);
-    auto q = RandomQuery(*policy, policy->EncodeInstruction("open the drawer"), 1);
+    auto q = testing::RandomQuery(*policy, policy->EncodeInstruction("open the drawer"), 1);
     q.noise_seed = seed;
     return policy->Act({q}).actions[0];
   };
@@ -105,7 +93,7 @@ TEST(Policy, SavedDirectoryLoadsBackToTheSameModel) {
     auto text = policy->EncodeInstruction("stack the blocks");
     auto text2 = loaded->EncodeInstruction("stack the blocks");
     EXPECT_TRUE(torch::equal(text->context, text2->context));
-    auto q = RandomQuery(*policy, text, 5);
+    auto q = testing::RandomQuery(*policy, text, 5);
     auto q2 = q;
     q2.text = text2;
     EXPECT_TRUE(testing::AllClose(loaded->Act({q2}).actions, policy->Act({q}).actions, 1e-6, 1e-6));
@@ -155,7 +143,7 @@ TEST(Policy, BadCheckpointsAreNamedErrors) {
 TEST(Policy, MalformedQueriesNameTheQueryAndField) {
   auto policy = Policy::Random(PresetConfig("tiny"), 1);
   auto text = policy->EncodeInstruction("lift the cube");
-  auto good = RandomQuery(*policy, text, 1);
+  auto good = testing::RandomQuery(*policy, text, 1);
   auto bad_image = good;
   bad_image.image = torch::zeros({3, 32, 32});
   try {
@@ -180,7 +168,7 @@ TEST(Policy, MalformedQueriesNameTheQueryAndField) {
 TEST(Policy, HistoryFramesMatchTheCurrentFrameEncoding) {
   auto policy = Policy::Random(PresetConfig("tiny"), 3);
   auto text = policy->EncodeInstruction("pick");
-  auto q = RandomQuery(*policy, text, 4);
+  auto q = testing::RandomQuery(*policy, text, 4);
   auto out = policy->Act({q});
   auto history = policy->EncodeHistoryFrames(q.image.unsqueeze(0));
   EXPECT_TRUE(testing::AllClose(history, out.current_dino, 1e-5, 1e-5));
