@@ -16,7 +16,7 @@ PACKAGES=(
   libtorch-dev
   # Debian's LibTorch calls whatever provides libblas.so.3; OpenBLAS is made that provider below. The
   # OpenMP build shares LibTorch's OpenMP pool (the pthread build starts a second busy pool on the same
-  # cores); README, Performance, has the measurements.
+  # cores); model/README.md, Performance (CPU), has the measurements.
   libopenblas0-openmp
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   libopencv-dev libabsl-dev prometheus-cpp-dev libspdlog-dev nlohmann-json3-dev libcpp-httplib-dev

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduces models/default: records scripted-expert demonstrations of every simulator task and
 # trains the `demo` preset on them with stwam-train (CPU), its DINO encoder included (--train_dino).
-# The bundled model was made with these same commands and settings (run by hand); see the README
+# The bundled model was made with these same commands and settings (run by hand); see models/default/README.md
 # for the time it took on a 2-core machine.
 #   DEMOS      expert episodes per task (default 120, seeds 0..DEMOS-1)
 #   DETOUR_DEMOS  extra open_drawer episodes with a detour, recovered by the expert (default 120, seeds 1000..)
@@ -54,7 +54,7 @@ STAGE1=$OUT
   --threads="$THREADS" --train_dino
 if [ "$STEPS2" -gt 0 ]; then
   # Second stage: a warm restart (a new warm-up and cosine) from the first stage's weights, same data and
-  # therefore the same dataset statistics. It lifted the drawer from 74% to 83% (README, Results).
+  # therefore the same dataset statistics. It lifted the drawer from 74% to 83% (models/default/README.md, results).
   "$BUILD_DIR/model/stwam-train" --data="$DATA" --init="$STAGE1" --out="$OUT" --steps="$STEPS2" \
     --batch_size="$BATCH" --lr="$LR2" --warmup_steps=50 --video_frames=5 --checkpoint_every=250 --seed=0 \
     --threads="$THREADS" --train_dino
