@@ -11,7 +11,13 @@
 //     in flight. If the chunk has not arrived by step r the executor waits for it
 //     (wait_for_prefetch, deterministic) or, when that is off and the current chunk still covers
 //     step r, goes on with the current chunk and switches when the new one is there.
-//     Requires 1 <= L < N and N + L <= H.
+//     Requires 1 <= L < N and N + L <= H. With track_delay the lead follows the observed delay:
+//     the largest ceil(round trip x control_hz) of the last delay_window queries, kept within
+//     those limits (prefetch_lead until the first measurement).
+//   - With rtc (real-time chunking; prefetch and kLatest), each prefetched query also carries the
+//     executing chunk's actions from its own step on as RealTimeChunking.prefix, delay = L (the steps
+//     that run before the new chunk takes over) and execution_horizon = N. The server returns a chunk
+//     whose first L actions are those actions and whose next ones continue them smoothly.
 //   - Every observation that is not a query's observation is pushed as a history frame
 //     (push_history), so the server sees one frame per control step. Frames observed while a
 //     prefetched query is in flight are held back and pushed in one PushFrames right after its
@@ -26,6 +32,7 @@
 //     of ACT's temporal ensembling. Every dimension, the gripper included, is averaged.
 #pragma once
 
+#include <chrono>
 #include <cstdint>
 #include <deque>
 #include <future>
@@ -48,7 +55,9 @@ class ChunkSource {
  public:
   virtual ~ChunkSource() = default;
   virtual absl::Status PushFrames(const std::vector<v1::Observation>& frames) = 0;
-  virtual std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& observation) = 0;
+  // `rtc`: nullptr for plain sampling; the source copies it before returning.
+  virtual std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& observation,
+                                                                const v1::RealTimeChunking* rtc) = 0;
 };
 
 // Unary Act/PushFrames of `session` (not owned); ActAsync runs Act on a helper thread.
@@ -56,6 +65,10 @@ std::unique_ptr<ChunkSource> MakeUnarySource(Session* session);
 // The StreamSession RPC (not owned); history frames are sent without waiting for their acks, whose
 // errors surface at the next PushFrames or query.
 std::unique_ptr<ChunkSource> MakeStreamSource(SessionStream* stream);
+
+// Forwards to `inner` (not owned), delivering each chunk `extra_latency_ms` after it arrived: a
+// remote GPU emulated on a local server. Frames pass straight through.
+std::unique_ptr<ChunkSource> MakeDelayedSource(ChunkSource* inner, int extra_latency_ms);
 
 enum class Aggregation { kLatest, kAverage };
 // "latest" / "average"; INVALID_ARGUMENT otherwise.
@@ -69,6 +82,10 @@ struct ExecutorOptions {
   Aggregation aggregation = Aggregation::kLatest;
   double average_decay = 0.0;
   bool push_history = true;
+  bool rtc = false;          // Real-time chunking (needs prefetch and kLatest).
+  bool track_delay = false;  // Prefetch lead from the observed delay (needs prefetch).
+  double control_hz = 20.0;  // Converts round trips to control steps for track_delay.
+  int delay_window = 8;      // Queries over which track_delay takes the maximum.
 };
 
 struct ExecutorStats {
@@ -78,6 +95,15 @@ struct ExecutorStats {
   int64_t frames_pushed = 0;    // History frames (non-query observations).
   int64_t late_prefetches = 0;  // Prefetched chunks not there at their replan point.
   int64_t frames_dropped = 0;   // Held-back frames dropped by Reset().
+  double wait_s = 0;            // Time Step blocked waiting for a chunk: the robot stood still.
+  int last_lead = 0;            // Lead of the latest prefetched query, in control steps.
+  // Jerk: mean over action dimensions of |a[t] - 2 a[t-1] + a[t-2]|, summed over executed steps
+  // whose three actions came from more than one chunk (boundary) or from one (within).
+  double boundary_jerk_sum = 0, within_jerk_sum = 0;
+  int64_t boundary_jerk_steps = 0, within_jerk_steps = 0;
+
+  double BoundaryJerk() const { return boundary_jerk_steps ? boundary_jerk_sum / boundary_jerk_steps : 0.0; }
+  double WithinJerk() const { return within_jerk_steps ? within_jerk_sum / within_jerk_steps : 0.0; }
 };
 
 // Not thread-safe: one control loop drives it.
@@ -113,6 +139,13 @@ class ChunkExecutor {
   absl::Status Accept(absl::StatusOr<v1::ActionChunk> chunk, int64_t query_step, int64_t active_from);
   absl::Status Push(const v1::Observation& observation);
   absl::Status FlushDeferred();
+  // Sends the query due at observation.step() and takes a chunk that is due; sets *queried when
+  // the observation went out with a query.
+  absl::Status Replan(const v1::Observation& observation, bool* queried);
+  int Lead() const;
+  void RecordDelay(std::chrono::steady_clock::time_point sent);
+  std::optional<v1::RealTimeChunking> RtcFor(int64_t t, int64_t active_from) const;
+  void RecordJerk(const std::vector<float>& action, int64_t source);
 
   ChunkSource* source_;
   int action_dim_, horizon_, replan_;
@@ -120,6 +153,10 @@ class ChunkExecutor {
   std::deque<Chunk> chunks_;
   std::optional<std::future<absl::StatusOr<v1::ActionChunk>>> pending_;
   int64_t pending_step_ = -1, pending_active_ = -1;
+  std::chrono::steady_clock::time_point pending_sent_{};
+  std::deque<int> delays_;  // Observed delays in control steps, newest last.
+  std::vector<float> prev_action_[2];  // a[t-1], a[t-2] and the chunks they came from.
+  int64_t prev_source_[2] = {-1, -1};
   std::vector<v1::Observation> deferred_;
   int64_t next_step_ = 0;
   int64_t next_replan_ = 0;  // Step at which the next chunk takes over.

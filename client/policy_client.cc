@@ -300,12 +300,13 @@ absl::StatusOr<v1::PushFramesResponse> Session::PushFrames(const std::vector<v1:
   }
 }
 
-absl::StatusOr<v1::ActionChunk> Session::Act(const v1::Observation& observation) {
+absl::StatusOr<v1::ActionChunk> Session::Act(const v1::Observation& observation, const v1::RealTimeChunking* rtc) {
   for (int pass = 0;; ++pass) {
     const auto [sid, key] = Route();
     v1::ActRequest req;
     req.set_session_id(sid);
     *req.mutable_observation() = observation;
+    if (rtc) *req.mutable_rtc() = *rtc;
     v1::ActionChunk chunk;
     grpc::Status st =
         client_->WithRetry([&](grpc::ClientContext* ctx) { return client_->stub_->Act(ctx, req, &chunk); },
@@ -419,7 +420,8 @@ std::future<absl::StatusOr<v1::PushFramesResponse>> SessionStream::SendFrames(
   return f;
 }
 
-std::future<absl::StatusOr<v1::ActionChunk>> SessionStream::SendAct(const v1::Observation& observation) {
+std::future<absl::StatusOr<v1::ActionChunk>> SessionStream::SendAct(const v1::Observation& observation,
+                                                                    const v1::RealTimeChunking* rtc) {
   std::promise<absl::StatusOr<v1::ActionChunk>> p;
   auto f = p.get_future();
   v1::StreamRequest req;
@@ -434,6 +436,7 @@ std::future<absl::StatusOr<v1::ActionChunk>> SessionStream::SendAct(const v1::Ob
   }
   req.set_session_id(session_id_);
   *req.mutable_act()->mutable_observation() = observation;
+  if (rtc) *req.mutable_act()->mutable_rtc() = *rtc;
   std::lock_guard<std::mutex> lock(write_mu_);
   if (!writes_done_) stream_->Write(req);
   return f;

@@ -172,8 +172,9 @@ class Session {
   absl::Status Reset(const std::optional<std::string>& instruction = std::nullopt);
   // History frames (strictly increasing steps, all accepted or none).
   absl::StatusOr<v1::PushFramesResponse> PushFrames(const std::vector<v1::Observation>& frames);
-  // One observation in, one chunk out.
-  absl::StatusOr<v1::ActionChunk> Act(const v1::Observation& observation);
+  // One observation in, one chunk out; `rtc` (may be null) asks for real-time chunking (see
+  // v1::RealTimeChunking).
+  absl::StatusOr<v1::ActionChunk> Act(const v1::Observation& observation, const v1::RealTimeChunking* rtc = nullptr);
   absl::Status Close();
 
   // Opens a StreamSession call bound to this session.
@@ -207,7 +208,8 @@ class SessionStream {
   ~SessionStream();  // Half-closes, waits for pending responses, joins the reader.
 
   std::future<absl::StatusOr<v1::PushFramesResponse>> SendFrames(const std::vector<v1::Observation>& frames);
-  std::future<absl::StatusOr<v1::ActionChunk>> SendAct(const v1::Observation& observation);
+  std::future<absl::StatusOr<v1::ActionChunk>> SendAct(const v1::Observation& observation,
+                                                       const v1::RealTimeChunking* rtc = nullptr);
   // Half-closes and returns the call's final status (idempotent).
   absl::Status Finish();
 

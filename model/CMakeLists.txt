@@ -1,6 +1,6 @@
 # stwam_config: the hyper-parameter structs and their config.json I/O. Torch-free, so the server core and the
 # sanitizer and fuzz trees link it without LibTorch.
-add_library(stwam_config STATIC config.cc)
+add_library(stwam_config STATIC config.cc rtc_limits.cc)
 target_include_directories(stwam_config PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(stwam_config PRIVATE nlohmann_json::nlohmann_json)
 stwam_set_warnings(stwam_config)
@@ -15,7 +15,7 @@ file(GLOB STWAM_MODEL_SOURCES CONFIGURE_DEPENDS
   ${CMAKE_CURRENT_SOURCE_DIR}/encoders/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/encoders/qwen3_vl/*.cc
   ${CMAKE_CURRENT_SOURCE_DIR}/mot/*.cc)
-list(REMOVE_ITEM STWAM_MODEL_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/config.cc)
+list(REMOVE_ITEM STWAM_MODEL_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/config.cc ${CMAKE_CURRENT_SOURCE_DIR}/rtc_limits.cc)
 add_library(stwam_model ${STWAM_MODEL_SOURCES})
 target_include_directories(stwam_model PUBLIC ${PROJECT_SOURCE_DIR})
 target_include_directories(stwam_model SYSTEM PUBLIC ${TORCH_INCLUDE_DIRS})

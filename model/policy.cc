@@ -212,7 +212,7 @@ class StwamPolicy final : public Policy {
       const int64_t n = rtc->prefix.size(0);
       auto normalized = model_->normalizer().NormalizeAction(rtc->prefix.to(options_.device, torch::kFloat32));
       target[i].narrow(0, 0, n).copy_(normalized.to(torch::kCPU));
-      weights[i].select(1, 0).copy_(RtcPrefixWeights(h, rtc->delay, rtc->exec_horizon, n));
+      weights[i].select(1, 0).copy_(RtcPrefixWeights(h, rtc->delay, rtc->execution_horizon, n));
     }
     g.target = target.to(model);
     g.weights = weights.to(model);

@@ -6,10 +6,10 @@
 
 namespace stwam {
 
-torch::Tensor RtcPrefixWeights(int64_t horizon, int64_t delay, int64_t exec_horizon, int64_t prefix_length) {
+torch::Tensor RtcPrefixWeights(int64_t horizon, int64_t delay, int64_t execution_horizon, int64_t prefix_length) {
   auto w = torch::zeros({horizon}, torch::kFloat32);
   auto a = w.accessor<float, 1>();
-  const int64_t end = horizon - exec_horizon;  // First step with weight 0.
+  const int64_t end = horizon - execution_horizon;  // First step with weight 0.
   const double span = static_cast<double>(end - delay + 1);
   for (int64_t i = 0; i < std::min(horizon, prefix_length); ++i) {
     if (i < delay) {
@@ -29,25 +29,12 @@ double RtcGuidanceWeight(double sigma, double beta) {
 }
 
 std::string RtcRequestError(const RtcRequest& r, int64_t horizon, int64_t action_dim) {
-  const auto n = [](int64_t v) { return std::to_string(v); };
-  if (r.delay < 0) return "rtc.delay " + n(r.delay) + " must be >= 0";
-  if (r.exec_horizon < r.delay) {
-    return "rtc.delay " + n(r.delay) + " must be <= rtc.exec_horizon " + n(r.exec_horizon);
-  }
-  if (r.exec_horizon > horizon - r.delay) {
-    return "rtc.exec_horizon " + n(r.exec_horizon) + " must be <= action_horizon - rtc.delay = " +
-           n(horizon - r.delay);
-  }
   if (!r.prefix.defined() || r.prefix.dim() != 2 || r.prefix.size(1) != action_dim) {
-    return "rtc.prefix must be [n, " + n(action_dim) + "]";
+    return "rtc.prefix must be [prefix_steps, " + std::to_string(action_dim) + "]";
   }
-  const int64_t len = r.prefix.size(0);
-  if (len < r.delay || len > horizon) {
-    return "rtc.prefix has " + n(len) + " steps; it needs between rtc.delay = " + n(r.delay) +
-           " and action_horizon = " + n(horizon);
-  }
-  if (!torch::isfinite(r.prefix).all().item<bool>()) return "rtc.prefix has NaN or infinite values";
-  return "";
+  std::string error = RtcLimitsError(r.prefix.size(0), r.delay, r.execution_horizon, horizon);
+  if (error.empty() && !torch::isfinite(r.prefix).all().item<bool>()) error = "rtc.prefix has NaN or infinite values";
+  return error;
 }
 
 }  // namespace stwam

@@ -169,6 +169,7 @@ bool DynamicBatcher::TryRun(ModelWorker* worker, std::vector<std::unique_ptr<Que
     in.state = &r.state;
     in.text = r.text;
     in.noise_seed = r.noise_seed;
+    in.rtc = r.rtc ? &*r.rtc : nullptr;
     in.history.reserve(r.history.size());
     // A history frame is normally ready by now (frames run first); with several workers another
     // one may still be encoding it. A failed frame falls back to the current frame.

@@ -5,6 +5,7 @@
 
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -23,6 +24,14 @@ struct InferenceTimings {
   double vae_ms = 0, dino_ms = 0, vlm_ms = 0, cair_ms = 0, prefill_ms = 0, denoise_ms = 0, total_ms = 0;
 };
 
+// A query's real-time-chunking request (v1::RealTimeChunking), validated against the model's limits.
+struct RtcInput {
+  std::vector<float> prefix;  // [prefix_steps, action_dim], row-major, in the units Act returns.
+  int64_t prefix_steps = 0;
+  int64_t delay = 0;
+  int64_t execution_horizon = 0;
+};
+
 // One query of a batch. Pointers stay valid for the duration of the call.
 struct QueryInput {
   const std::vector<float>* image = nullptr;  // [3, H, W] composite in [-1, 1], row-major.
@@ -31,6 +40,7 @@ struct QueryInput {
   std::vector<std::shared_ptr<const Latent>> history;
   std::shared_ptr<const TextContext> text;
   uint64_t noise_seed = 0;
+  const RtcInput* rtc = nullptr;  // nullptr = plain sampling.
 };
 
 struct QueryOutput {

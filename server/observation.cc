@@ -2,6 +2,8 @@
 
 #include <cmath>
 
+#include "model/rtc_limits.h"
+
 namespace stwam::server {
 
 ObservationDecoder::ObservationDecoder(const ModelConfig& config, ImageLimits limits)
@@ -30,6 +32,26 @@ absl::Status ObservationDecoder::Decode(const v1::Observation& obs, bool require
   out->step = obs.step();
   out->state.assign(obs.state().begin(), obs.state().end());
   out->noise_seed = obs.has_noise_seed() ? std::optional<uint64_t>(obs.noise_seed()) : std::nullopt;
+  return absl::OkStatus();
+}
+
+absl::Status DecodeRtc(const v1::RealTimeChunking& rtc, const ModelConfig& config, RtcInput* out) {
+  const std::string error = RtcLimitsError(rtc.prefix_steps(), rtc.delay(), rtc.execution_horizon(), config.action_horizon);
+  if (!error.empty()) return absl::InvalidArgumentError(error);
+  const int64_t expected = static_cast<int64_t>(rtc.prefix_steps()) * config.action_dim;
+  if (rtc.prefix_size() != expected) {
+    return absl::InvalidArgumentError("rtc.prefix has " + std::to_string(rtc.prefix_size()) +
+                                      " values; rtc.prefix_steps x action_dim = " + std::to_string(expected));
+  }
+  for (int i = 0; i < rtc.prefix_size(); ++i) {
+    if (!std::isfinite(rtc.prefix(i))) {
+      return absl::InvalidArgumentError("rtc.prefix[" + std::to_string(i) + "] is not finite; all values must be");
+    }
+  }
+  out->prefix.assign(rtc.prefix().begin(), rtc.prefix().end());
+  out->prefix_steps = rtc.prefix_steps();
+  out->delay = rtc.delay();
+  out->execution_horizon = rtc.execution_horizon();
   return absl::OkStatus();
 }
 

@@ -9,6 +9,7 @@
 #include "absl/status/status.h"
 #include "model/config.h"
 #include "server/image_decoder.h"
+#include "server/model_worker.h"
 #include "stwam/v1/policy.pb.h"
 
 namespace stwam::server {
@@ -37,5 +38,10 @@ class ObservationDecoder {
   ImageAssembler assembler_;
   int state_dim_;
 };
+
+// Validates an ActRequest's real-time-chunking fields against `config` (0 <= delay <= execution_horizon
+// <= action_horizon - delay, delay <= prefix_steps <= action_horizon, prefix_steps x action_dim finite
+// values) and copies them to `out`. INVALID_ARGUMENT names the field and the limit.
+absl::Status DecodeRtc(const v1::RealTimeChunking& rtc, const ModelConfig& config, RtcInput* out);
 
 }  // namespace stwam::server

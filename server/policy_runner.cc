@@ -122,6 +122,10 @@ class PolicyWorker final : public ModelWorker {
         q.state = ToTensor(*in.state, {static_cast<int64_t>(in.state->size())});
         q.text = in.text;
         q.noise_seed = in.noise_seed;
+        if (in.rtc) {
+          q.rtc = RtcRequest{ToTensor(in.rtc->prefix, {in.rtc->prefix_steps, c.action_dim}), in.rtc->delay,
+                             in.rtc->execution_horizon};
+        }
         bool all_current = true;
         for (const auto& h : in.history) all_current = all_current && !h;
         if (!in.history.empty() && !all_current) {

@@ -196,6 +196,7 @@ grpc::Status PolicyServiceImpl::GetPolicyInfo(grpc::ServerContext* ctx, const v1
     }
     resp->set_control_hz(c.control_hz);
     resp->set_replan_steps(c.replan_steps);
+    resp->set_rtc_beta(c.rtc.beta);
     for (int o : c.history_offsets) resp->add_history_offsets(o);
     for (auto e : {v1::RAW_RGB8, v1::JPEG, v1::PNG}) resp->add_encodings(e);
     resp->set_composite_width(c.image_width);
@@ -338,6 +339,10 @@ absl::Status PolicyServiceImpl::StartAct(grpc::ServerContext* ctx, const v1::Act
       !st.ok()) {
     return st;
   }
+  std::optional<RtcInput> rtc;
+  if (req.has_rtc()) {
+    if (absl::Status st = DecodeRtc(req.rtc(), *backend_.config, &rtc.emplace()); !st.ok()) return st;
+  }
   const double decode_ms = MsSince(start);
   auto ticket = session->BeginAct(obs.step);
   if (!ticket.ok()) return ticket.status();
@@ -349,6 +354,7 @@ absl::Status PolicyServiceImpl::StartAct(grpc::ServerContext* ctx, const v1::Act
   q->history = ticket->history;
   q->text = ticket->text;
   q->noise_seed = obs.noise_seed ? *obs.noise_seed : RandomSeed();
+  q->rtc = std::move(rtc);
   q->current = ticket->current;
   q->deadline = SteadyDeadline(ctx);
   q->is_cancelled = [ctx] { return ctx->IsCancelled(); };

@@ -33,6 +33,7 @@ struct QueryRequest {
   std::vector<std::shared_ptr<FrameSlot>> history;  // One per offset; nullptr = current frame.
   std::shared_ptr<const TextContext> text;
   uint64_t noise_seed = 0;
+  std::optional<RtcInput> rtc;                // Real-time chunking; empty = plain sampling.
   std::shared_ptr<FrameSlot> current;         // Receives the current frame's latent (or failure); may be null.
   std::optional<Clock::time_point> deadline;  // The client's deadline, if it set one.
   std::function<bool()> is_cancelled;         // Polled before running; may be empty.

@@ -318,8 +318,10 @@ void PiperController::Impl::PolicyLoop() {
   absl::Status status;
   std::unique_ptr<client::ChunkExecutor> executor;
   try {
+    client::ExecutorOptions xo = o.executor;
+    xo.control_hz = ctl.info_.control_hz();  // The loop runs at the policy's rate: delays in its steps.
     executor = std::make_unique<client::ChunkExecutor>(ctl.source_, ctl.info_.action_dim(), ctl.info_.action_horizon(),
-                                                       ctl.info_.replan_steps(), o.executor);
+                                                       ctl.info_.replan_steps(), xo);
   } catch (const std::exception& e) {
     status = absl::InvalidArgumentError(e.what());
   }

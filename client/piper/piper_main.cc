@@ -70,6 +70,12 @@ ABSL_FLAG(bool, clear_estop, false,
 ABSL_FLAG(int, replan_steps, 0, "query every N control steps (0: the server's recommendation)");
 ABSL_FLAG(bool, prefetch, false, "query the next chunk before the current one runs out");
 ABSL_FLAG(int, prefetch_lead, 2, "with --prefetch: steps before the replan point the query is sent");
+ABSL_FLAG(bool, rtc, false,
+          "real-time chunking (with --prefetch): each prefetched query carries the executing chunk's remaining "
+          "actions, delay = the lead, execution horizon = replan steps");
+ABSL_FLAG(bool, track_delay, false,
+          "with --prefetch: the lead follows the observed delay, the largest round trip of the last 8 queries in "
+          "control steps");
 ABSL_FLAG(std::string, transport, "unary", "unary (Act/PushFrames) or stream (StreamSession)");
 ABSL_FLAG(std::string, encoding, "jpeg", "image encoding on the wire: raw, jpeg or png");
 ABSL_FLAG(int, jpeg_quality, 90, "JPEG quality 1..100");
@@ -145,6 +151,8 @@ piper::ControllerOptions ControllerOptionsFromFlags(std::string* transport_out) 
   o.executor.replan_steps = absl::GetFlag(FLAGS_replan_steps);
   o.executor.prefetch = absl::GetFlag(FLAGS_prefetch);
   o.executor.prefetch_lead = absl::GetFlag(FLAGS_prefetch_lead);
+  o.executor.rtc = absl::GetFlag(FLAGS_rtc);
+  o.executor.track_delay = absl::GetFlag(FLAGS_track_delay);
   if (absl::GetFlag(FLAGS_act_seed) >= 0) o.act_seed = static_cast<uint64_t>(absl::GetFlag(FLAGS_act_seed));
   *transport_out = absl::GetFlag(FLAGS_transport);
   if (*transport_out != "unary" && *transport_out != "stream") Die("--transport must be unary or stream");

@@ -59,6 +59,13 @@ ABSL_FLAG(bool, prefetch, false, "query the next chunk before the current one ru
 ABSL_FLAG(int, prefetch_lead, 2, "with --prefetch: steps before the replan point the query is sent");
 ABSL_FLAG(std::string, aggregation, "latest", "overlapping chunks: latest or average (temporal ensembling)");
 ABSL_FLAG(double, average_decay, 0.0, "with --aggregation=average: weight exp(-decay * age)");
+ABSL_FLAG(bool, rtc, false,
+          "real-time chunking (with --prefetch, latest aggregation): each prefetched query carries the executing "
+          "chunk's remaining actions, delay = the lead, execution horizon = replan steps");
+ABSL_FLAG(bool, track_delay, false,
+          "with --prefetch: the lead follows the observed delay, the largest round trip of the last 8 queries in "
+          "control steps");
+ABSL_FLAG(int, latency_ms, 0, "extra delay per Act, in ms, before its chunk is used (emulates a remote GPU)");
 ABSL_FLAG(int, max_steps, 300, "control steps per episode before it counts as a failure");
 ABSL_FLAG(std::string, action_mode, "eef_delta", "eef_delta or joint_position");
 ABSL_FLAG(int, camera_size, 96, "with --policy=expert: width and height of each camera");
@@ -106,7 +113,33 @@ struct EpisodeResult {
   int64_t steps = 0;
   int64_t queries = 0, chunks_executed = 0, frames_pushed = 0, late_prefetches = 0;
   double wall_s = 0, physics_s = 0, render_s = 0, policy_s = 0;
+  double wait_s = 0;  // Control-loop time blocked on a chunk: the robot stood still.
+  double boundary_jerk_sum = 0, within_jerk_sum = 0;
+  int64_t boundary_jerk_steps = 0, within_jerk_steps = 0;
 };
+
+// Over all episodes: the time the robot stood still and the mean jerk at chunk switches and within chunks.
+struct ExecutionTotals {
+  double wait_s = 0, boundary_jerk = 0, within_jerk = 0;
+  int64_t jerk_steps = 0;
+};
+
+ExecutionTotals SumExecution(const std::vector<EpisodeResult>& results) {
+  ExecutionTotals t;
+  double boundary = 0, within = 0;
+  int64_t boundary_n = 0, within_n = 0;
+  for (const auto& r : results) {
+    t.wait_s += r.wait_s;
+    boundary += r.boundary_jerk_sum;
+    within += r.within_jerk_sum;
+    boundary_n += r.boundary_jerk_steps;
+    within_n += r.within_jerk_steps;
+  }
+  t.boundary_jerk = boundary_n ? boundary / static_cast<double>(boundary_n) : 0.0;
+  t.within_jerk = within_n ? within / static_cast<double>(within_n) : 0.0;
+  t.jerk_steps = boundary_n + within_n;
+  return t;
+}
 
 // Camera mapping: the server's cameras in its order -> the simulator's cameras.
 struct CameraPlan {
@@ -335,6 +368,11 @@ int main(int argc, char** argv) {
   xo.prefetch = absl::GetFlag(FLAGS_prefetch);
   xo.prefetch_lead = absl::GetFlag(FLAGS_prefetch_lead);
   xo.average_decay = absl::GetFlag(FLAGS_average_decay);
+  xo.rtc = absl::GetFlag(FLAGS_rtc);
+  xo.track_delay = absl::GetFlag(FLAGS_track_delay);
+  xo.control_hz = sim::kControlHz;
+  const int latency_ms = absl::GetFlag(FLAGS_latency_ms);
+  if (latency_ms < 0) Die("--latency_ms must be >= 0");
   {
     auto agg = client::ParseAggregation(absl::GetFlag(FLAGS_aggregation));
     if (!agg.ok()) Die(std::string(agg.status().message()));
@@ -377,7 +415,7 @@ int main(int argc, char** argv) {
       std::normal_distribution<double> noise(0.0, expert_noise > 0 ? expert_noise : 1.0);
       const ExpertDetour detour = ExpertDetour::Draw(r.seed, expert_detour, detour_first, detour_end);
       std::unique_ptr<client::SessionStream> stream;
-      std::unique_ptr<client::ChunkSource> source;
+      std::unique_ptr<client::ChunkSource> source, delayed;
       std::unique_ptr<client::ChunkExecutor> executor;
       if (policy == "expert") {
         expert = env->task().MakeExpert();
@@ -397,9 +435,10 @@ int main(int argc, char** argv) {
         } else {
           source = client::MakeUnarySource(session.get());
         }
+        if (latency_ms > 0) delayed = client::MakeDelayedSource(source.get(), latency_ms);
         try {
-          executor = std::make_unique<client::ChunkExecutor>(source.get(), info->action_dim(), info->action_horizon(),
-                                                             info->replan_steps(), xo);
+          executor = std::make_unique<client::ChunkExecutor>(delayed ? delayed.get() : source.get(), info->action_dim(),
+                                                             info->action_horizon(), info->replan_steps(), xo);
         } catch (const std::exception& e) {
           Die(e.what());
         }
@@ -490,6 +529,11 @@ int main(int argc, char** argv) {
         r.chunks_executed = st.chunks_executed;
         r.frames_pushed = st.frames_pushed;
         r.late_prefetches = st.late_prefetches;
+        r.wait_s = st.wait_s;
+        r.boundary_jerk_sum = st.boundary_jerk_sum;
+        r.within_jerk_sum = st.within_jerk_sum;
+        r.boundary_jerk_steps = st.boundary_jerk_steps;
+        r.within_jerk_steps = st.within_jerk_steps;
       }
       if (stream) {
         if (absl::Status st = stream->Finish(); !st.ok()) Die(st.ToString());
@@ -529,6 +573,12 @@ int main(int argc, char** argv) {
   }
   std::printf("%-14s %9d %9d %7.1f%%\n", "all", total, ok, total ? 100.0 * ok / total : 0.0);
   std::printf("shift=%s strength=%.2f policy=%s\n", sim::ShiftName(shift.type).c_str(), shift.strength, policy.c_str());
+  const ExecutionTotals exec = SumExecution(results);
+  if (exec.jerk_steps > 0) {
+    std::printf("stood still %.2f s; jerk |a[t]-2a[t-1]+a[t-2]| at chunk switches %.5f, within chunks %.5f (%.2fx)\n",
+                exec.wait_s, exec.boundary_jerk, exec.within_jerk,
+                exec.within_jerk > 0 ? exec.boundary_jerk / exec.within_jerk : 0.0);
+  }
 
   if (!absl::GetFlag(FLAGS_summary_json).empty()) {
     nlohmann::json j;
@@ -553,6 +603,9 @@ int main(int argc, char** argv) {
                      {"chunks_executed", r.chunks_executed},
                      {"frames_pushed", r.frames_pushed},
                      {"late_prefetches", r.late_prefetches},
+                     {"wait_s", r.wait_s},
+                     {"boundary_jerk", r.boundary_jerk_steps ? r.boundary_jerk_sum / r.boundary_jerk_steps : 0.0},
+                     {"within_jerk", r.within_jerk_steps ? r.within_jerk_sum / r.within_jerk_steps : 0.0},
                      {"wall_s", r.wall_s},
                      {"physics_s", r.physics_s},
                      {"render_s", r.render_s},
@@ -572,7 +625,10 @@ int main(int argc, char** argv) {
                    {"queries", queries},
                    {"frames_pushed", frames},
                    {"chunks_executed", chunks},
-                   {"sessions_reopened", sessions_reopened}};
+                   {"sessions_reopened", sessions_reopened},
+                   {"wait_s", exec.wait_s},
+                   {"boundary_jerk", exec.boundary_jerk},
+                   {"within_jerk", exec.within_jerk}};
     std::ofstream out(absl::GetFlag(FLAGS_summary_json));
     out << j.dump(2) << "\n";
     if (!out) Die("cannot write " + absl::GetFlag(FLAGS_summary_json));

@@ -7,9 +7,11 @@
 #include <atomic>
 #include <cmath>
 #include <map>
+#include <optional>
 #include <stdexcept>
 #include <string>
 #include <thread>
+#include <tuple>
 #include <vector>
 
 namespace stwam::client {
@@ -51,9 +53,12 @@ class FakeSource : public ChunkSource {
     log.push_back(s);
     return push_error;
   }
-  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& o) override {
+  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& o,
+                                                        const v1::RealTimeChunking* rtc) override {
     log.push_back("act " + std::to_string(o.step()));
     acts.push_back(o.step());
+    rtcs.push_back(rtc ? std::optional<v1::RealTimeChunking>(*rtc) : std::nullopt);
+    if (latency_ms > 0) std::this_thread::sleep_for(std::chrono::milliseconds(latency_ms));
     std::promise<absl::StatusOr<v1::ActionChunk>> p;
     auto f = p.get_future();
     if (manual_) {
@@ -71,6 +76,8 @@ class FakeSource : public ChunkSource {
 
   std::vector<std::string> log;
   std::vector<int64_t> acts, pushed;
+  std::vector<std::optional<v1::RealTimeChunking>> rtcs;  // What each query carried.
+  int latency_ms = 0;                                     // Each query blocks this long.
   std::atomic<int> act_calls{0};  // Readable from a helper thread.
   absl::Status push_error;
   int64_t step_offset = 0;  // Makes the source answer the wrong step.
@@ -249,6 +256,96 @@ TEST(ChunkExecutor, RejectsBadOptions) {
   EXPECT_THROW(ChunkExecutor(&src, kDim, 8, 4, o), std::invalid_argument);
   o.prefetch_lead = 2;
   EXPECT_NO_THROW(ChunkExecutor(&src, kDim, 8, 4, o));
+  o.rtc = true;
+  o.aggregation = Aggregation::kAverage;  // RTC continues one chunk; averaging would blend it away.
+  EXPECT_THROW(ChunkExecutor(&src, kDim, 8, 4, o), std::invalid_argument);
+  o.aggregation = Aggregation::kLatest;
+  o.prefetch = false;
+  EXPECT_THROW(ChunkExecutor(&src, kDim, 8, 4, o), std::invalid_argument);
+  o.rtc = false;
+  o.track_delay = true;  // Needs prefetch.
+  EXPECT_THROW(ChunkExecutor(&src, kDim, 8, 4, o), std::invalid_argument);
+  o.prefetch = true;
+  o.control_hz = 0;
+  EXPECT_THROW(ChunkExecutor(&src, kDim, 8, 4, o), std::invalid_argument);
+}
+
+// Each prefetched query carries the executing chunk from its own step on, d = the lead and s = N;
+// the new chunk takes over at d, where its own action d is executed.
+TEST(ChunkExecutor, RtcQueriesCarryTheExecutingChunkFromTheirStep) {
+  FakeSource src(16);
+  ExecutorOptions o;
+  o.replan_steps = 8;
+  o.prefetch = true;
+  o.prefetch_lead = 3;
+  o.rtc = true;
+  ChunkExecutor ex(&src, kDim, 16, 8, o);
+  for (int t = 0; t < 17; ++t) {
+    const auto a = MustStep(ex, t);
+    const int64_t q = t < 8 ? 0 : t < 16 ? 5 : 13;
+    EXPECT_EQ(a[1], Value(q, static_cast<int>(t - q), 1)) << "step " << t;
+  }
+  ASSERT_EQ(src.acts, (std::vector<int64_t>{0, 5, 13}));
+  EXPECT_FALSE(src.rtcs[0].has_value());  // The first query has nothing executing.
+  for (const auto& [k, executing, from] : {std::tuple{1, 0, 5}, std::tuple{2, 5, 13}}) {
+    ASSERT_TRUE(src.rtcs[k].has_value());
+    const v1::RealTimeChunking& rtc = *src.rtcs[k];
+    EXPECT_EQ(rtc.delay(), 3);
+    EXPECT_EQ(rtc.execution_horizon(), 8);
+    const int steps = 16 - (from - executing);
+    ASSERT_EQ(rtc.prefix_steps(), steps);
+    ASSERT_EQ(rtc.prefix_size(), steps * kDim);
+    for (int i = 0; i < steps; ++i) {
+      for (int d = 0; d < kDim; ++d) EXPECT_EQ(rtc.prefix(i * kDim + d), Value(executing, from - executing + i, d));
+    }
+  }
+  EXPECT_EQ(ex.stats().last_lead, 3);
+}
+
+// The lead follows the slowest recent round trip in control steps, within 1 <= lead <= min(N - 1, H - N).
+TEST(ChunkExecutor, TrackDelaySetsTheLeadFromObservedRoundTrips) {
+  FakeSource src(32);
+  src.latency_ms = 40;  // At 100 Hz: at least 4 control steps.
+  ExecutorOptions o;
+  o.replan_steps = 12;
+  o.prefetch = true;
+  o.prefetch_lead = 1;
+  o.track_delay = true;
+  o.control_hz = 100;
+  ChunkExecutor ex(&src, kDim, 32, 12, o);
+  for (int t = 0; t < 13; ++t) MustStep(ex, t);
+  ASSERT_EQ(src.acts.size(), 2u);
+  EXPECT_GE(ex.stats().last_lead, 4);
+  EXPECT_LE(ex.stats().last_lead, 11);
+  EXPECT_EQ(src.acts[1], 12 - ex.stats().last_lead);
+  EXPECT_GE(ex.stats().wait_s, 0.04);  // The first, blocking query: the robot stood still.
+
+  FakeSource slow(32);
+  slow.latency_ms = 250;  // 25 steps at 100 Hz: clamped to N - 1 = 11.
+  ChunkExecutor ex2(&slow, kDim, 32, 12, o);
+  for (int t = 0; t < 13; ++t) MustStep(ex2, t);
+  EXPECT_EQ(slow.acts, (std::vector<int64_t>{0, 1}));
+  EXPECT_EQ(ex2.stats().last_lead, 11);
+}
+
+// Within a chunk the fake's actions are linear in the step (second difference 0); the switch from
+// chunk 0 to chunk 8 jumps from 7 to 800 and shows in the two second differences that span it.
+TEST(ChunkExecutor, JerkSeparatesChunkBoundariesFromChunkInteriors) {
+  FakeSource src(16);
+  ExecutorOptions o;
+  o.replan_steps = 8;
+  ChunkExecutor ex(&src, kDim, 16, 8, o);
+  for (int t = 0; t < 16; ++t) MustStep(ex, t);
+  const ExecutorStats& s = ex.stats();
+  EXPECT_EQ(s.within_jerk_steps, 12);
+  EXPECT_EQ(s.boundary_jerk_steps, 2);
+  EXPECT_DOUBLE_EQ(s.WithinJerk(), 0.0);
+  EXPECT_DOUBLE_EQ(s.BoundaryJerk(), 792.0);  // |800 - 2*7 + 6| and |801 - 2*800 + 7|, both dims.
+  ex.Reset();
+  ex.ResetStats();
+  for (int t = 0; t < 3; ++t) MustStep(ex, t);
+  EXPECT_EQ(ex.stats().within_jerk_steps, 1);  // A new episode starts without the old actions.
+  EXPECT_EQ(ex.stats().boundary_jerk_steps, 0);
 }
 
 TEST(ChunkExecutor, StepsMustBeConsecutive) {

@@ -268,6 +268,29 @@ TEST_F(ClientIntegrationSim, StreamTransportWithPrefetchAndJpeg) {
   EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}), 3.0);
 }
 
+// Real-time chunking over the stream with an injected 150 ms: the lead follows the delay (at 20 Hz at
+// least 3 steps, at most replan_steps - 1 = 9), every prefetched query carries the prefix, and the
+// summary reports the stood-still time and the jerk split.
+TEST_F(ClientIntegrationSim, RtcWithInjectedLatencyTracksTheDelay) {
+  REQUIRE_SERVER_BINARY();
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  ASSERT_TRUE(StartServer());
+  ASSERT_TRUE(server_.WaitServing(seconds(120)));
+  TempDir dir;
+  const auto j = RunSim({"--task=open_drawer", "--episodes=1", "--max_steps=40", "--replan_steps=10", "--prefetch",
+                         "--prefetch_lead=1", "--rtc", "--track_delay", "--latency_ms=150", "--transport=stream"},
+                        dir);
+  ASSERT_TRUE(j.is_object());
+  const auto& ep = j["episodes"][0];
+  EXPECT_EQ(ep["steps"], 40);
+  EXPECT_EQ(ep["queries"], 5);  // Step 0, then one before each replan point 10, 20, 30 and 40.
+  EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}), 5.0);
+  EXPECT_GE(ep["wait_s"].get<double>(), 0.15);  // At least the first, blocking query.
+  EXPECT_GT(ep["within_jerk"].get<double>(), 0.0);
+  EXPECT_GT(ep["boundary_jerk"].get<double>(), 0.0);
+  EXPECT_DOUBLE_EQ(j["totals"]["wait_s"].get<double>(), ep["wait_s"].get<double>());
+}
+
 // One scripted-expert episode recorded by stwam-sim with `flag` (e.g. --expert_noise=0.006): its
 // success, and the recorded states (8 floats per step) and actions (7 per step).
 struct ExpertRecording {

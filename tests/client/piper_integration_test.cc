@@ -66,12 +66,12 @@ class RecordingSource : public client::ChunkSource {
     }
     return inner_->PushFrames(frames);
   }
-  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& obs) override {
+  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& obs, const v1::RealTimeChunking* rtc) override {
     {
       std::lock_guard<std::mutex> lock(mu_);
       observations_[obs.step()] = obs;
     }
-    auto inner = inner_->ActAsync(obs);
+    auto inner = inner_->ActAsync(obs, rtc);
     return std::async(std::launch::async, [this, f = std::move(inner)]() mutable {
       auto chunk = f.get();
       if (chunk.ok()) {

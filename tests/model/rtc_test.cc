@@ -38,15 +38,15 @@ TEST(Rtc, RequestErrorsNameTheFieldAndTheLimit) {
   RtcRequest r{torch::zeros({20, 7}), 4, 8};
   EXPECT_EQ(RtcRequestError(r, 32, 7), "");
   r.delay = 9;
-  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.delay 9 must be <= rtc.exec_horizon 8");
+  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.delay 9 must be <= rtc.execution_horizon 8");
   r = {torch::zeros({20, 7}), 4, 29};
-  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.exec_horizon 29 must be <= action_horizon - rtc.delay = 28");
+  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.execution_horizon 29 must be <= action_horizon - rtc.delay = 28");
   r = {torch::zeros({20, 7}), -1, 8};
   EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.delay -1 must be >= 0");
   r = {torch::zeros({20, 6}), 4, 8};
-  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.prefix must be [n, 7]");
+  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.prefix must be [prefix_steps, 7]");
   r = {torch::zeros({3, 7}), 4, 8};
-  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.prefix has 3 steps; it needs between rtc.delay = 4 and action_horizon = 32");
+  EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.prefix_steps 3 must be between rtc.delay = 4 and action_horizon = 32");
   r = {torch::full({20, 7}, NAN), 4, 8};
   EXPECT_EQ(RtcRequestError(r, 32, 7), "rtc.prefix has NaN or infinite values");
 }
@@ -61,9 +61,9 @@ struct RtcRig {
     previous = policy->Act({testing::RandomQuery(*policy, text, 100)}).actions[0];
   }
   // The previous chunk's actions from step `executed` on, as the prefix of a query drawn from `seed`.
-  PolicyQuery Query(uint64_t seed, int64_t executed, int64_t delay, int64_t exec_horizon) const {
+  PolicyQuery Query(uint64_t seed, int64_t executed, int64_t delay, int64_t execution_horizon) const {
     auto q = testing::RandomQuery(*policy, text, seed);
-    q.rtc = RtcRequest{previous.narrow(0, executed, previous.size(0) - executed).clone(), delay, exec_horizon};
+    q.rtc = RtcRequest{previous.narrow(0, executed, previous.size(0) - executed).clone(), delay, execution_horizon};
     return q;
   }
   std::unique_ptr<Policy> policy;
@@ -119,7 +119,7 @@ TEST(RtcPolicy, BadRequestsAreRejectedWithTheQueryAndLimit) {
     rig.policy->Act({testing::RandomQuery(*rig.policy, rig.text, 2), q});
     FAIL() << "expected invalid_argument";
   } catch (const std::invalid_argument& e) {
-    EXPECT_STREQ(e.what(), "query 1: rtc.delay 10 must be <= rtc.exec_horizon 8");
+    EXPECT_STREQ(e.what(), "query 1: rtc.delay 10 must be <= rtc.execution_horizon 8");
   }
 }
 

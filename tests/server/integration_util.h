@@ -92,12 +92,14 @@ class Client {
     return id;
   }
 
-  grpc::Status Act(const std::string& id, const v1::Observation& obs, v1::ActionChunk* chunk) {
+  grpc::Status Act(const std::string& id, const v1::Observation& obs, v1::ActionChunk* chunk,
+                   const v1::RealTimeChunking* rtc = nullptr) {
     grpc::ClientContext ctx;
     Prepare(&ctx);
     v1::ActRequest req;
     req.set_session_id(id);
     *req.mutable_observation() = obs;
+    if (rtc) *req.mutable_rtc() = *rtc;
     return stub_->Act(&ctx, req, chunk);
   }
   v1::ActionChunk MustAct(const std::string& id, const v1::Observation& obs) {

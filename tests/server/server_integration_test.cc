@@ -63,6 +63,7 @@ TEST_F(ServerIntegrationBasic, PolicyInfoDescribesTheTinyModel) {
   EXPECT_EQ(info.max_batch_size(), 8);
   EXPECT_EQ(info.max_message_bytes(), 1 << 20);
   EXPECT_EQ(info.max_sessions(), 64);
+  EXPECT_DOUBLE_EQ(info.rtc_beta(), 5.0);
 }
 
 TEST_F(ServerIntegrationBasic, HealthAndReflection) {
@@ -131,6 +132,71 @@ TEST_F(ServerIntegrationBasic, SeedsMakeChunksReproducible) {
   v1::ActionChunk replay = client_->MustAct(e, Obs(0, 5, picked.noise_seed()));
   EXPECT_LE(MaxAbsDiff(picked, replay), kTol);
   for (const auto& id : {a, b, c, d, e}) EXPECT_TRUE(client_->Close(id).ok());
+}
+
+// The executing chunk's actions from `from_step` on, as the next query's real-time-chunking prefix.
+v1::RealTimeChunking RtcFrom(const v1::ActionChunk& executing, int from_step, int delay, int execution_horizon) {
+  v1::RealTimeChunking rtc;
+  const int dim = executing.action_dim();
+  rtc.mutable_prefix()->Add(executing.actions().begin() + from_step * dim, executing.actions().end());
+  rtc.set_prefix_steps(executing.horizon() - from_step);
+  rtc.set_delay(delay);
+  rtc.set_execution_horizon(execution_horizon);
+  return rtc;
+}
+
+// Sessions with different delays, and one without RTC, in concurrent (batched) calls: each gets its
+// frozen prefix back exactly, and the plain one what it gets alone.
+TEST_F(ServerIntegrationBasic, RealTimeChunkingPerSessionInOneBatch) {
+  const std::string a = client_->MustCreate(), b = client_->MustCreate(), plain = client_->MustCreate();
+  const v1::ActionChunk first_a = client_->MustAct(a, Obs(0, 2, 11));
+  const v1::ActionChunk first_b = client_->MustAct(b, Obs(0, 3, 12));
+  client_->MustAct(plain, Obs(0, 4, 13));
+  const v1::RealTimeChunking rtc_a = RtcFrom(first_a, 8, 4, 8), rtc_b = RtcFrom(first_b, 8, 2, 12);
+  v1::ActionChunk ca, cb, cp;
+  auto fa = std::async(std::launch::async, [&] { return client_->Act(a, Obs(8, 2, 21), &ca, &rtc_a); });
+  auto fb = std::async(std::launch::async, [&] { return client_->Act(b, Obs(8, 3, 22), &cb, &rtc_b); });
+  auto fp = std::async(std::launch::async, [&] { return client_->Act(plain, Obs(8, 4, 23), &cp); });
+  ASSERT_TRUE(fa.get().ok());
+  ASSERT_TRUE(fb.get().ok());
+  ASSERT_TRUE(fp.get().ok());
+  for (const auto& [chunk, rtc] : {std::pair{&ca, &rtc_a}, std::pair{&cb, &rtc_b}}) {
+    ASSERT_EQ(chunk->actions_size(), 32 * 7);
+    for (int i = 0; i < rtc->delay() * 7; ++i) EXPECT_NEAR(chunk->actions(i), rtc->prefix(i), 1e-5) << i;
+  }
+  // The same query without RTC in a fresh session, alone, reproduces the plain one.
+  const std::string replay = client_->MustCreate();
+  client_->MustAct(replay, Obs(0, 4, 13));
+  EXPECT_LE(MaxAbsDiff(cp, client_->MustAct(replay, Obs(8, 4, 23))), kTol);
+  for (const auto& id : {a, b, plain, replay}) EXPECT_TRUE(client_->Close(id).ok());
+}
+
+TEST_F(ServerIntegrationBasic, RealTimeChunkingLimitsAreInvalidArgument) {
+  const std::string id = client_->MustCreate();
+  const v1::ActionChunk first = client_->MustAct(id, Obs(0, 1, 5));
+  struct Case {
+    v1::RealTimeChunking rtc;
+    std::string needle;
+  };
+  std::vector<Case> cases = {
+      {RtcFrom(first, 8, 9, 8), "rtc.delay 9 must be <= rtc.execution_horizon 8"},
+      {RtcFrom(first, 8, 4, 29), "rtc.execution_horizon 29 must be <= action_horizon - rtc.delay = 28"},
+      {RtcFrom(first, 30, 4, 8), "rtc.prefix_steps 2 must be between rtc.delay = 4 and action_horizon = 32"},
+  };
+  cases.push_back({RtcFrom(first, 8, 4, 8), "rtc.prefix has 167 values; rtc.prefix_steps x action_dim = 168"});
+  cases.back().rtc.mutable_prefix()->RemoveLast();
+  cases.push_back({RtcFrom(first, 8, 4, 8), "rtc.prefix[3] is not finite"});
+  cases.back().rtc.set_prefix(3, std::nanf(""));
+  int64_t step = 1;
+  for (const auto& c : cases) {
+    v1::ActionChunk chunk;
+    grpc::Status st = client_->Act(id, Obs(step, 1, 5), &chunk, &c.rtc);
+    EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << c.needle;
+    EXPECT_NE(st.error_message().find(c.needle), std::string::npos) << st.error_message();
+  }
+  v1::ActionChunk ok;
+  EXPECT_TRUE(client_->Act(id, Obs(step, 1, 5), &ok).ok());  // The rejected calls left the session usable.
+  EXPECT_TRUE(client_->Close(id).ok());
 }
 
 TEST_F(ServerIntegrationBasic, SixteenConcurrentSessionsBatchedEqualUnbatched) {
