@@ -1,6 +1,6 @@
 # The policy server. `stwam_server_core` is torch-free (sessions, batching, decoding, metrics, the
 # gRPC service); `stwam_server_policy` is the one LibTorch translation unit that adapts
-# stwam::Policy to the ModelWorker interface.
+# stwam::Policy to the ModelBackend interface.
 add_library(stwam_server_core STATIC
   auth.cc
   batch_policy.cc
@@ -10,7 +10,7 @@ add_library(stwam_server_core STATIC
   logging.cc
   metrics.cc
   metrics_http.cc
-  model_worker.cc
+  model_backend.cc
   observation.cc
   policy_service.cc
   session_store.cc)
@@ -20,9 +20,9 @@ target_link_libraries(stwam_server_core
   PRIVATE opencv_core opencv_imgcodecs PkgConfig::HTTPLIB)
 stwam_set_warnings(stwam_server_core)
 
-# The model-backed worker and the server binary need stwam::Policy (STWAM_BUILD_MODEL).
+# The policy-backed model backend and the server binary need stwam::Policy (STWAM_BUILD_MODEL).
 if(TARGET stwam_model)
-  add_library(stwam_server_policy STATIC policy_runner.cc)
+  add_library(stwam_server_policy STATIC policy_backend.cc)
   target_link_libraries(stwam_server_policy PRIVATE stwam_model absl::statusor)
   target_precompile_headers(stwam_server_policy REUSE_FROM stwam_model)
   stwam_set_warnings(stwam_server_policy)

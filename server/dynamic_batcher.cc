@@ -14,9 +14,10 @@ double SecondsSince(Clock::time_point t, Clock::time_point now) {
 
 }  // namespace
 
-DynamicBatcher::DynamicBatcher(std::vector<ModelWorker*> workers, BatchingOptions options, SchedulerObserver* observer)
+DynamicBatcher::DynamicBatcher(std::vector<ModelBackend*> backends, BatchingOptions options,
+                               SchedulerObserver* observer)
     : policy_(options), observer_(observer) {
-  for (ModelWorker* w : workers) threads_.emplace_back([this, w] { WorkerLoop(w); });
+  for (ModelBackend* b : backends) threads_.emplace_back([this, b] { WorkerLoop(b); });
 }
 
 DynamicBatcher::~DynamicBatcher() { Stop(); }
@@ -25,7 +26,7 @@ absl::Status DynamicBatcher::Enqueue(std::unique_ptr<QueryRequest> request) {
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (stopping_) return absl::UnavailableError("the server is shutting down");
-    if (threads_.empty()) return absl::UnavailableError("no model worker is running");
+    if (threads_.empty()) return absl::UnavailableError("the batcher has no model backend");
     if (queries_.size() >= policy_.options().max_queue_size) {
       return absl::ResourceExhaustedError("query queue is full (" + std::to_string(queries_.size()) +
                                           " waiting); retry later");
@@ -44,7 +45,7 @@ absl::Status DynamicBatcher::EnqueueFrames(std::vector<FrameRequest> frames) {
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (stopping_) return absl::UnavailableError("the server is shutting down");
-    if (threads_.empty()) return absl::UnavailableError("no model worker is running");
+    if (threads_.empty()) return absl::UnavailableError("the batcher has no model backend");
     for (auto& f : frames) frames_.push_back(std::move(f));
   }
   cv_.notify_one();
@@ -71,7 +72,7 @@ void DynamicBatcher::ReportDepthLocked() {
   if (observer_) observer_->OnQueueDepth(queries_.size());
 }
 
-void DynamicBatcher::WorkerLoop(ModelWorker* worker) {
+void DynamicBatcher::WorkerLoop(ModelBackend* backend) {
   const size_t max_batch = static_cast<size_t>(policy_.options().max_batch_size);
   std::unique_lock<std::mutex> lock(mu_);
   for (;;) {
@@ -83,7 +84,7 @@ void DynamicBatcher::WorkerLoop(ModelWorker* worker) {
         frames_.pop_front();
       }
       lock.unlock();
-      RunFrames(worker, std::move(frames));
+      RunFrames(backend, std::move(frames));
       lock.lock();
       continue;
     }
@@ -124,7 +125,7 @@ void DynamicBatcher::WorkerLoop(ModelWorker* worker) {
       }
       ReportDepthLocked();
       lock.unlock();
-      RunQueries(worker, std::move(batch));
+      RunQueries(backend, std::move(batch));
       lock.lock();
       continue;
     }
@@ -133,14 +134,14 @@ void DynamicBatcher::WorkerLoop(ModelWorker* worker) {
   }
 }
 
-void DynamicBatcher::RunFrames(ModelWorker* worker, std::vector<FrameRequest> frames) {
+void DynamicBatcher::RunFrames(ModelBackend* backend, std::vector<FrameRequest> frames) {
   const auto start = Clock::now();
   std::vector<const std::vector<float>*> images;
   images.reserve(frames.size());
   for (const auto& f : frames) images.push_back(&f.image);
   absl::StatusOr<std::vector<std::shared_ptr<const Latent>>> latents;
   try {
-    latents = worker->EncodeFrames(images);
+    latents = backend->EncodeFrames(images);
   } catch (const std::exception& e) {
     latents = absl::InternalError(std::string("history encoding threw: ") + e.what());
   }
@@ -157,7 +158,7 @@ void DynamicBatcher::RunFrames(ModelWorker* worker, std::vector<FrameRequest> fr
   if (observer_) observer_->OnFramesEncoded(static_cast<int>(frames.size()), SecondsSince(start, Clock::now()));
 }
 
-bool DynamicBatcher::TryRun(ModelWorker* worker, std::vector<std::unique_ptr<QueryRequest>>& batch,
+bool DynamicBatcher::TryRun(ModelBackend* backend, std::vector<std::unique_ptr<QueryRequest>>& batch,
                             absl::Status* error) {
   const auto start = Clock::now();
   std::vector<QueryInput> inputs(batch.size());
@@ -170,7 +171,7 @@ bool DynamicBatcher::TryRun(ModelWorker* worker, std::vector<std::unique_ptr<Que
     in.text = r.text;
     in.noise_seed = r.noise_seed;
     in.history.reserve(r.history.size());
-    // A history frame is normally ready by now (frames run first); with several workers another
+    // A history frame is normally ready by now (frames run first); with several backends another
     // one may still be encoding it. A failed frame falls back to the current frame.
     for (const auto& slot : r.history) {
       in.history.push_back(slot ? slot->Wait() : nullptr);
@@ -179,7 +180,7 @@ bool DynamicBatcher::TryRun(ModelWorker* worker, std::vector<std::unique_ptr<Que
   }
   absl::StatusOr<BatchOutput> out;
   try {
-    out = worker->Act(inputs);
+    out = backend->Act(inputs);
   } catch (const std::exception& e) {
     out = absl::InternalError(std::string("model call threw: ") + e.what());
   }
@@ -216,16 +217,16 @@ bool DynamicBatcher::TryRun(ModelWorker* worker, std::vector<std::unique_ptr<Que
   return true;
 }
 
-void DynamicBatcher::RunQueries(ModelWorker* worker, std::vector<std::unique_ptr<QueryRequest>> batch) {
+void DynamicBatcher::RunQueries(ModelBackend* backend, std::vector<std::unique_ptr<QueryRequest>> batch) {
   absl::Status error;
-  if (TryRun(worker, batch, &error)) return;
+  if (TryRun(backend, batch, &error)) return;
   if (batch.size() > 1) {
     // One bad query must not fail its batch mates: rerun each alone so only it gets the error.
     for (auto& r : batch) {
       std::vector<std::unique_ptr<QueryRequest>> single;
       single.push_back(std::move(r));
       absl::Status e;
-      if (!TryRun(worker, single, &e)) {
+      if (!TryRun(backend, single, &e)) {
         if (single[0]->current) single[0]->current->SetFailed();
         single[0]->on_done(e);
       }

@@ -1,5 +1,5 @@
-// Cross-session dynamic batching: queries from all sessions share model calls. One thread per model
-// worker (one worker per device) takes, in order of priority: pending history frames (encoded in
+// Cross-session dynamic batching: queries from all sessions share model calls. One worker thread per model
+// backend (one backend per device) takes, in order of priority: pending history frames (encoded in
 // batches, so they never wait behind queries), then a batch of up to max_batch_size queries in
 // earliest-deadline-first order once a full batch is waiting or the oldest query has waited
 // max_queue_delay. Cancelled and expired queries are dropped before they reach the model.
@@ -21,8 +21,8 @@ namespace stwam::server {
 
 class DynamicBatcher final : public Scheduler {
  public:
-  // `workers` (not owned, must outlive the batcher): one thread each. `observer` may be null.
-  DynamicBatcher(std::vector<ModelWorker*> workers, BatchingOptions options, SchedulerObserver* observer = nullptr);
+  // `backends` (not owned, must outlive the batcher): one worker thread each. `observer` may be null.
+  DynamicBatcher(std::vector<ModelBackend*> backends, BatchingOptions options, SchedulerObserver* observer = nullptr);
   ~DynamicBatcher() override;  // Calls Stop().
 
   absl::Status Enqueue(std::unique_ptr<QueryRequest> request) override;
@@ -33,11 +33,11 @@ class DynamicBatcher final : public Scheduler {
  private:
   using Key = std::pair<Clock::time_point, uint64_t>;  // (due time, arrival order).
 
-  void WorkerLoop(ModelWorker* worker);
-  void RunFrames(ModelWorker* worker, std::vector<FrameRequest> frames);
-  void RunQueries(ModelWorker* worker, std::vector<std::unique_ptr<QueryRequest>> batch);
+  void WorkerLoop(ModelBackend* backend);
+  void RunFrames(ModelBackend* backend, std::vector<FrameRequest> frames);
+  void RunQueries(ModelBackend* backend, std::vector<std::unique_ptr<QueryRequest>> batch);
   // Runs `batch` in one model call; returns false (results untouched) if the call failed.
-  bool TryRun(ModelWorker* worker, std::vector<std::unique_ptr<QueryRequest>>& batch, absl::Status* error);
+  bool TryRun(ModelBackend* backend, std::vector<std::unique_ptr<QueryRequest>>& batch, absl::Status* error);
   void ReportDepthLocked();
 
   const BatchPolicy policy_;

@@ -27,7 +27,7 @@ namespace stwam::server {
 // One frame's DINO latent, [dino_dim, h, w] row-major float32.
 using Latent = std::vector<float>;
 
-// A history frame whose latent is computed asynchronously by the model worker. Thread-safe.
+// A history frame whose latent is computed asynchronously by a model backend. Thread-safe.
 class FrameSlot {
  public:
   explicit FrameSlot(int64_t step) : step_(step) {}

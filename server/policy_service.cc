@@ -46,7 +46,7 @@ grpc::Status ToGrpcStatus(const absl::Status& status) {
 }
 
 // One open StreamSession: the reading handler thread queues responses here; a writer thread
-// sends them, so a slow client never blocks a model worker.
+// sends them, so a slow client never blocks the batcher.
 struct PolicyServiceImpl::StreamState {
   std::mutex mu;
   std::condition_variable cv;

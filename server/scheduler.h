@@ -1,4 +1,4 @@
-// The scheduler interface between the RPC layer and the model workers (Triton style): requests are
+// The scheduler interface between the RPC layer and the model backends (Triton style): requests are
 // enqueued with a completion callback; the scheduler decides when and with what they run.
 #pragma once
 
@@ -12,7 +12,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "server/frame_history.h"
-#include "server/model_worker.h"
+#include "server/model_backend.h"
 
 namespace stwam::server {
 

@@ -32,7 +32,7 @@
 #include "server/metrics.h"
 #include "server/metrics_http.h"
 #include "server/observation.h"
-#include "server/policy_runner.h"
+#include "server/policy_backend.h"
 #include "server/policy_service.h"
 #include "server/session_store.h"
 #include "server/shared_cache.h"
@@ -254,7 +254,7 @@ int Run() {
   }
   const auto load_start = std::chrono::steady_clock::now();
   spdlog::info("CPU threads: {}", ConfigureServingThreads(absl::GetFlag(FLAGS_num_threads)));
-  PolicyRunnerOptions ropts;
+  PolicyBackendOptions ropts;
   ropts.model_dir = absl::GetFlag(FLAGS_model_dir);
   ropts.preset = absl::GetFlag(FLAGS_preset);
   ropts.seed = absl::GetFlag(FLAGS_seed);
@@ -262,11 +262,11 @@ int Run() {
   ropts.dtype = sopts.dtype;
   // One model worker per device: `--device=cuda:0,cuda:1` loads the policy once per device and
   // the batcher feeds them from one queue.
-  std::vector<std::unique_ptr<ModelWorker>> workers;
+  std::vector<std::unique_ptr<ModelBackend>> workers;
   const std::vector<std::string> devices = absl::StrSplit(sopts.device, ',', absl::SkipWhitespace());
   for (const std::string& device : devices) {
     ropts.device = device;
-    auto worker_or = CreatePolicyWorker(ropts);
+    auto worker_or = CreatePolicyBackend(ropts);
     if (!worker_or.ok()) {
       spdlog::error("{}", std::string(worker_or.status().message()));
       server->Shutdown();
@@ -299,7 +299,7 @@ int Run() {
       std::chrono::duration<double>(absl::GetFlag(FLAGS_session_idle_timeout_s)));
   store_opts.history_offsets = config.history_offsets;
   SessionStore sessions(store_opts);
-  ModelWorker* w = workers[0].get();  // Text contexts move to each worker's device when used.
+  ModelBackend* w = workers[0].get();  // Text contexts move to each worker's device when used.
   TextCache texts(static_cast<size_t>(std::max(1, absl::GetFlag(FLAGS_text_cache_size))),
                   [w](const std::string& text) { return w->EncodeInstruction(text); });
   ObservationDecoder decoder(config);
@@ -307,7 +307,7 @@ int Run() {
   bopts.max_batch_size = max_batch;
   bopts.max_queue_delay =
       std::chrono::microseconds(static_cast<int64_t>(absl::GetFlag(FLAGS_max_queue_delay_ms) * 1e3));
-  std::vector<ModelWorker*> worker_ptrs;
+  std::vector<ModelBackend*> worker_ptrs;
   for (const auto& wk : workers) worker_ptrs.push_back(wk.get());
   DynamicBatcher batcher(worker_ptrs, bopts, &metrics);
 

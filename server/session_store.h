@@ -1,5 +1,5 @@
 // Sessions: one robot episode each, with its instruction, encoded text context and frame history.
-// Torch-free; the text context is an opaque shared pointer produced by the model worker.
+// Torch-free; the text context is an opaque shared pointer produced by the model backend.
 #pragma once
 
 #include <chrono>
@@ -18,7 +18,7 @@
 #include "server/frame_history.h"
 
 namespace stwam {
-struct TextContext;  // model/policy.h; only the model worker looks inside.
+struct TextContext;  // model/policy.h; only the model backend looks inside.
 }
 
 namespace stwam::server {

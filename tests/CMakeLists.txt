@@ -142,7 +142,7 @@ if(STWAM_BUILD_SERVER AND STWAM_SANITIZE MATCHES "thread")
   list(TRANSFORM STWAM_CONCURRENCY_TEST_SOURCES PREPEND ${CMAKE_CURRENT_SOURCE_DIR}/server/)
   add_executable(stwam_concurrency_tests ${STWAM_CONCURRENCY_TEST_SOURCES}
                  ${PROJECT_SOURCE_DIR}/server/batch_policy.cc ${PROJECT_SOURCE_DIR}/server/dynamic_batcher.cc
-                 ${PROJECT_SOURCE_DIR}/server/frame_history.cc ${PROJECT_SOURCE_DIR}/server/model_worker.cc
+                 ${PROJECT_SOURCE_DIR}/server/frame_history.cc ${PROJECT_SOURCE_DIR}/server/model_backend.cc
                  ${PROJECT_SOURCE_DIR}/server/session_store.cc)
   target_include_directories(stwam_concurrency_tests PRIVATE ${PROJECT_SOURCE_DIR} ${CMAKE_CURRENT_SOURCE_DIR})
   target_link_libraries(stwam_concurrency_tests PRIVATE stwam_config absl::status absl::statusor nlohmann_json::nlohmann_json

@@ -58,7 +58,7 @@ target_precompile_headers(safetensors_fuzz REUSE_FROM stwam_fuzz_model_io)
 stwam_add_fuzzer(checkpoint MAX_LEN 8192 LIBS stwam_fuzz_model_io FLAGS -detect_leaks=0)
 target_precompile_headers(checkpoint_fuzz REUSE_FROM stwam_fuzz_model_io)
 
-# ---- Server: observation decoding, and the whole PolicyServiceImpl over the FakeWorker. ----
+# ---- Server: observation decoding, and the whole PolicyServiceImpl over the FakeBackend. ----
 if(STWAM_BUILD_SERVER)
   stwam_add_fuzzer(observation MAX_LEN 16384 LIBS stwam_server_core stwam_config opencv_core opencv_imgcodecs)
   stwam_add_fuzzer(policy_service MAX_LEN 16384 SEEDS observation LIBS stwam_server_core stwam_config

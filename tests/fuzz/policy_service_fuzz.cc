@@ -1,5 +1,5 @@
 // Fuzzes the request validation of the whole PolicyServiceImpl (server/policy_service.h) with the
-// FakeWorker model (tests/server/fake_worker.h) behind a real DynamicBatcher and SessionStore. Each
+// FakeBackend model (tests/server/fake_backend.h) behind a real DynamicBatcher and SessionStore. Each
 // input (format and camera layouts: observation_config.h) opens a session, pushes every frame but
 // the last as history (PushFrames), sends the last as the query (Act), and closes the session. An
 // empty session_id in the request means "the session just created"; any other id is used as given.
@@ -18,7 +18,7 @@
 #include "fuzz/fuzz_util.h"
 #include "fuzz/observation_config.h"
 #include "server/dynamic_batcher.h"
-#include "server/fake_worker.h"
+#include "server/fake_backend.h"
 #include "server/policy_service.h"
 
 namespace stwam::fuzz {
@@ -26,14 +26,14 @@ namespace {
 
 using server::PolicyServiceImpl;
 
-// One service per camera layout; the FakeWorker does not care about image sizes.
+// One service per camera layout; the FakeBackend does not care about image sizes.
 struct Stack {
-  server::testing::FakeWorker worker;
+  server::testing::FakeBackend backend;
   const ModelConfig config;
   server::SessionStore sessions{MakeStoreOptions(config)};
-  server::TextCache texts{4, [this](const std::string& text) { return worker.EncodeInstruction(text); }};
+  server::TextCache texts{4, [this](const std::string& text) { return backend.EncodeInstruction(text); }};
   server::ObservationDecoder decoder{config};
-  server::DynamicBatcher batcher{{&worker}, MakeBatchingOptions()};
+  server::DynamicBatcher batcher{{&backend}, MakeBatchingOptions()};
   PolicyServiceImpl service{server::ServiceOptions{}, nullptr, nullptr};
 
   explicit Stack(int layout) : config(ObservationLayout(layout)) {
@@ -53,7 +53,7 @@ struct Stack {
   }
 };
 
-// The FakeWorker logs every call it sees, so the stacks are rebuilt now and then to keep a long run's
+// The FakeBackend logs every call it sees, so the stacks are rebuilt now and then to keep a long run's
 // memory flat.
 Stack& GetStack(int layout) {
   static std::unique_ptr<Stack> stacks[2];
@@ -123,7 +123,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     if (req.frames_size() > 0) *act.mutable_observation() = req.frames(req.frames_size() - 1);
     v1::ActionChunk chunk;
     const grpc::Status st = s.service.Act(&ctx, &act, &chunk);
-    // The FakeWorker fails a whole model call for the poison state 666 (INVALID_ARGUMENT too).
+    // The FakeBackend fails a whole model call for the poison state 666 (INVALID_ARGUMENT too).
     fuzz::CheckClientError(st, "Act");
     if (st.ok()) {
       const ModelConfig& c = s.config;

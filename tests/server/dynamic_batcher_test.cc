@@ -4,12 +4,12 @@
 
 #include <future>
 
-#include "server/fake_worker.h"
+#include "server/fake_backend.h"
 
 namespace stwam::server {
 namespace {
 
-using testing::FakeWorker;
+using testing::FakeBackend;
 
 struct Pending {
   std::shared_ptr<std::promise<absl::StatusOr<QueryResult>>> promise =
@@ -17,7 +17,7 @@ struct Pending {
   std::future<absl::StatusOr<QueryResult>> future = promise->get_future();
 };
 
-// A query whose state[0] is `id` (FakeWorker echoes it into the actions and its order log).
+// A query whose state[0] is `id` (FakeBackend echoes it into the actions and its order log).
 std::unique_ptr<QueryRequest> Query(float id, Pending* p, float pixel = 0) {
   auto q = std::make_unique<QueryRequest>();
   q->image.assign(3 * 64 * 96, pixel);
@@ -37,7 +37,7 @@ BatchingOptions Opts(int max_batch, int delay_ms = 2) {
 }
 
 TEST(DynamicBatcher, BatchesQueuedQueriesUpToMaxBatchSize) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(4));
   w.BlockNext();
   Pending first;
@@ -58,7 +58,7 @@ TEST(DynamicBatcher, BatchesQueuedQueriesUpToMaxBatchSize) {
 }
 
 TEST(DynamicBatcher, LoneQueryRunsAfterMaxQueueDelay) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(8, 1));
   Pending p;
   ASSERT_TRUE(b.Enqueue(Query(5, &p)).ok());
@@ -69,7 +69,7 @@ TEST(DynamicBatcher, LoneQueryRunsAfterMaxQueueDelay) {
 }
 
 TEST(DynamicBatcher, EarliestDeadlineFirst) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(1));
   w.BlockNext();
   Pending blocker;
@@ -91,7 +91,7 @@ TEST(DynamicBatcher, EarliestDeadlineFirst) {
 }
 
 TEST(DynamicBatcher, CancelledAndExpiredQueriesNeverReachTheModel) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(4));
   w.BlockNext();
   Pending blocker, cancelled, expired, ok;
@@ -115,7 +115,7 @@ TEST(DynamicBatcher, CancelledAndExpiredQueriesNeverReachTheModel) {
 }
 
 TEST(DynamicBatcher, HistoryFramesAreEncodedBeforeQueries) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(4));
   w.BlockNext();
   Pending blocker, q;
@@ -141,7 +141,7 @@ TEST(DynamicBatcher, HistoryFramesAreEncodedBeforeQueries) {
 }
 
 TEST(DynamicBatcher, CurrentFrameLatentIsKept) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(2));
   Pending p;
   auto q = Query(1, &p, 0.75f);
@@ -155,7 +155,7 @@ TEST(DynamicBatcher, CurrentFrameLatentIsKept) {
 }
 
 TEST(DynamicBatcher, BadQueryDoesNotFailItsBatchMates) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(4));
   w.BlockNext();
   Pending blocker;
@@ -174,7 +174,7 @@ TEST(DynamicBatcher, BadQueryDoesNotFailItsBatchMates) {
 }
 
 TEST(DynamicBatcher, StopRunsQueuedWorkThenRefuses) {
-  FakeWorker w;
+  FakeBackend w;
   DynamicBatcher b({&w}, Opts(2, 1000));  // Long delay: only Stop dispatches the partial batch.
   Pending p;
   ASSERT_TRUE(b.Enqueue(Query(1, &p)).ok());
@@ -186,7 +186,7 @@ TEST(DynamicBatcher, StopRunsQueuedWorkThenRefuses) {
 }
 
 TEST(DynamicBatcher, TwoWorkersShareOneQueue) {
-  FakeWorker w1, w2;
+  FakeBackend w1, w2;
   DynamicBatcher b({&w1, &w2}, Opts(2));
   std::vector<Pending> p(20);
   for (int i = 0; i < 20; ++i) ASSERT_TRUE(b.Enqueue(Query(static_cast<float>(i), &p[i])).ok());

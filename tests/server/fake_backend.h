@@ -1,4 +1,4 @@
-// A ModelWorker double for scheduler and service unit tests: deterministic outputs computed from
+// A ModelBackend double for scheduler and service unit tests: deterministic outputs computed from
 // the inputs, an event log, and a gate that holds the next model call until released.
 #pragma once
 
@@ -7,13 +7,13 @@
 #include <string>
 #include <vector>
 
-#include "server/model_worker.h"
+#include "server/model_backend.h"
 
 namespace stwam::server::testing {
 
-class FakeWorker : public ModelWorker {
+class FakeBackend : public ModelBackend {
  public:
-  FakeWorker() : config_(PresetConfig("tiny")) {}
+  FakeBackend() : config_(PresetConfig("tiny")) {}
 
   const ModelConfig& config() const override { return config_; }
   std::string device() const override { return "fake"; }

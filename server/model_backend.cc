@@ -1,4 +1,4 @@
-#include "server/model_worker.h"
+#include "server/model_backend.h"
 
 #include <algorithm>
 #include <stdexcept>
@@ -7,9 +7,10 @@ namespace stwam::server {
 
 namespace {
 
-class FaultInjectingWorker final : public ModelWorker {
+class FaultInjectingBackend final : public ModelBackend {
  public:
-  FaultInjectingWorker(std::unique_ptr<ModelWorker> inner, int every_n) : inner_(std::move(inner)), every_n_(every_n) {}
+  FaultInjectingBackend(std::unique_ptr<ModelBackend> inner, int every_n)
+      : inner_(std::move(inner)), every_n_(every_n) {}
 
   const ModelConfig& config() const override { return inner_->config(); }
   std::string device() const override { return inner_->device(); }
@@ -30,25 +31,25 @@ class FaultInjectingWorker final : public ModelWorker {
   }
 
  private:
-  std::unique_ptr<ModelWorker> inner_;
+  std::unique_ptr<ModelBackend> inner_;
   const int every_n_;
-  int64_t calls_ = 0;  // Act is called from one worker thread at a time.
+  int64_t calls_ = 0;  // Act is called from one thread at a time.
 };
 
 }  // namespace
 
-std::unique_ptr<ModelWorker> WithInjectedFaults(std::unique_ptr<ModelWorker> inner, int every_n) {
+std::unique_ptr<ModelBackend> WithInjectedFaults(std::unique_ptr<ModelBackend> inner, int every_n) {
   if (every_n <= 0) return inner;
-  return std::make_unique<FaultInjectingWorker>(std::move(inner), every_n);
+  return std::make_unique<FaultInjectingBackend>(std::move(inner), every_n);
 }
 
-absl::Status WarmUp(ModelWorker& worker, int max_batch_size) {
-  const ModelConfig& c = worker.config();
-  auto text = worker.EncodeInstruction("warm up");
+absl::Status WarmUp(ModelBackend& backend, int max_batch_size) {
+  const ModelConfig& c = backend.config();
+  auto text = backend.EncodeInstruction("warm up");
   if (!text.ok()) return text.status();
   const std::vector<float> image(static_cast<size_t>(3) * c.image_height * c.image_width, 0.0f);
   const std::vector<float> state(static_cast<size_t>(c.state_dim), 0.0f);
-  auto latents = worker.EncodeFrames({&image});
+  auto latents = backend.EncodeFrames({&image});
   if (!latents.ok()) return latents.status();
   // Batch 1 without history (first step of an episode), then a full batch with history.
   for (int b : {1, std::max(1, max_batch_size)}) {
@@ -59,7 +60,7 @@ absl::Status WarmUp(ModelWorker& worker, int max_batch_size) {
       q.text = *text;
       q.history.assign(c.history_offsets.size(), b == 1 ? nullptr : (*latents)[0]);
     }
-    auto out = worker.Act(batch);
+    auto out = backend.Act(batch);
     if (!out.ok()) return out.status();
   }
   return absl::OkStatus();

@@ -1,4 +1,4 @@
-#include "server/policy_runner.h"
+#include "server/policy_backend.h"
 
 #include <torch/torch.h>
 
@@ -46,9 +46,9 @@ std::shared_ptr<const Latent> ToLatent(const torch::Tensor& t) {
   return std::make_shared<Latent>(c.data_ptr<float>(), c.data_ptr<float>() + c.numel());
 }
 
-class PolicyWorker final : public ModelWorker {
+class PolicyBackend final : public ModelBackend {
  public:
-  PolicyWorker(std::unique_ptr<Policy> policy, std::string device, std::string dtype)
+  PolicyBackend(std::unique_ptr<Policy> policy, std::string device, std::string dtype)
       : policy_(std::move(policy)), device_(std::move(device)), dtype_(std::move(dtype)) {
     const ModelConfig& c = policy_->config();
     latent_sizes_ = {c.dino.embed_dim, c.DinoGridHeight(), c.DinoGridWidth()};
@@ -177,7 +177,7 @@ class PolicyWorker final : public ModelWorker {
 
 }  // namespace
 
-absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunnerOptions& options) {
+absl::StatusOr<std::unique_ptr<ModelBackend>> CreatePolicyBackend(const PolicyBackendOptions& options) {
   if (options.model_dir.empty() == options.preset.empty()) {
     return absl::InvalidArgumentError("give exactly one of --model_dir and --preset");
   }
@@ -197,8 +197,8 @@ absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunn
     std::unique_ptr<Policy> policy = options.preset.empty()
                                          ? Policy::Load(options.model_dir, po)
                                          : Policy::Random(PresetConfig(options.preset), options.seed, po);
-    return std::unique_ptr<ModelWorker>(
-        std::make_unique<PolicyWorker>(std::move(policy), po.device.str(), DtypeName(po.dtype)));
+    return std::unique_ptr<ModelBackend>(
+        std::make_unique<PolicyBackend>(std::move(policy), po.device.str(), DtypeName(po.dtype)));
   } catch (const std::invalid_argument& e) {
     return absl::InvalidArgumentError(e.what());
   } catch (const std::exception& e) {

@@ -1,6 +1,7 @@
-// The model as the server sees it: plain buffers in and out, no torch types. One implementation
-// wraps stwam::Policy (policy_runner.cc, the only server file that includes LibTorch); unit tests
-// use small doubles.
+// The model as the server sees it: plain buffers in and out, no torch types. A backend owns no
+// thread; the DynamicBatcher calls it from one worker thread per backend. One implementation wraps
+// stwam::Policy (policy_backend.cc, the only server file that includes LibTorch); unit tests use
+// small doubles.
 #pragma once
 
 #include <cstdint>
@@ -43,9 +44,10 @@ struct BatchOutput {
   InferenceTimings timings;
 };
 
-class ModelWorker {
+// One loaded model on one device.
+class ModelBackend {
  public:
-  virtual ~ModelWorker() = default;
+  virtual ~ModelBackend() = default;
 
   virtual const ModelConfig& config() const = 0;
   // E.g. "cpu float32", for logs and PolicyInfo.
@@ -55,21 +57,21 @@ class ModelWorker {
   // Encodes an instruction. Thread-safe; INVALID_ARGUMENT for unusable text, INTERNAL otherwise.
   virtual absl::StatusOr<std::shared_ptr<const TextContext>> EncodeInstruction(const std::string& instruction) = 0;
 
-  // DINO latents of history frames, one per image. Called from one worker thread at a time.
+  // DINO latents of history frames, one per image. Not thread-safe: one EncodeFrames or Act at a time.
   virtual absl::StatusOr<std::vector<std::shared_ptr<const Latent>>> EncodeFrames(
       const std::vector<const std::vector<float>*>& images) = 0;
 
-  // Runs a batch of independent queries. Called from one worker thread at a time.
+  // Runs a batch of independent queries. Not thread-safe: one EncodeFrames or Act at a time.
   virtual absl::StatusOr<BatchOutput> Act(const std::vector<QueryInput>& batch) = 0;
 };
 
 // Runs dummy queries at batch sizes 1 and `max_batch_size` (and a history encode) so the first real
 // request does not pay for lazy initialization. Returns the first error.
-absl::Status WarmUp(ModelWorker& worker, int max_batch_size);
+absl::Status WarmUp(ModelBackend& backend, int max_batch_size);
 
 // Fault injection for tests (--debug_fail_every_n_batches): forwards to `inner`, except that every
 // `every_n`th Act call throws std::runtime_error, as a model that breaks mid-batch would. The
 // batcher must turn that into INTERNAL for that batch only.
-std::unique_ptr<ModelWorker> WithInjectedFaults(std::unique_ptr<ModelWorker> inner, int every_n);
+std::unique_ptr<ModelBackend> WithInjectedFaults(std::unique_ptr<ModelBackend> inner, int every_n);
 
 }  // namespace stwam::server
