@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "model/config.h"
+#include "model/stage_timings.h"
 
 namespace stwam {
 
@@ -40,11 +41,6 @@ struct PolicyQuery {
   // undefined and CAIR is on, the policy runs its vision-language encoder.
   torch::Tensor vlm_hidden;
   torch::Tensor vlm_mask;
-};
-
-// Wall time per stage in milliseconds for one Act call (the whole batch).
-struct StageTimings {
-  double vae = 0, dino = 0, vlm = 0, cair = 0, prefill = 0, denoise = 0, total = 0;
 };
 
 struct PolicyOutput {

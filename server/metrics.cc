@@ -127,11 +127,11 @@ void Metrics::OnQueueDepth(size_t depth) { queue_depth_->Set(static_cast<double>
 void Metrics::OnQueueWait(double seconds) { queue_duration_->Observe(seconds); }
 void Metrics::OnFramesEncoded(int count, double seconds) { history_duration_->Observe(seconds); }
 
-void Metrics::OnBatch(int size, const InferenceTimings& t) {
+void Metrics::OnBatch(int size, const StageTimings& t) {
   batch_size_->Observe(size);
-  const std::pair<const char*, double> stages[] = {
-      {"vae", t.vae_ms},         {"dino", t.dino_ms},       {"vlm", t.vlm_ms},    {"cair", t.cair_ms},
-      {"prefill", t.prefill_ms}, {"denoise", t.denoise_ms}, {"total", t.total_ms}};
+  const std::pair<const char*, double> stages[] = {{"vae", t.vae},    {"dino", t.dino},       {"vlm", t.vlm},
+                                                   {"cair", t.cair},  {"prefill", t.prefill}, {"denoise", t.denoise},
+                                                   {"total", t.total}};
   for (const auto& [stage, ms] : stages) {
     inference_duration_->Add({{"stage", stage}}, DurationBuckets()).Observe(ms / 1e3);
   }

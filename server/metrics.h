@@ -44,7 +44,7 @@ class Metrics final : public SchedulerObserver {
   // SchedulerObserver.
   void OnQueueDepth(size_t depth) override;
   void OnQueueWait(double seconds) override;
-  void OnBatch(int size, const InferenceTimings& timings) override;
+  void OnBatch(int size, const StageTimings& timings) override;
   void OnFramesEncoded(int count, double seconds) override;
 
   // The text exposition of all metrics (what /metrics serves).

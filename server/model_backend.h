@@ -11,6 +11,7 @@
 
 #include "absl/status/statusor.h"
 #include "model/config.h"
+#include "model/stage_timings.h"
 #include "server/frame_history.h"
 
 namespace stwam {
@@ -18,11 +19,6 @@ struct TextContext;
 }
 
 namespace stwam::server {
-
-// Wall time per stage of one model call, in milliseconds.
-struct InferenceTimings {
-  double vae_ms = 0, dino_ms = 0, vlm_ms = 0, cair_ms = 0, prefill_ms = 0, denoise_ms = 0, total_ms = 0;
-};
 
 // One query of a batch. Pointers stay valid for the duration of the call.
 struct QueryInput {
@@ -41,7 +37,7 @@ struct QueryOutput {
 
 struct BatchOutput {
   std::vector<QueryOutput> outputs;  // One per query, in order.
-  InferenceTimings timings;
+  StageTimings timings;              // total: the whole call, including any extra history encode.
 };
 
 // One loaded model on one device.

@@ -143,14 +143,9 @@ class PolicyBackend final : public ModelBackend {
         result.outputs[i].actions.assign(a.data_ptr<float>(), a.data_ptr<float>() + a.numel());
         if (out.current_dino.defined()) result.outputs[i].current = ToLatent(out.current_dino[static_cast<int64_t>(i)]);
       }
-      const StageTimings& t = out.timings;
-      result.timings.vae_ms = t.vae;
-      result.timings.dino_ms = t.dino + extra_dino_ms;
-      result.timings.vlm_ms = t.vlm;
-      result.timings.cair_ms = t.cair;
-      result.timings.prefill_ms = t.prefill;
-      result.timings.denoise_ms = t.denoise;
-      result.timings.total_ms =
+      result.timings = out.timings;
+      result.timings.dino += extra_dino_ms;
+      result.timings.total =
           std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
       return result;
     } catch (const std::exception& e) {

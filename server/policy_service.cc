@@ -28,13 +28,13 @@ void FillTimings(const QueryResult& r, double decode_ms, double server_ms, v1::T
   t->set_queue_ms(r.queue_ms);
   t->set_server_ms(server_ms);
   t->set_decode_ms(decode_ms);
-  t->set_inference_ms(r.timings.total_ms);
-  t->set_vae_ms(r.timings.vae_ms);
-  t->set_dino_ms(r.timings.dino_ms);
-  t->set_vlm_ms(r.timings.vlm_ms);
-  t->set_cair_ms(r.timings.cair_ms);
-  t->set_prefill_ms(r.timings.prefill_ms);
-  t->set_denoise_ms(r.timings.denoise_ms);
+  t->set_inference_ms(r.timings.total);
+  t->set_vae_ms(r.timings.vae);
+  t->set_dino_ms(r.timings.dino);
+  t->set_vlm_ms(r.timings.vlm);
+  t->set_cair_ms(r.timings.cair);
+  t->set_prefill_ms(r.timings.prefill);
+  t->set_denoise_ms(r.timings.denoise);
   t->set_batch_size(r.batch_size);
 }
 

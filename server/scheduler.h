@@ -20,7 +20,7 @@ using Clock = std::chrono::steady_clock;
 
 struct QueryResult {
   std::vector<float> actions;  // [horizon, action_dim].
-  InferenceTimings timings;    // Of the model call this query was part of.
+  StageTimings timings;        // Of the model call this query was part of.
   double queue_ms = 0;         // Enqueue to the start of that model call.
   int batch_size = 0;
   std::vector<int64_t> history_steps;  // Step of the frame read per offset (the query's step = current).
@@ -53,7 +53,7 @@ class SchedulerObserver {
   virtual ~SchedulerObserver() = default;
   virtual void OnQueueDepth(size_t depth) = 0;
   virtual void OnQueueWait(double seconds) = 0;
-  virtual void OnBatch(int size, const InferenceTimings& timings) = 0;
+  virtual void OnBatch(int size, const StageTimings& timings) = 0;
   virtual void OnFramesEncoded(int count, double seconds) = 0;
 };
 

@@ -90,9 +90,9 @@ TEST(Metrics, ExposesTheDocumentedSeries) {
   m.SetModelReady(true);
   m.OnQueueDepth(5);
   m.OnQueueWait(0.002);
-  InferenceTimings t;
-  t.denoise_ms = 30;
-  t.total_ms = 42;
+  StageTimings t;
+  t.denoise = 30;
+  t.total = 42;
   m.OnBatch(4, t);
   const std::string text = m.Serialize();
   for (const char* needle : {

@@ -58,7 +58,7 @@ class FakeBackend : public ModelBackend {
       o.current = std::make_shared<Latent>(Latent{(*q.image)[0]});
       out.outputs.push_back(std::move(o));
     }
-    out.timings.total_ms = 1;
+    out.timings.total = 1;
     return out;
   }
 
