@@ -2,6 +2,7 @@
 
 #include <sys/random.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cstring>
 #include <stdexcept>
@@ -140,6 +141,8 @@ bool Session::IdleSince(Clock::time_point now, Clock::duration timeout) const {
 
 SessionStore::SessionStore(SessionStoreOptions options) : options_(std::move(options)) {}
 
+SessionStore::~SessionStore() { StopReaper(); }
+
 Clock::time_point SessionStore::Now() const { return options_.clock ? options_.clock() : Clock::now(); }
 
 absl::StatusOr<std::shared_ptr<Session>> SessionStore::Create(Instruction instruction, std::string client_name,
@@ -213,6 +216,27 @@ std::vector<std::string> SessionStore::EvictIdle() {
     }
   }
   return evicted;
+}
+
+Clock::duration SessionStore::ReaperPeriod() const {
+  return std::clamp<Clock::duration>(options_.idle_timeout / 4, std::chrono::milliseconds(50), std::chrono::seconds(5));
+}
+
+void SessionStore::StartReaper(std::function<void(const std::vector<std::string>& evicted)> on_sweep) {
+  const Clock::duration period = ReaperPeriod();
+  reaper_ = std::thread([this, period, on_sweep = std::move(on_sweep)] {
+    std::unique_lock<std::mutex> lock(reaper_mu_);
+    while (!reaper_cv_.wait_for(lock, period, [&] { return reaper_stop_; })) on_sweep(EvictIdle());
+  });
+}
+
+void SessionStore::StopReaper() {
+  {
+    std::lock_guard<std::mutex> lock(reaper_mu_);
+    reaper_stop_ = true;
+  }
+  reaper_cv_.notify_all();
+  if (reaper_.joinable()) reaper_.join();
 }
 
 void SessionStore::Forget(const std::string& owner) {

@@ -3,6 +3,7 @@
 #pragma once
 
 #include <chrono>
+#include <condition_variable>
 #include <cstdint>
 #include <functional>
 #include <memory>
@@ -10,6 +11,7 @@
 #include <optional>
 #include <string>
 #include <string_view>
+#include <thread>
 #include <unordered_map>
 #include <vector>
 
@@ -108,6 +110,11 @@ struct SessionStoreOptions {
 class SessionStore {
  public:
   explicit SessionStore(SessionStoreOptions options);
+  // Stops the reaper, if one runs.
+  ~SessionStore();
+
+  SessionStore(const SessionStore&) = delete;
+  SessionStore& operator=(const SessionStore&) = delete;
 
   // A new session with an unguessable id, owned by `owner` (the caller's identity, "" when
   // authentication is off); RESOURCE_EXHAUSTED at the session limit or the owner's limit.
@@ -124,6 +131,15 @@ class SessionStore {
   // Removes sessions idle for longer than the timeout; returns their ids.
   std::vector<std::string> EvictIdle();
 
+  // Starts a thread that calls EvictIdle every ReaperPeriod() and passes each sweep's evicted ids
+  // (often none) to `on_sweep`, until StopReaper or destruction. Call at most once.
+  void StartReaper(std::function<void(const std::vector<std::string>& evicted)> on_sweep);
+  // Stops and joins the reaper thread; a sweep in progress finishes first. Idempotent.
+  void StopReaper();
+  // A quarter of the idle timeout, within [50 ms, 5 s]: an idle session lives at most that much
+  // beyond its timeout.
+  Clock::duration ReaperPeriod() const;
+
   size_t size() const;
   // Open sessions of `owner`.
   size_t CountOwnedBy(std::string_view owner) const;
@@ -138,6 +154,11 @@ class SessionStore {
   mutable std::mutex mu_;
   std::unordered_map<std::string, std::shared_ptr<Session>> sessions_;
   std::unordered_map<std::string, size_t> owned_;  // Open sessions per owner.
+
+  std::mutex reaper_mu_;
+  std::condition_variable reaper_cv_;
+  bool reaper_stop_ = false;
+  std::thread reaper_;
 };
 
 }  // namespace stwam::server

@@ -3,6 +3,8 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <condition_variable>
+#include <mutex>
 #include <set>
 #include <thread>
 
@@ -131,6 +133,52 @@ TEST(SessionStore, IdleEvictionSparesUsedAndBusySessions) {
   clock.now += std::chrono::seconds(20);
   EXPECT_EQ(store.EvictIdle().size(), 2u);
   EXPECT_EQ(store.size(), 0u);
+}
+
+TEST(SessionStore, ReaperPeriodIsAQuarterOfTheIdleTimeoutWithinBounds) {
+  SessionStoreOptions o;
+  o.idle_timeout = std::chrono::seconds(8);
+  EXPECT_EQ(SessionStore(o).ReaperPeriod(), std::chrono::seconds(2));
+  o.idle_timeout = std::chrono::minutes(5);
+  EXPECT_EQ(SessionStore(o).ReaperPeriod(), std::chrono::seconds(5));
+  o.idle_timeout = std::chrono::milliseconds(100);
+  EXPECT_EQ(SessionStore(o).ReaperPeriod(), std::chrono::milliseconds(50));
+  o.idle_timeout = Clock::duration::zero();  // Eviction off: the sweeps still report.
+  EXPECT_EQ(SessionStore(o).ReaperPeriod(), std::chrono::milliseconds(50));
+}
+
+TEST(SessionStore, ReaperEvictsIdleSessionsInTheBackgroundUntilStopped) {
+  std::mutex mu;
+  std::condition_variable cv;
+  int sweeps = 0;
+  std::vector<std::string> evicted;
+  std::atomic<int64_t> now_s{0};
+  SessionStoreOptions o;
+  o.idle_timeout = std::chrono::milliseconds(200);  // A sweep every 50 ms.
+  o.clock = [&] { return Clock::time_point(std::chrono::seconds(now_s.load())); };
+  SessionStore store(o);
+  const std::string id = (*store.Create({"a", nullptr}, ""))->id();
+  store.StartReaper([&](const std::vector<std::string>& ids) {
+    std::lock_guard<std::mutex> lock(mu);
+    ++sweeps;
+    evicted.insert(evicted.end(), ids.begin(), ids.end());
+    cv.notify_all();
+  });
+  std::unique_lock<std::mutex> lock(mu);
+  ASSERT_TRUE(cv.wait_for(lock, std::chrono::seconds(10), [&] { return sweeps >= 2; }));
+  EXPECT_TRUE(evicted.empty());  // Not idle yet on the store's clock.
+  now_s = 1;
+  ASSERT_TRUE(cv.wait_for(lock, std::chrono::seconds(10), [&] { return !evicted.empty(); }));
+  EXPECT_EQ(evicted, std::vector<std::string>{id});
+  lock.unlock();
+  EXPECT_EQ(store.size(), 0u);
+  store.StopReaper();
+  lock.lock();
+  const int stopped_at = sweeps;
+  lock.unlock();
+  std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  lock.lock();
+  EXPECT_EQ(sweeps, stopped_at);
 }
 
 TEST(Session, OneActInFlight) {
