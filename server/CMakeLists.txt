@@ -13,7 +13,8 @@ add_library(stwam_server_core STATIC
   model_backend.cc
   observation.cc
   policy_service.cc
-  session_store.cc)
+  session_store.cc
+  stream_session.cc)
 target_include_directories(stwam_server_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(stwam_server_core
   PUBLIC stwam_config stwam_proto gRPC::grpc++ absl::status absl::statusor prometheus-cpp::core spdlog::spdlog

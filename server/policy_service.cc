@@ -2,11 +2,10 @@
 
 #include <spdlog/spdlog.h>
 
-#include <condition_variable>
-#include <deque>
 #include <future>
-#include <thread>
 #include <utility>
+
+#include "server/stream_session.h"
 
 namespace stwam::server {
 
@@ -38,60 +37,37 @@ void FillTimings(const QueryResult& r, double decode_ms, double server_ms, v1::T
   t->set_batch_size(r.batch_size);
 }
 
+// The PolicyInfo fields that come from the model config.
+void FillPolicyInfo(const ModelConfig& c, v1::PolicyInfo* resp) {
+  resp->set_api_version("stwam.v1");
+  resp->set_model_name(c.name);
+  resp->set_model_version(c.version);
+  resp->set_action_dim(c.action_dim);
+  resp->set_state_dim(c.state_dim);
+  resp->set_action_horizon(c.action_horizon);
+  for (const auto& cam : c.cameras) {
+    auto* ci = resp->add_cameras();
+    ci->set_name(cam.name);
+    ci->set_width(cam.width);
+    ci->set_height(cam.height);
+    ci->set_x(cam.x);
+    ci->set_y(cam.y);
+    ci->set_rotate_180(cam.rotate_180);
+  }
+  resp->set_control_hz(c.control_hz);
+  resp->set_replan_steps(c.replan_steps);
+  for (int o : c.history_offsets) resp->add_history_offsets(o);
+  for (auto e : {v1::RAW_RGB8, v1::JPEG, v1::PNG}) resp->add_encodings(e);
+  resp->set_composite_width(c.image_width);
+  resp->set_composite_height(c.image_height);
+}
+
 }  // namespace
 
 grpc::Status ToGrpcStatus(const absl::Status& status) {
   if (status.ok()) return grpc::Status::OK;
   return grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message()));
 }
-
-// One open StreamSession: the reading handler thread queues responses here; a writer thread
-// sends them, so a slow client never blocks the batcher.
-struct PolicyServiceImpl::StreamState {
-  std::mutex mu;
-  std::condition_variable cv;
-  std::deque<v1::StreamResponse> outbox;
-  int outstanding = 0;  // Acts queued but not answered yet.
-  bool reading_done = false;
-  bool draining = false;
-  Metrics* metrics = nullptr;  // Counts the queued answers (stwam_stream_queued_responses); may be null.
-
-  // The outbox changes only through these, so the gauge always matches it. *Locked: `mu` is held.
-  void QueueLocked(v1::StreamResponse r) {
-    outbox.push_back(std::move(r));
-    if (metrics) metrics->AddStreamQueued(1);
-  }
-  v1::StreamResponse PopLocked() {
-    v1::StreamResponse r = std::move(outbox.front());
-    outbox.pop_front();
-    if (metrics) metrics->AddStreamQueued(-1);
-    return r;
-  }
-  void DropAllLocked() {
-    if (metrics) metrics->AddStreamQueued(-static_cast<int>(outbox.size()));
-    outbox.clear();
-  }
-
-  void Push(v1::StreamResponse r) {
-    {
-      std::lock_guard<std::mutex> lock(mu);
-      QueueLocked(std::move(r));
-    }
-    cv.notify_all();
-  }
-
-  // Blocks the reading handler while `limit` responses wait for a client that does not read them:
-  // a slow consumer then holds a bounded backlog, and HTTP/2 flow control stops its sends. False
-  // once the call is cancelled.
-  bool WaitForRoom(size_t limit, grpc::ServerContext* ctx) {
-    std::unique_lock<std::mutex> lock(mu);
-    while (outbox.size() >= limit) {
-      if (ctx->IsCancelled()) return false;
-      cv.wait_for(lock, std::chrono::milliseconds(50));
-    }
-    return true;
-  }
-};
 
 PolicyServiceImpl::PolicyServiceImpl(ServiceOptions options, Metrics* metrics, const TokenAuthenticator* auth)
     : options_(std::move(options)), metrics_(metrics), auth_(auth), seed_rng_(std::random_device{}()) {}
@@ -106,13 +82,7 @@ void PolicyServiceImpl::Activate(ServiceBackend backend) {
 void PolicyServiceImpl::BeginDrain() {
   phase_.store(Phase::kDraining, std::memory_order_release);
   std::lock_guard<std::mutex> lock(streams_mu_);
-  for (StreamState* s : streams_) {
-    {
-      std::lock_guard<std::mutex> slock(s->mu);
-      s->draining = true;
-    }
-    s->cv.notify_all();
-  }
+  for (StreamOutbox* s : streams_) s->BeginDrain();
 }
 
 absl::StatusOr<std::string> PolicyServiceImpl::Admit(grpc::ServerContext* ctx) const {
@@ -173,115 +143,84 @@ absl::StatusOr<Instruction> PolicyServiceImpl::MakeInstruction(const std::string
   return Instruction{text, *ctx};
 }
 
+grpc::Status PolicyServiceImpl::Serve(const char* rpc, grpc::ServerContext* ctx, const Handler& handler) {
+  const auto start = Clock::now();
+  absl::StatusOr<std::string> identity = Admit(ctx);
+  const absl::Status st = identity.ok() ? handler(*identity, start) : identity.status();
+  Record(rpc, st, start);
+  return ToGrpcStatus(st);
+}
+
 grpc::Status PolicyServiceImpl::GetPolicyInfo(grpc::ServerContext* ctx, const v1::GetPolicyInfoRequest*,
                                               v1::PolicyInfo* resp) {
-  const auto start = Clock::now();
-  absl::Status st = Admit(ctx).status();
-  if (st.ok()) {
-    const ModelConfig& c = *backend_.config;
-    resp->set_api_version("stwam.v1");
-    resp->set_model_name(c.name);
-    resp->set_model_version(c.version);
-    resp->set_action_dim(c.action_dim);
-    resp->set_state_dim(c.state_dim);
-    resp->set_action_horizon(c.action_horizon);
-    for (const auto& cam : c.cameras) {
-      auto* ci = resp->add_cameras();
-      ci->set_name(cam.name);
-      ci->set_width(cam.width);
-      ci->set_height(cam.height);
-      ci->set_x(cam.x);
-      ci->set_y(cam.y);
-      ci->set_rotate_180(cam.rotate_180);
-    }
-    resp->set_control_hz(c.control_hz);
-    resp->set_replan_steps(c.replan_steps);
-    for (int o : c.history_offsets) resp->add_history_offsets(o);
-    for (auto e : {v1::RAW_RGB8, v1::JPEG, v1::PNG}) resp->add_encodings(e);
-    resp->set_composite_width(c.image_width);
-    resp->set_composite_height(c.image_height);
+  return Serve("GetPolicyInfo", ctx, [&](const std::string&, Clock::time_point) {
+    FillPolicyInfo(*backend_.config, resp);
     resp->set_max_batch_size(options_.max_batch_size);
     resp->set_max_message_bytes(options_.max_message_bytes);
     resp->set_device(options_.device);
     resp->set_dtype(options_.dtype);
     resp->set_max_sessions(static_cast<int32_t>(backend_.sessions->options().max_sessions));
     resp->set_session_idle_timeout_s(std::chrono::duration<double>(backend_.sessions->options().idle_timeout).count());
-  }
-  Record("GetPolicyInfo", st, start);
-  return ToGrpcStatus(st);
+    return absl::OkStatus();
+  });
 }
 
 grpc::Status PolicyServiceImpl::CreateSession(grpc::ServerContext* ctx, const v1::CreateSessionRequest* req,
                                               v1::CreateSessionResponse* resp) {
-  const auto start = Clock::now();
-  auto identity = Admit(ctx);
-  absl::Status st = identity.status();
-  if (st.ok() && req->client_name().size() > 256) {
-    st = absl::InvalidArgumentError("client_name has " + std::to_string(req->client_name().size()) +
-                                    " bytes, the limit is 256");
+  return Serve("CreateSession", ctx, [&](const std::string& identity, Clock::time_point) {
+    absl::Status st = DoCreateSession(*req, identity, resp);
+    UpdateSessionGauge();
+    return st;
+  });
+}
+
+absl::Status PolicyServiceImpl::DoCreateSession(const v1::CreateSessionRequest& req, const std::string& identity,
+                                                v1::CreateSessionResponse* resp) {
+  if (req.client_name().size() > options_.max_client_name_bytes) {
+    return absl::InvalidArgumentError("client_name has " + std::to_string(req.client_name().size()) +
+                                      " bytes, the limit is " + std::to_string(options_.max_client_name_bytes));
   }
   // Refuse at the limit before paying for the text encoder; Create checks again atomically.
-  if (st.ok() && backend_.sessions->size() >= backend_.sessions->options().max_sessions) {
-    st = absl::ResourceExhaustedError("session limit of " + std::to_string(backend_.sessions->options().max_sessions) +
-                                      " reached (--max_sessions); close idle sessions first");
+  const SessionStoreOptions& limits = backend_.sessions->options();
+  if (backend_.sessions->size() >= limits.max_sessions) {
+    return absl::ResourceExhaustedError("session limit of " + std::to_string(limits.max_sessions) +
+                                        " reached (--max_sessions); close idle sessions first");
   }
-  if (st.ok()) {
-    auto instruction = MakeInstruction(req->instruction());
-    if (!instruction.ok()) {
-      st = instruction.status();
-    } else {
-      auto session = backend_.sessions->Create(std::move(*instruction), req->client_name(), *identity);
-      if (!session.ok()) {
-        st = session.status();
-      } else {
-        resp->set_session_id((*session)->id());
-        resp->set_idle_timeout_s(std::chrono::duration<double>(backend_.sessions->options().idle_timeout).count());
-        spdlog::info("session {} created for client '{}'{} ({} open)", ShortId((*session)->id()), req->client_name(),
-                     identity->empty() ? "" : " of identity '" + *identity + "'", backend_.sessions->size());
-      }
-    }
-  }
-  UpdateSessionGauge();
-  Record("CreateSession", st, start);
-  return ToGrpcStatus(st);
+  auto instruction = MakeInstruction(req.instruction());
+  if (!instruction.ok()) return instruction.status();
+  auto session = backend_.sessions->Create(std::move(*instruction), req.client_name(), identity);
+  if (!session.ok()) return session.status();
+  resp->set_session_id((*session)->id());
+  resp->set_idle_timeout_s(std::chrono::duration<double>(limits.idle_timeout).count());
+  spdlog::info("session {} created for client '{}'{} ({} open)", ShortId((*session)->id()), req.client_name(),
+               identity.empty() ? "" : " of identity '" + identity + "'", backend_.sessions->size());
+  return absl::OkStatus();
 }
 
 grpc::Status PolicyServiceImpl::ResetSession(grpc::ServerContext* ctx, const v1::ResetSessionRequest* req,
                                              v1::ResetSessionResponse* resp) {
-  const auto start = Clock::now();
-  auto identity = Admit(ctx);
-  absl::Status st = identity.status();
-  if (st.ok()) {
-    auto session = backend_.sessions->Get(req->session_id(), *identity);
-    if (!session.ok()) {
-      st = session.status();
-    } else {
-      std::optional<Instruction> instruction;
-      if (req->has_instruction()) {
-        auto made = MakeInstruction(req->instruction());
-        if (!made.ok()) {
-          st = made.status();
-        } else {
-          instruction = std::move(*made);
-        }
-      }
-      if (st.ok()) resp->set_episode((*session)->Reset(std::move(instruction)));
+  return Serve("ResetSession", ctx, [&](const std::string& identity, Clock::time_point) -> absl::Status {
+    auto session = backend_.sessions->Get(req->session_id(), identity);
+    if (!session.ok()) return session.status();
+    std::optional<Instruction> instruction;
+    if (req->has_instruction()) {
+      auto made = MakeInstruction(req->instruction());
+      if (!made.ok()) return made.status();
+      instruction = std::move(*made);
     }
-  }
-  Record("ResetSession", st, start);
-  return ToGrpcStatus(st);
+    resp->set_episode((*session)->Reset(std::move(instruction)));
+    return absl::OkStatus();
+  });
 }
 
 grpc::Status PolicyServiceImpl::CloseSession(grpc::ServerContext* ctx, const v1::CloseSessionRequest* req,
                                              v1::CloseSessionResponse*) {
-  const auto start = Clock::now();
-  auto identity = Admit(ctx);
-  absl::Status st = identity.status();
-  if (st.ok()) st = backend_.sessions->Close(req->session_id(), *identity);
-  if (st.ok()) spdlog::info("session {} closed ({} open)", ShortId(req->session_id()), backend_.sessions->size());
-  UpdateSessionGauge();
-  Record("CloseSession", st, start);
-  return ToGrpcStatus(st);
+  return Serve("CloseSession", ctx, [&](const std::string& identity, Clock::time_point) {
+    absl::Status st = backend_.sessions->Close(req->session_id(), identity);
+    if (st.ok()) spdlog::info("session {} closed ({} open)", ShortId(req->session_id()), backend_.sessions->size());
+    UpdateSessionGauge();
+    return st;
+  });
 }
 
 absl::Status PolicyServiceImpl::DoPushFrames(const v1::PushFramesRequest& req, const std::string& session_id,
@@ -318,12 +257,9 @@ absl::Status PolicyServiceImpl::DoPushFrames(const v1::PushFramesRequest& req, c
 
 grpc::Status PolicyServiceImpl::PushFrames(grpc::ServerContext* ctx, const v1::PushFramesRequest* req,
                                            v1::PushFramesResponse* resp) {
-  const auto start = Clock::now();
-  auto identity = Admit(ctx);
-  absl::Status st = identity.status();
-  if (st.ok()) st = DoPushFrames(*req, req->session_id(), *identity, resp);
-  Record("PushFrames", st, start);
-  return ToGrpcStatus(st);
+  return Serve("PushFrames", ctx, [&](const std::string& identity, Clock::time_point) {
+    return DoPushFrames(*req, req->session_id(), identity, resp);
+  });
 }
 
 absl::Status PolicyServiceImpl::StartAct(grpc::ServerContext* ctx, const v1::ActRequest& req,
@@ -386,146 +322,19 @@ absl::Status PolicyServiceImpl::StartAct(grpc::ServerContext* ctx, const v1::Act
 }
 
 grpc::Status PolicyServiceImpl::Act(grpc::ServerContext* ctx, const v1::ActRequest* req, v1::ActionChunk* resp) {
-  const auto start = Clock::now();
-  auto identity = Admit(ctx);
-  absl::Status st = identity.status();
-  if (st.ok()) {
-    // Owned by the callback so the worker thread never touches a dead promise.
+  return Serve("Act", ctx, [&](const std::string& identity, Clock::time_point start) {
+    // Owned by the callback so the batcher's thread never touches a dead promise.
     auto promise = std::make_shared<std::promise<absl::StatusOr<v1::ActionChunk>>>();
     auto future = promise->get_future();
-    st = StartAct(ctx, *req, req->session_id(), *identity, start,
-                  [promise](absl::StatusOr<v1::ActionChunk> r) { promise->set_value(std::move(r)); });
-    if (st.ok()) {
-      absl::StatusOr<v1::ActionChunk> chunk = future.get();
-      if (chunk.ok()) {
-        chunk->mutable_timings()->set_server_ms(MsSince(start));
-        *resp = std::move(*chunk);
-      } else {
-        st = chunk.status();
-      }
-    }
-  }
-  Record("Act", st, start);
-  return ToGrpcStatus(st);
-}
-
-grpc::Status PolicyServiceImpl::StreamSession(grpc::ServerContext* ctx,
-                                              grpc::ServerReaderWriter<v1::StreamResponse, v1::StreamRequest>* stream) {
-  const auto stream_start = Clock::now();
-  auto admitted = Admit(ctx);
-  if (!admitted.ok()) {
-    Record("StreamSession", admitted.status(), stream_start);
-    return ToGrpcStatus(admitted.status());
-  }
-  const std::string identity = std::move(*admitted);
-  StreamState state;
-  state.metrics = metrics_;
-  {
-    std::lock_guard<std::mutex> lock(streams_mu_);
-    state.draining = phase_.load() == Phase::kDraining;
-    streams_.insert(&state);
-  }
-  // Writer: sends queued responses; ends when reading is over (or the server drains) and every
-  // accepted query has been answered. While draining it cancels the call to unblock the reader.
-  std::thread writer([&] {
-    std::unique_lock<std::mutex> lock(state.mu);
-    for (;;) {
-      state.cv.wait(lock, [&] {
-        return !state.outbox.empty() || ((state.reading_done || state.draining) && state.outstanding == 0);
-      });
-      if (!state.outbox.empty()) {
-        v1::StreamResponse r = state.PopLocked();
-        lock.unlock();
-        state.cv.notify_all();  // Room for the reader (WaitForRoom).
-        stream->Write(r);
-        lock.lock();
-        continue;
-      }
-      if (state.draining && !state.reading_done) ctx->TryCancel();
-      return;
-    }
+    absl::Status st = StartAct(ctx, *req, req->session_id(), identity, start,
+                               [promise](absl::StatusOr<v1::ActionChunk> r) { promise->set_value(std::move(r)); });
+    if (!st.ok()) return st;
+    absl::StatusOr<v1::ActionChunk> chunk = future.get();
+    if (!chunk.ok()) return chunk.status();
+    chunk->mutable_timings()->set_server_ms(MsSince(start));
+    *resp = std::move(*chunk);
+    return absl::OkStatus();
   });
-
-  v1::StreamRequest req;
-  while (state.WaitForRoom(options_.max_stream_backlog, ctx) && stream->Read(&req)) {
-    const auto start = Clock::now();
-    const uint64_t id = req.request_id();
-    auto error_response = [id](const absl::Status& st) {
-      v1::StreamResponse r;
-      r.set_request_id(id);
-      r.mutable_error()->set_code(static_cast<int32_t>(st.code()));
-      r.mutable_error()->set_message(std::string(st.message()));
-      return r;
-    };
-    absl::Status st =
-        phase_.load() == Phase::kDraining ? absl::UnavailableError("the server is shutting down") : absl::OkStatus();
-    if (req.kind_case() == v1::StreamRequest::kFrames) {
-      const std::string& sid = req.frames().session_id().empty() ? req.session_id() : req.frames().session_id();
-      v1::StreamResponse r;
-      r.set_request_id(id);
-      if (st.ok()) st = DoPushFrames(req.frames(), sid, identity, r.mutable_frames());
-      state.Push(st.ok() ? std::move(r) : error_response(st));
-      Record("StreamSession/PushFrames", st, start);
-    } else if (req.kind_case() == v1::StreamRequest::kAct) {
-      const std::string& sid = req.act().session_id().empty() ? req.session_id() : req.act().session_id();
-      if (st.ok()) {
-        {
-          std::lock_guard<std::mutex> lock(state.mu);
-          ++state.outstanding;
-        }
-        st = StartAct(ctx, req.act(), sid, identity, start,
-                      [this, &state, id, start](absl::StatusOr<v1::ActionChunk> chunk) {
-                        v1::StreamResponse r;
-                        r.set_request_id(id);
-                        absl::Status result = chunk.status();
-                        if (chunk.ok()) {
-                          *r.mutable_chunk() = std::move(*chunk);
-                        } else {
-                          r.mutable_error()->set_code(static_cast<int32_t>(result.code()));
-                          r.mutable_error()->set_message(std::string(result.message()));
-                        }
-                        Record("StreamSession/Act", result, start);
-                        // Notified under the lock: once `outstanding` reaches 0 the handler may return
-                        // and destroy `state`, which it can only do after this unlock.
-                        std::lock_guard<std::mutex> lock(state.mu);
-                        state.QueueLocked(std::move(r));
-                        --state.outstanding;
-                        state.cv.notify_all();
-                      });
-        if (!st.ok()) {
-          std::lock_guard<std::mutex> lock(state.mu);
-          --state.outstanding;
-        }
-      }
-      if (!st.ok()) {
-        state.Push(error_response(st));
-        Record("StreamSession/Act", st, start);
-      }
-    } else {
-      st = absl::InvalidArgumentError("stream request " + std::to_string(id) + " has neither frames nor act");
-      state.Push(error_response(st));
-    }
-  }
-  {
-    std::lock_guard<std::mutex> lock(state.mu);
-    state.reading_done = true;
-  }
-  state.cv.notify_all();
-  writer.join();
-  {
-    // A query accepted just as the drain began may outlive the writer; its callback uses `state`.
-    std::unique_lock<std::mutex> lock(state.mu);
-    state.cv.wait(lock, [&] { return state.outstanding == 0; });
-    // Answers of such late queries are never written; they leave the queued-responses gauge here.
-    state.DropAllLocked();
-  }
-  {
-    std::lock_guard<std::mutex> lock(streams_mu_);
-    streams_.erase(&state);
-  }
-  absl::Status end = ctx->IsCancelled() ? absl::CancelledError("stream cancelled") : absl::OkStatus();
-  Record("StreamSession", end, stream_start);
-  return ToGrpcStatus(end);
 }
 
 }  // namespace stwam::server
