@@ -122,11 +122,11 @@ class SignalWaiter {
   int signal_ = 0;
 };
 
-int Run() {
-  // Never destroyed: its thread may still sit in sigwait() while the process exits. The static
-  // pointer keeps it reachable, so LeakSanitizer does not report it once that thread has ended.
-  static SignalWaiter* const signal_waiter = new SignalWaiter();
-  SignalWaiter& signals = *signal_waiter;
+// The steps of Run. Each logs why it fails; a non-zero result is then the process's exit code.
+
+// Sets up logging and picks the model: the bundled default when neither --model_dir nor --preset is
+// given ($STWAM_MODEL_DIR, else the checkout's models/default).
+int ConfigureLoggingAndModel() {
   if (absl::Status st = ConfigureLogging(absl::GetFlag(FLAGS_log_format), absl::GetFlag(FLAGS_log_level)); !st.ok()) {
     std::fprintf(stderr, "stwam-server: %s\n", std::string(st.message()).c_str());
     return 2;
@@ -136,7 +136,6 @@ int Run() {
     return 2;
   }
   if (absl::GetFlag(FLAGS_model_dir).empty() && absl::GetFlag(FLAGS_preset).empty()) {
-    // Neither given: the bundled default model ($STWAM_MODEL_DIR, else the checkout's models/default).
     const char* env = std::getenv("STWAM_MODEL_DIR");
     const std::string fallback = env && *env ? env : STWAM_DEFAULT_MODEL_DIR;
     if (!std::filesystem::exists(std::filesystem::path(fallback) / "config.json")) {
@@ -146,10 +145,13 @@ int Run() {
     spdlog::info("serving the default model {}", fallback);
     absl::SetFlag(&FLAGS_model_dir, fallback);
   }
-  const int max_batch = absl::GetFlag(FLAGS_max_batch_size);
-  const int max_message_mb = absl::GetFlag(FLAGS_max_message_mb);
-  if (max_batch < 1 || max_message_mb < 1 || absl::GetFlag(FLAGS_max_sessions) < 1 ||
-      absl::GetFlag(FLAGS_max_frames_per_push) < 1 || absl::GetFlag(FLAGS_max_threads) < 4) {
+  return 0;
+}
+
+int CheckLimits() {
+  if (absl::GetFlag(FLAGS_max_batch_size) < 1 || absl::GetFlag(FLAGS_max_message_mb) < 1 ||
+      absl::GetFlag(FLAGS_max_sessions) < 1 || absl::GetFlag(FLAGS_max_frames_per_push) < 1 ||
+      absl::GetFlag(FLAGS_max_threads) < 4) {
     spdlog::error(
         "--max_batch_size, --max_message_mb, --max_sessions and --max_frames_per_push must be >= 1, "
         "--max_threads >= 4");
@@ -159,67 +161,88 @@ int Run() {
     spdlog::error("--max_sessions_per_identity and --debug_fail_every_n_batches must be >= 0");
     return 2;
   }
-  signals.Start();
+  return 0;
+}
 
-  TokenAuthenticator auth;
-  if (const std::string path = absl::GetFlag(FLAGS_auth_token_file); !path.empty()) {
-    auto a = TokenAuthenticator::FromFile(path);
-    if (!a.ok()) {
-      spdlog::error("{}", std::string(a.status().message()));
-      return 2;
-    }
-    auth = std::move(*a);
-    spdlog::info("bearer-token authentication on: {} identit{}", auth.size(), auth.size() == 1 ? "y" : "ies");
-    for (const std::string& weak : auth.WeakIdentities(16)) {
-      spdlog::warn("the token of identity '{}' is shorter than 16 characters; use a long random token", weak);
-    }
+// Reads --auth_token_file into `auth`; without one, authentication stays off.
+int LoadTokens(TokenAuthenticator* auth) {
+  const std::string path = absl::GetFlag(FLAGS_auth_token_file);
+  if (path.empty()) return 0;
+  auto a = TokenAuthenticator::FromFile(path);
+  if (!a.ok()) {
+    spdlog::error("{}", std::string(a.status().message()));
+    return 2;
   }
-
-  Metrics metrics;
-  std::unique_ptr<MetricsHttpServer> metrics_http;
-  int metrics_port = 0;
-  if (const std::string addr = absl::GetFlag(FLAGS_metrics_listen); !addr.empty()) {
-    auto http = MetricsHttpServer::Start(addr, &metrics);
-    if (!http.ok()) {
-      spdlog::error("cannot serve metrics: {}", std::string(http.status().message()));
-      return http.status().code() == absl::StatusCode::kInvalidArgument ? 2 : 1;
-    }
-    metrics_http = std::move(*http);
-    metrics_port = metrics_http->port();
+  *auth = std::move(*a);
+  spdlog::info("bearer-token authentication on: {} identit{}", auth->size(), auth->size() == 1 ? "y" : "ies");
+  for (const std::string& weak : auth->WeakIdentities(16)) {
+    spdlog::warn("the token of identity '{}' is shorter than 16 characters; use a long random token", weak);
   }
+  return 0;
+}
 
-  ServiceOptions sopts;
-  sopts.device = absl::GetFlag(FLAGS_device);
-  sopts.dtype = absl::GetFlag(FLAGS_dtype);
-  sopts.max_batch_size = max_batch;
-  sopts.max_message_bytes = static_cast<int64_t>(max_message_mb) << 20;
-  sopts.max_frames_per_push = absl::GetFlag(FLAGS_max_frames_per_push);
-  PolicyServiceImpl service(sopts, &metrics, &auth);
+// Serves `metrics` on --metrics_listen into `http`; an empty address leaves `http` null.
+int StartMetrics(Metrics* metrics, std::unique_ptr<MetricsHttpServer>* http) {
+  const std::string addr = absl::GetFlag(FLAGS_metrics_listen);
+  if (addr.empty()) return 0;
+  auto started = MetricsHttpServer::Start(addr, metrics);
+  if (!started.ok()) {
+    spdlog::error("cannot serve metrics: {}", std::string(started.status().message()));
+    return started.status().code() == absl::StatusCode::kInvalidArgument ? 2 : 1;
+  }
+  *http = std::move(*started);
+  return 0;
+}
 
-  std::shared_ptr<grpc::ServerCredentials> creds;
+ServiceOptions ServiceOptionsFromFlags() {
+  ServiceOptions o;
+  o.device = absl::GetFlag(FLAGS_device);
+  o.dtype = absl::GetFlag(FLAGS_dtype);
+  o.max_batch_size = absl::GetFlag(FLAGS_max_batch_size);
+  o.max_message_bytes = static_cast<int64_t>(absl::GetFlag(FLAGS_max_message_mb)) << 20;
+  o.max_frames_per_push = absl::GetFlag(FLAGS_max_frames_per_push);
+  return o;
+}
+
+// TLS credentials from --tls_cert and --tls_key (client certificates required with --tls_client_ca),
+// else plaintext.
+int MakeCredentials(std::shared_ptr<grpc::ServerCredentials>* creds) {
   const std::string cert_path = absl::GetFlag(FLAGS_tls_cert), key_path = absl::GetFlag(FLAGS_tls_key),
                     ca_path = absl::GetFlag(FLAGS_tls_client_ca);
-  if (!cert_path.empty() || !key_path.empty() || !ca_path.empty()) {
-    grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
-    if (cert_path.empty() || key_path.empty() || !ReadFile(cert_path, &pair.cert_chain) ||
-        !ReadFile(key_path, &pair.private_key)) {
-      spdlog::error("TLS needs readable --tls_cert and --tls_key files");
+  if (cert_path.empty() && key_path.empty() && ca_path.empty()) {
+    *creds = grpc::InsecureServerCredentials();
+    return 0;
+  }
+  grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
+  if (cert_path.empty() || key_path.empty() || !ReadFile(cert_path, &pair.cert_chain) ||
+      !ReadFile(key_path, &pair.private_key)) {
+    spdlog::error("TLS needs readable --tls_cert and --tls_key files");
+    return 2;
+  }
+  grpc::SslServerCredentialsOptions tls(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
+  if (!ca_path.empty()) {
+    if (!ReadFile(ca_path, &tls.pem_root_certs)) {
+      spdlog::error("cannot read --tls_client_ca {}", ca_path);
       return 2;
     }
-    grpc::SslServerCredentialsOptions tls(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
-    if (!ca_path.empty()) {
-      if (!ReadFile(ca_path, &tls.pem_root_certs)) {
-        spdlog::error("cannot read --tls_client_ca {}", ca_path);
-        return 2;
-      }
-      tls.client_certificate_request = GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY;
-    }
-    tls.pem_key_cert_pairs.push_back(pair);
-    creds = grpc::SslServerCredentials(tls);
-  } else {
-    creds = grpc::InsecureServerCredentials();
+    tls.client_certificate_request = GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY;
   }
+  tls.pem_key_cert_pairs.push_back(pair);
+  *creds = grpc::SslServerCredentials(tls);
+  return 0;
+}
 
+// grpc.health.v1 for the whole server and for the policy service.
+void SetServing(grpc::Server& server, bool serving) {
+  grpc::HealthCheckServiceInterface* health = server.GetHealthCheckService();
+  health->SetServingStatus(serving);
+  health->SetServingStatus(kServiceName, serving);
+}
+
+// Starts the gRPC server on --listen (health NOT_SERVING) into `server`, then writes --port_file.
+int StartGrpc(PolicyServiceImpl* service, const std::shared_ptr<grpc::ServerCredentials>& creds, int metrics_port,
+              std::unique_ptr<grpc::Server>* server) {
+  const int max_message_mb = absl::GetFlag(FLAGS_max_message_mb);
   grpc::EnableDefaultHealthCheckService(true);
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
@@ -231,131 +254,169 @@ int Run() {
   grpc::ResourceQuota quota("stwam-server");
   quota.SetMaxThreads(absl::GetFlag(FLAGS_max_threads));
   builder.SetResourceQuota(quota);
-  builder.RegisterService(&service);
-  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
-  if (!server || port == 0) {
+  builder.RegisterService(service);
+  *server = builder.BuildAndStart();
+  if (!*server || port == 0) {
     spdlog::error("cannot listen on {}", absl::GetFlag(FLAGS_listen));
     return 1;
   }
-  grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
-  health->SetServingStatus(false);
-  health->SetServingStatus(kServiceName, false);
+  SetServing(**server, false);
   spdlog::info("listening on {} (port {}, {}{}), metrics port {}", absl::GetFlag(FLAGS_listen), port,
-               cert_path.empty() ? "plaintext" : "TLS", ca_path.empty() ? "" : " + client certificates", metrics_port);
+               absl::GetFlag(FLAGS_tls_cert).empty() ? "plaintext" : "TLS",
+               absl::GetFlag(FLAGS_tls_client_ca).empty() ? "" : " + client certificates", metrics_port);
   if (const std::string pf = absl::GetFlag(FLAGS_port_file); !pf.empty()) {
     const std::string tmp = pf + ".tmp";
     std::ofstream(tmp) << "{\"grpc_port\":" << port << ",\"metrics_port\":" << metrics_port << "}\n";
     std::rename(tmp.c_str(), pf.c_str());  // Readers never see a half-written file.
   }
+  return 0;
+}
 
-  // Load and warm up while health says NOT_SERVING.
+// One backend per --device entry (`--device=cuda:0,cuda:1` loads the policy once per device; the
+// batcher feeds them from one queue), each warmed up before it is added.
+int LoadBackends(std::vector<std::unique_ptr<ModelBackend>>* backends) {
   if (const double d = absl::GetFlag(FLAGS_debug_delay_model_load_s); d > 0) {
     std::this_thread::sleep_for(std::chrono::duration<double>(d));
   }
   const auto load_start = std::chrono::steady_clock::now();
   spdlog::info("CPU threads: {}", ConfigureServingThreads(absl::GetFlag(FLAGS_num_threads)));
-  PolicyBackendOptions ropts;
-  ropts.model_dir = absl::GetFlag(FLAGS_model_dir);
-  ropts.preset = absl::GetFlag(FLAGS_preset);
-  ropts.seed = absl::GetFlag(FLAGS_seed);
-  ropts.device = sopts.device;
-  ropts.dtype = sopts.dtype;
-  // One model worker per device: `--device=cuda:0,cuda:1` loads the policy once per device and
-  // the batcher feeds them from one queue.
-  std::vector<std::unique_ptr<ModelBackend>> workers;
-  const std::vector<std::string> devices = absl::StrSplit(sopts.device, ',', absl::SkipWhitespace());
+  PolicyBackendOptions options;
+  options.model_dir = absl::GetFlag(FLAGS_model_dir);
+  options.preset = absl::GetFlag(FLAGS_preset);
+  options.seed = absl::GetFlag(FLAGS_seed);
+  options.dtype = absl::GetFlag(FLAGS_dtype);
+  const std::vector<std::string> devices = absl::StrSplit(absl::GetFlag(FLAGS_device), ',', absl::SkipWhitespace());
   for (const std::string& device : devices) {
-    ropts.device = device;
-    auto worker_or = CreatePolicyBackend(ropts);
-    if (!worker_or.ok()) {
-      spdlog::error("{}", std::string(worker_or.status().message()));
-      server->Shutdown();
+    options.device = device;
+    auto backend = CreatePolicyBackend(options);
+    if (!backend.ok()) {
+      spdlog::error("{}", std::string(backend.status().message()));
       return 1;
     }
-    if (absl::Status st = WarmUp(**worker_or, max_batch); !st.ok()) {
+    if (absl::Status st = WarmUp(**backend, absl::GetFlag(FLAGS_max_batch_size)); !st.ok()) {
       spdlog::error("warm-up on {} failed: {}", device, std::string(st.message()));
-      server->Shutdown();
       return 1;
     }
     // After the warm-up, so injected faults only hit real requests.
-    workers.push_back(WithInjectedFaults(std::move(*worker_or), absl::GetFlag(FLAGS_debug_fail_every_n_batches)));
+    backends->push_back(WithInjectedFaults(std::move(*backend), absl::GetFlag(FLAGS_debug_fail_every_n_batches)));
   }
-  if (workers.empty()) {
+  if (backends->empty()) {
     spdlog::error("--device lists no device");
-    server->Shutdown();
     return 1;
   }
-  const ModelConfig& config = workers[0]->config();
-  for (const auto& w : workers) {
-    spdlog::info("model '{}' ({}) on {} {} ready", config.name, config.preset, w->device(), w->dtype());
+  const ModelConfig& config = (*backends)[0]->config();
+  for (const auto& b : *backends) {
+    spdlog::info("model '{}' ({}) on {} {} ready", config.name, config.preset, b->device(), b->dtype());
   }
-  spdlog::info("{} model worker(s) ready in {:.1f} s", workers.size(),
+  spdlog::info("{} model backend(s) ready in {:.1f} s", backends->size(),
                std::chrono::duration<double>(std::chrono::steady_clock::now() - load_start).count());
+  return 0;
+}
 
-  SessionStoreOptions store_opts;
-  store_opts.max_sessions = static_cast<size_t>(absl::GetFlag(FLAGS_max_sessions));
-  store_opts.max_sessions_per_identity = static_cast<size_t>(absl::GetFlag(FLAGS_max_sessions_per_identity));
-  store_opts.idle_timeout = std::chrono::duration_cast<Clock::duration>(
+SessionStoreOptions StoreOptionsFromFlags(const ModelConfig& config) {
+  SessionStoreOptions o;
+  o.max_sessions = static_cast<size_t>(absl::GetFlag(FLAGS_max_sessions));
+  o.max_sessions_per_identity = static_cast<size_t>(absl::GetFlag(FLAGS_max_sessions_per_identity));
+  o.idle_timeout = std::chrono::duration_cast<Clock::duration>(
       std::chrono::duration<double>(absl::GetFlag(FLAGS_session_idle_timeout_s)));
-  store_opts.history_offsets = config.history_offsets;
-  SessionStore sessions(store_opts);
-  ModelBackend* w = workers[0].get();  // Text contexts move to each worker's device when used.
-  TextCache texts(static_cast<size_t>(std::max(1, absl::GetFlag(FLAGS_text_cache_size))),
-                  [w](const std::string& text) { return w->EncodeInstruction(text); });
-  ObservationDecoder decoder(config);
-  BatchingOptions bopts;
-  bopts.max_batch_size = max_batch;
-  bopts.max_queue_delay =
-      std::chrono::microseconds(static_cast<int64_t>(absl::GetFlag(FLAGS_max_queue_delay_ms) * 1e3));
-  std::vector<ModelBackend*> worker_ptrs;
-  for (const auto& wk : workers) worker_ptrs.push_back(wk.get());
-  DynamicBatcher batcher(worker_ptrs, bopts, &metrics);
+  o.history_offsets = config.history_offsets;
+  return o;
+}
 
-  service.Activate(ServiceBackend{&config, &sessions, &texts, &batcher, &decoder});
-  metrics.SetModelReady(true);
-  health->SetServingStatus(true);
-  health->SetServingStatus(kServiceName, true);
-  spdlog::info("SERVING (max_batch_size {}, max_queue_delay {} ms, max_sessions {}, idle timeout {} s)", max_batch,
-               absl::GetFlag(FLAGS_max_queue_delay_ms), store_opts.max_sessions,
-               absl::GetFlag(FLAGS_session_idle_timeout_s));
+BatchingOptions BatchingOptionsFromFlags() {
+  BatchingOptions o;
+  o.max_batch_size = absl::GetFlag(FLAGS_max_batch_size);
+  o.max_queue_delay = std::chrono::microseconds(static_cast<int64_t>(absl::GetFlag(FLAGS_max_queue_delay_ms) * 1e3));
+  return o;
+}
 
-  // Idle eviction.
-  std::mutex reaper_mu;
-  std::condition_variable reaper_cv;
-  bool reaper_stop = false;
+std::vector<ModelBackend*> Pointers(const std::vector<std::unique_ptr<ModelBackend>>& backends) {
+  std::vector<ModelBackend*> out;
+  for (const auto& b : backends) out.push_back(b.get());
+  return out;
+}
+
+// What the service needs once the model is up. `backends` (non-empty) must outlive it; text contexts
+// come from the first backend and move to each backend's device when used.
+struct ServingStack {
+  ServingStack(const std::vector<std::unique_ptr<ModelBackend>>& backends, Metrics* metrics)
+      : config(backends[0]->config()),
+        sessions(StoreOptionsFromFlags(config)),
+        texts(static_cast<size_t>(std::max(1, absl::GetFlag(FLAGS_text_cache_size))),
+              [b = backends[0].get()](const std::string& text) { return b->EncodeInstruction(text); }),
+        decoder(config),
+        batcher(Pointers(backends), BatchingOptionsFromFlags(), metrics) {}
+
+  ServiceBackend ForService() { return ServiceBackend{&config, &sessions, &texts, &batcher, &decoder}; }
+
+  const ModelConfig& config;
+  SessionStore sessions;
+  TextCache texts;
+  ObservationDecoder decoder;
+  DynamicBatcher batcher;
+};
+
+// Evicts idle sessions in the background and keeps the sessions gauge current.
+void StartReaper(SessionStore* sessions, Metrics* metrics) {
   const double idle_s = absl::GetFlag(FLAGS_session_idle_timeout_s);
-  const auto period =
-      std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(std::clamp(idle_s / 4, 0.05, 5.0)));
-  std::thread reaper([&] {
-    std::unique_lock<std::mutex> lock(reaper_mu);
-    while (!reaper_cv.wait_for(lock, period, [&] { return reaper_stop; })) {
-      for (const std::string& id : sessions.EvictIdle()) {
-        spdlog::info("session {} evicted after {} s idle", id.substr(0, 8), idle_s);
-      }
-      metrics.SetSessionsActive(sessions.size());
-    }
+  sessions->StartReaper([sessions, metrics, idle_s](const std::vector<std::string>& evicted) {
+    for (const std::string& id : evicted) spdlog::info("session {} evicted after {} s idle", id.substr(0, 8), idle_s);
+    metrics->SetSessionsActive(sessions->size());
   });
+}
 
-  const int sig = signals.Wait();
+// After SIGTERM/SIGINT: NOT_SERVING, new calls refused, in-flight work given --drain_timeout_s.
+void Drain(int sig, grpc::Server* server, PolicyServiceImpl* service, ServingStack* stack, Metrics* metrics) {
   spdlog::info("signal {} received: draining (up to {} s)", sig, absl::GetFlag(FLAGS_drain_timeout_s));
-  health->SetServingStatus(false);
-  health->SetServingStatus(kServiceName, false);
-  metrics.SetModelReady(false);
-  service.BeginDrain();
+  SetServing(*server, false);
+  metrics->SetModelReady(false);
+  service->BeginDrain();
   const auto drain_start = std::chrono::steady_clock::now();
   server->Shutdown(std::chrono::system_clock::now() +
                    std::chrono::duration_cast<std::chrono::system_clock::duration>(
                        std::chrono::duration<double>(absl::GetFlag(FLAGS_drain_timeout_s))));
-  batcher.Stop();
-  {
-    std::lock_guard<std::mutex> lock(reaper_mu);
-    reaper_stop = true;
-  }
-  reaper_cv.notify_all();
-  reaper.join();
+  stack->batcher.Stop();
+  stack->sessions.StopReaper();
   spdlog::info("drained in {:.2f} s; exiting",
                std::chrono::duration<double>(std::chrono::steady_clock::now() - drain_start).count());
   spdlog::default_logger()->flush();
+}
+
+int Run() {
+  // Never destroyed: its thread may still sit in sigwait() while the process exits. The static
+  // pointer keeps it reachable, so LeakSanitizer does not report it once that thread has ended.
+  static SignalWaiter* const signals = new SignalWaiter();
+  if (int rc = ConfigureLoggingAndModel(); rc != 0) return rc;
+  if (int rc = CheckLimits(); rc != 0) return rc;
+  signals->Start();
+
+  TokenAuthenticator auth;
+  if (int rc = LoadTokens(&auth); rc != 0) return rc;
+  Metrics metrics;
+  std::unique_ptr<MetricsHttpServer> metrics_http;
+  if (int rc = StartMetrics(&metrics, &metrics_http); rc != 0) return rc;
+  PolicyServiceImpl service(ServiceOptionsFromFlags(), &metrics, &auth);
+  std::shared_ptr<grpc::ServerCredentials> creds;
+  if (int rc = MakeCredentials(&creds); rc != 0) return rc;
+  std::unique_ptr<grpc::Server> server;
+  if (int rc = StartGrpc(&service, creds, metrics_http ? metrics_http->port() : 0, &server); rc != 0) return rc;
+
+  // Load and warm up while health says NOT_SERVING.
+  std::vector<std::unique_ptr<ModelBackend>> backends;
+  if (int rc = LoadBackends(&backends); rc != 0) {
+    server->Shutdown();
+    return rc;
+  }
+  ServingStack stack(backends, &metrics);
+  service.Activate(stack.ForService());
+  metrics.SetModelReady(true);
+  SetServing(*server, true);
+  spdlog::info("SERVING (max_batch_size {}, max_queue_delay {} ms, max_sessions {}, idle timeout {} s)",
+               absl::GetFlag(FLAGS_max_batch_size), absl::GetFlag(FLAGS_max_queue_delay_ms),
+               stack.sessions.options().max_sessions, absl::GetFlag(FLAGS_session_idle_timeout_s));
+  StartReaper(&stack.sessions, &metrics);
+
+  Drain(signals->Wait(), server.get(), &service, &stack, &metrics);
   return 0;
 }
 
