@@ -12,6 +12,7 @@
 
 #include "model/config.h"
 #include "model/rtc.h"
+#include "model/stage_timings.h"
 
 namespace stwam {
 
@@ -45,11 +46,6 @@ struct PolicyQuery {
   // returned chunk's first rtc->delay actions are rtc->prefix's, exactly. Queries with and without it
   // may share a batch; each gets what it would get alone.
   std::optional<RtcRequest> rtc;
-};
-
-// Wall time per stage in milliseconds for one Act call (the whole batch).
-struct StageTimings {
-  double vae = 0, dino = 0, vlm = 0, cair = 0, prefill = 0, denoise = 0, total = 0;
 };
 
 struct PolicyOutput {
