@@ -154,7 +154,7 @@ class ChunkExecutor {
   std::optional<std::future<absl::StatusOr<v1::ActionChunk>>> pending_;
   int64_t pending_step_ = -1, pending_active_ = -1;
   std::chrono::steady_clock::time_point pending_sent_{};
-  std::deque<int> delays_;  // Observed delays in control steps, newest last.
+  std::deque<int> delays_;             // Observed delays in control steps, newest last.
   std::vector<float> prev_action_[2];  // a[t-1], a[t-2] and the chunks they came from.
   int64_t prev_source_[2] = {-1, -1};
   std::vector<v1::Observation> deferred_;

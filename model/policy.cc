@@ -120,10 +120,10 @@ class StwamPolicy final : public Policy {
     SyncDevice(device);
     auto t6 = Clock::now();
     auto noise = torch::cat(noises).to(model);
-    auto actions = std::any_of(batch.begin(), batch.end(), [](const PolicyQuery& q) { return q.rtc.has_value(); })
-                       ? denoiser_->DenoiseGuided(prepared, noise, schedule_.timesteps, schedule_.deltas,
-                                                  Guidance(batch, model))
-                       : denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas);
+    auto actions =
+        std::any_of(batch.begin(), batch.end(), [](const PolicyQuery& q) { return q.rtc.has_value(); })
+            ? denoiser_->DenoiseGuided(prepared, noise, schedule_.timesteps, schedule_.deltas, Guidance(batch, model))
+            : denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas);
     out.actions = model_->normalizer().UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
     for (size_t i = 0; i < batch.size(); ++i) {
       if (const auto& rtc = batch[i].rtc) {

@@ -9,8 +9,8 @@ std::string RtcLimitsError(int64_t prefix_steps, int64_t delay, int64_t executio
     return "rtc.delay " + n(delay) + " must be <= rtc.execution_horizon " + n(execution_horizon);
   }
   if (execution_horizon > horizon - delay) {
-    return "rtc.execution_horizon " + n(execution_horizon) + " must be <= action_horizon - rtc.delay = " +
-           n(horizon - delay);
+    return "rtc.execution_horizon " + n(execution_horizon) +
+           " must be <= action_horizon - rtc.delay = " + n(horizon - delay);
   }
   if (prefix_steps < delay || prefix_steps > horizon) {
     return "rtc.prefix_steps " + n(prefix_steps) + " must be between rtc.delay = " + n(delay) +

@@ -36,7 +36,8 @@ absl::Status ObservationDecoder::Decode(const v1::Observation& obs, bool require
 }
 
 absl::Status DecodeRtc(const v1::RealTimeChunking& rtc, const ModelConfig& config, RtcInput* out) {
-  const std::string error = RtcLimitsError(rtc.prefix_steps(), rtc.delay(), rtc.execution_horizon(), config.action_horizon);
+  const std::string error =
+      RtcLimitsError(rtc.prefix_steps(), rtc.delay(), rtc.execution_horizon(), config.action_horizon);
   if (!error.empty()) return absl::InvalidArgumentError(error);
   const int64_t expected = static_cast<int64_t>(rtc.prefix_steps()) * config.action_dim;
   if (rtc.prefix_size() != expected) {

@@ -9,7 +9,7 @@
 #include "absl/status/status.h"
 #include "model/config.h"
 #include "server/image_decoder.h"
-#include "server/model_worker.h"
+#include "server/model_backend.h"
 #include "stwam/v1/policy.pb.h"
 
 namespace stwam::server {

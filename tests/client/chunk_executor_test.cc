@@ -78,7 +78,7 @@ class FakeSource : public ChunkSource {
   std::vector<int64_t> acts, pushed;
   std::vector<std::optional<v1::RealTimeChunking>> rtcs;  // What each query carried.
   int latency_ms = 0;                                     // Each query blocks this long.
-  std::atomic<int> act_calls{0};  // Readable from a helper thread.
+  std::atomic<int> act_calls{0};                          // Readable from a helper thread.
   absl::Status push_error;
   int64_t step_offset = 0;  // Makes the source answer the wrong step.
   int dim = kDim;

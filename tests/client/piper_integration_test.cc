@@ -66,7 +66,8 @@ class RecordingSource : public client::ChunkSource {
     }
     return inner_->PushFrames(frames);
   }
-  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& obs, const v1::RealTimeChunking* rtc) override {
+  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& obs,
+                                                        const v1::RealTimeChunking* rtc) override {
     {
       std::lock_guard<std::mutex> lock(mu_);
       observations_[obs.step()] = obs;

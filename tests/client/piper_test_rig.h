@@ -57,7 +57,8 @@ class ScriptedSource : public client::ChunkSource {
     std::lock_guard<std::mutex> lock(mu_);
     return states_;
   }
-  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& obs, const v1::RealTimeChunking*) override {
+  std::future<absl::StatusOr<v1::ActionChunk>> ActAsync(const v1::Observation& obs,
+                                                        const v1::RealTimeChunking*) override {
     const int64_t step = obs.step();
     EXPECT_EQ(obs.state_size(), 8);
     Record(obs);

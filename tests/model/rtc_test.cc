@@ -15,8 +15,16 @@ TEST(Rtc, PrefixWeightsFollowThePapersSoftMask) {
   auto w = RtcPrefixWeights(10, 2, 4, 10);
   ASSERT_EQ(w.sizes(), (std::vector<int64_t>{10}));
   const double e1 = std::exp(1.0) - 1;
-  const double expected[10] = {1, 1, 0.8 * std::expm1(0.8) / e1, 0.6 * std::expm1(0.6) / e1,
-                               0.4 * std::expm1(0.4) / e1, 0.2 * std::expm1(0.2) / e1, 0, 0, 0, 0};
+  const double expected[10] = {1,
+                               1,
+                               0.8 * std::expm1(0.8) / e1,
+                               0.6 * std::expm1(0.6) / e1,
+                               0.4 * std::expm1(0.4) / e1,
+                               0.2 * std::expm1(0.2) / e1,
+                               0,
+                               0,
+                               0,
+                               0};
   for (int i = 0; i < 10; ++i) EXPECT_NEAR(w[i].item<double>(), expected[i], 1e-7) << "step " << i;
   // A prefix that stops early leaves the steps it does not cover at 0.
   auto short_prefix = RtcPrefixWeights(10, 2, 4, 4);
@@ -27,10 +35,10 @@ TEST(Rtc, PrefixWeightsFollowThePapersSoftMask) {
 }
 
 TEST(Rtc, GuidanceWeightIsClippedAtBeta) {
-  EXPECT_DOUBLE_EQ(RtcGuidanceWeight(1.0, 5.0), 5.0);        // Pure noise: unbounded, clipped.
-  EXPECT_DOUBLE_EQ(RtcGuidanceWeight(0.5, 5.0), 2.0);        // (0.25 + 0.25) / 0.25.
+  EXPECT_DOUBLE_EQ(RtcGuidanceWeight(1.0, 5.0), 5.0);            // Pure noise: unbounded, clipped.
+  EXPECT_DOUBLE_EQ(RtcGuidanceWeight(0.5, 5.0), 2.0);            // (0.25 + 0.25) / 0.25.
   EXPECT_NEAR(RtcGuidanceWeight(0.2, 5.0), 0.68 / 0.16, 1e-12);  // (0.64 + 0.04) / (0.8 * 0.2) = 4.25.
-  EXPECT_DOUBLE_EQ(RtcGuidanceWeight(0.9, 5.0), 5.0);        // 0.82 / 0.09 = 9.1, clipped.
+  EXPECT_DOUBLE_EQ(RtcGuidanceWeight(0.9, 5.0), 5.0);            // 0.82 / 0.09 = 9.1, clipped.
   EXPECT_DOUBLE_EQ(RtcGuidanceWeight(0.5, 0.0), 0.0);
 }
 

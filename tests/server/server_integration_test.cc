@@ -185,7 +185,7 @@ TEST_F(ServerIntegrationBasic, RealTimeChunkingLimitsAreInvalidArgument) {
   };
   cases.push_back({RtcFrom(first, 8, 4, 8), "rtc.prefix has 167 values; rtc.prefix_steps x action_dim = 168"});
   cases.back().rtc.mutable_prefix()->RemoveLast();
-  cases.push_back({RtcFrom(first, 8, 4, 8), "rtc.prefix[3] is not finite"});
+  cases.push_back({RtcFrom(first, 8, 4, 8), "rtc.prefix[3] is not finite; all values must be"});
   cases.back().rtc.set_prefix(3, std::nanf(""));
   int64_t step = 1;
   for (const auto& c : cases) {
