@@ -1,27 +1,45 @@
 #!/usr/bin/env python3
-"""Times the official ST-WAM Python implementation against stwam-serve on the same weights.
+"""Times the official ST-WAM Python implementation against stwam-serve at the same configuration.
 
 Builds the official model (classes from a checkout of
-github.com/Thu-WangMX/ST-WAM-Semantic-Temporal-World-Action-Model, never vendored here) at the
-"official demo size" of issue 19 -- 4 layers, 4 heads of dim 32, video/DINO/action hidden
-256/128/128, two 96x96 views side by side (96x192), Wan2.2 VAE base dim 32, "Dual-Space w/o CAIR" --
-with random weights from --seed, writes a model directory that stwam-serve loads (config.json,
-dataset_stats.json, model.pt written by the official save_checkpoint, dino.safetensors,
-vae.safetensors, umt5.safetensors + spiece.model), times one action chunk of the official
-inference at each --batch, and optionally runs the C++ side (stwam-bench for timings, stwam-act for
-a numerical check on the same inputs and initial noise) in the same run.
+github.com/Thu-WangMX/ST-WAM-Semantic-Temporal-World-Action-Model, never vendored here; see
+scripts/bench_official_model.py) with random weights from --seed and times one action chunk of the
+official inference at each --batch, on --device in --dtype. Two modes:
 
-Usage (the Debian python3, which has python3-torch; run from the repository root):
+* Export (the default; CPU or CUDA, float32): the "official demo size" of issue 19 -- 4 layers, 4
+  heads of dim 32, video/DINO/action hidden 256/128/128, two 96x96 views side by side (96x192),
+  Wan2.2 VAE base dim 32, "Dual-Space w/o CAIR" -- or the size flags; writes a model directory that
+  stwam-serve loads (config.json, dataset_stats.json, model.pt written by the official
+  save_checkpoint, dino.safetensors, vae.safetensors, umt5.safetensors + spiece.model) and
+  optionally runs the C++ side on the same weights (stwam-bench for timings, stwam-act for a
+  numerical check on the same inputs and initial noise) in the same run.
+* --no_export (implied by --config and --preset): every size from one of our config.json files
+  (--config, or --preset through `stwam-config --preset=NAME`), CAIR included when the config has
+  it, built directly on the device in the dtype; times only (paper sizes are billions of
+  parameters). The caller runs stwam-bench at the same preset (scripts/gpu-check.sh does).
+
+Usage (run from the repository root; the Debian python3 has python3-torch, and the script
+re-executes itself with /usr/bin/python3 when `python3` has no torch):
 
   git --git-dir=<mirror of the official repo> archive HEAD | tar -x -C /tmp/stwam-official
   /usr/bin/python3 scripts/bench-official.py --official_dir=/tmp/stwam-official --official_commit=df335b0 \
       --out=out/official --batch=1,4 --threads=2 --blas_threads=1 --iters=20 --warmup=3 --seed=0
+  python3 scripts/bench-official.py --official_dir=... --out=out/gpu/official --preset=paper-libero \
+      --stwam_config=build/gpu/model/stwam-config --device=cuda --dtype=bf16 --batch=1,4,8,16
 
   --official_dir    checkout of the official repo (needs src/fastwam)
   --official_commit recorded in the JSON when --official_dir has no .git (a git archive)
   --out             output folder: model/ (the exported model directory), official_b<N>.json,
                     cxx_b<N>.json, parity_{inputs,official,cxx}.safetensors, summary.json
   --batch           comma-separated batch sizes (default 1,4)
+  --device          cpu (default), cuda or cuda:N; CUDA timings are synchronised (below)
+  --dtype           fp32 (default) or bf16 (bf16 needs --no_export)
+  --config FILE     our config.json: every size from it (implies --no_export)
+  --preset NAME     our preset: its config.json from --stwam_config (implies --no_export)
+  --stwam_config    stwam-config for --preset: 'auto' (default) = build/ci/model/stwam-config, or a path
+  --no_export       build on the device and time only: no model directory, parity or C++ runs
+  --no_cair         build the official model without CAIR even when the config has it
+  --cair_prompt     the instruction CAIR's VLM reads (default: the official benchmark's)
   --threads         torch.set_num_threads on the Python side, --threads for stwam-bench / stwam-act
   --blas_threads    OPENBLAS_NUM_THREADS set before torch loads, inherited by the C++ runs (default 1;
                     0 leaves the environment alone)
@@ -35,38 +53,43 @@ Usage (the Debian python3, which has python3-torch; run from the repository root
   --sequential      also time batch N as N separate official infer_action calls
   --rounds          alternate the Python and C++ timing this many times (default 1); the ratio is
                     median(official medians) / median(C++ medians) over the rounds
-  --layers, --heads, --video_hidden, ... the sizes (defaults: the official demo size)
+  --layers, --heads, --video_hidden, ... the sizes of the export mode (defaults: the official demo size)
 
-What is timed on the Python side: the official protocol (random image in [-1, 1] and random text
-context from Generator(20260721), proprio zeros, 10 flow steps, static K/V cache on, seed=--seed,
-`time.perf_counter` around each call; mean and median of --iters repeats after --warmup). At batch
-1 the call is the official `FastWAMVAEDinoMoT.infer_action`. It accepts batch 1 only, so batch N>1
-runs `batched_infer_action` below: the same steps as infer_action for a model without CAIR, calling
-the official methods (vae.encode on the list of frames, _encode_single_frame_dino,
-_append_proprio_to_context, _prefill_action_static_cache, _predict_action_noise_with_static_cache,
-the official scheduler) with B queries at once; the script checks it against N separate
-infer_action calls. Text encoding is outside the timed chunk on both sides (the official benchmark
-passes a precomputed context; stwam-bench encodes once per instruction and reports it separately).
-Per-stage times (vae, dino, prefill, denoise) come from thin timing wrappers around those official
-methods on the model instance; the math is unchanged.
+What is timed on the Python side: the official protocol of scripts/benchmark_action_chunk_latency.py
+(random image in [-1, 1] and random text context from Generator(20260721), put on the device in the
+dtype before timing, proprio zeros, the config's flow steps (10), static K/V cache on, seed=--seed,
+`time.perf_counter` around each call, on CUDA with torch.cuda.synchronize() before and after; mean
+and median of --iters repeats after --warmup). With CAIR the VLM reads --cair_prompt and the
+current image, and the DINO history is a random [B, D, T, h, w] tensor passed as
+history_dino_latents (stwam-bench passes a random one too; the server keeps them from past frames).
+At batch 1 the call is the official `FastWAMVAEDinoMoT.infer_action`. It accepts batch 1 only, so
+batch N>1 runs `batched_infer_action` below: the same steps as infer_action, calling the official
+methods (vae.encode on the list of frames, _encode_single_frame_dino, _append_proprio_to_context,
+_encode_semantic_history_tokens and _append_intent_to_context with CAIR,
+_prefill_action_static_cache, _predict_action_noise_with_static_cache, the official scheduler) with
+B queries at once; the export mode checks it against N separate infer_action calls. Text encoding
+is outside the timed chunk on both sides (the official benchmark passes a precomputed context;
+stwam-bench encodes once per instruction and reports it separately). Per-stage times (vae, dino,
+vlm, cair, prefill, denoise) come from thin timing wrappers around those official methods on the
+model instance, synchronised on CUDA like the whole call; the math is unchanged.
 
 Shims (installed only when the real package is missing; Debian bookworm has none of these):
   * F.scaled_dot_product_attention (torch >= 2.0) -- a plain math implementation (softmax(q k^T /
     sqrt(d) masked) v; boolean masks: True = may attend), as used for the parity fixtures.
   * einops.rearrange/repeat -- a small reshape/permute implementation of the patterns.
   * safetensors -- a minimal reader/writer (the official loaders that use it are not called).
-  * transformers, imageio -- import stubs (the text tokenizer and fastwam.utils.save_mp4, unused).
+  * transformers, imageio -- import stubs (the text tokenizer and fastwam.utils.save_mp4, unused);
+    CAIR needs the real transformers (with Qwen3-VL), else the model is built without it.
 The Wan VAE decoder is built with base dim 32 instead of 256 (it is never run on the action path;
 the default would allocate ~1 GB of random weights).
 """
 
 import argparse
+import gc
 import hashlib
 import json
-import math
 import os
 import re
-import shutil
 import statistics
 import subprocess
 import sys
@@ -84,13 +107,22 @@ def parse_args():
                    help="recorded in the JSON when --official_dir is not a git work tree (e.g. a git archive)")
     p.add_argument("--out", required=True)
     p.add_argument("--batch", default="1,4", help="comma-separated batch sizes")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--config", default=None, help="our config.json: every size from it (implies --no_export)")
+    p.add_argument("--preset", default=None, help="our preset, through --stwam_config (implies --no_export)")
+    p.add_argument("--stwam_config", default="auto",
+                   help="stwam-config for --preset; 'auto' = build/ci/model/stwam-config")
+    p.add_argument("--no_export", action="store_true", help="build on the device and time only")
+    p.add_argument("--no_cair", action="store_true", help="no CAIR on the official side even when the config has it")
+    p.add_argument("--cair_prompt", default="Adjust the bottle.")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--blas_threads", type=int, default=1,
                    help="OPENBLAS_NUM_THREADS (and GOTO/BLIS) set before torch loads; 0 leaves the environment alone")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num_inference_steps", type=int, default=10)
+    p.add_argument("--num_inference_steps", type=int, default=10, help="export mode; --config/--preset use theirs")
     p.add_argument("--cxx_bench", default="auto",
                    help="path to stwam-bench; 'auto' = build/ci/model/stwam-bench if built, 'none' = skip")
     p.add_argument("--cxx_act", default="auto",
@@ -102,7 +134,8 @@ def parse_args():
     p.add_argument("--sequential", action="store_true")
     p.add_argument("--rounds", type=int, default=1,
                    help="alternate Python and C++ timing this many times; the ratio uses the medians over rounds")
-    # Sizes (defaults: the official demo size of issue 19; the unspecified ones follow our demo preset).
+    # Sizes of the export mode (defaults: the official demo size of issue 19; the unspecified ones follow our
+    # demo preset).
     p.add_argument("--layers", type=int, default=4)
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--head_dim", type=int, default=32)
@@ -121,7 +154,18 @@ def parse_args():
     p.add_argument("--action_dim", type=int, default=7)
     p.add_argument("--state_dim", type=int, default=8)
     p.add_argument("--horizon", type=int, default=32)
-    return p.parse_args()
+    a = p.parse_args()
+    if a.config and a.preset:
+        p.error("give one of --config and --preset")
+    if a.config or a.preset:
+        a.no_export = True
+    if a.dtype != "fp32" and not a.no_export:
+        p.error("--dtype=bf16 needs --no_export (the export and parity compare float32 weights)")
+    if a.no_export and (a.parity_only or a.export_only):
+        p.error("--parity_only and --export_only need the export mode")
+    if a.iters < 1 or a.warmup < 0:
+        p.error("--iters must be >= 1 and --warmup >= 0")
+    return a
 
 
 ARGS = parse_args()
@@ -138,8 +182,8 @@ def _resolve_tool(value, name):
     return value
 
 
-ARGS.cxx_bench = _resolve_tool(ARGS.cxx_bench, "stwam-bench")
-ARGS.cxx_act = _resolve_tool(ARGS.cxx_act, "stwam-act")
+ARGS.cxx_bench = None if ARGS.no_export else _resolve_tool(ARGS.cxx_bench, "stwam-bench")
+ARGS.cxx_act = None if ARGS.no_export else _resolve_tool(ARGS.cxx_act, "stwam-act")
 
 # BLAS threads must be fixed before libtorch (and with it libblas) is loaded.
 if ARGS.blas_threads > 0:
@@ -153,6 +197,13 @@ except ImportError:
     if sys.executable != "/usr/bin/python3" and os.path.exists("/usr/bin/python3"):
         os.execv("/usr/bin/python3", ["/usr/bin/python3"] + sys.argv)
     raise
+
+import bench_official_model as bom  # noqa: E402  (scripts/, next to this file)
+
+DEVICE = torch.device(ARGS.device)
+DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16}[ARGS.dtype]
+if DEVICE.type == "cuda" and not torch.cuda.is_available():
+    sys.exit(f"--device={ARGS.device}: torch {torch.__version__} sees no CUDA device")
 
 
 def log(msg):
@@ -193,223 +244,101 @@ def official_provenance(official_dir):
     return info
 
 
-def sizes():
-    a = ARGS
-    return dict(
-        H=a.view, W=2 * a.view, layers=a.layers, heads=a.heads, head_dim=a.head_dim, freq_dim=a.freq_dim,
-        text_dim=a.text_dim, text_len=a.text_len, video=(a.video_hidden, a.ffn_mult * a.video_hidden),
-        dino=(a.dino_hidden, a.ffn_mult * a.dino_hidden), action=(a.action_hidden, a.ffn_mult * a.action_hidden),
-        vae_dim=a.vae_dim, dino_embed=a.dino_embed, dino_heads=a.dino_heads, dino_layers=a.dino_layers,
-        action_dim=a.action_dim, state_dim=a.state_dim, horizon=a.horizon)
-
-
-@torch.no_grad()
-def randomize(module, generator):
-    """Deterministic random weights: every parameter perturbed (like the parity fixtures), so a
-    dropped bias, norm weight or LayerScale would show; constant inits get +-0.2 noise."""
-    for name, p in module.named_parameters():
-        noise = torch.randn(p.shape, generator=generator, dtype=torch.float32)
-        if "layer_scale" in name:
-            p.copy_(0.3 + 0.1 * noise)
-            continue
-        std = float(p.float().std()) if p.numel() > 1 else 0.0
-        if not math.isfinite(std) or std < 1e-6:
-            std = 0.2
-        p.add_(std * noise)
-
-
-def build_official_model(off, seed):
-    s = sizes()
-    torch.manual_seed(seed)
-    common = dict(num_heads=s["heads"], attn_head_dim=s["head_dim"], num_layers=s["layers"], eps=1e-6,
-                  freq_dim=s["freq_dim"], text_dim=s["text_dim"])
-    video = off.WanVideoDiT(
-        hidden_dim=s["video"][0], in_dim=48, ffn_dim=s["video"][1], out_dim=48, patch_size=(1, 2, 2),
-        has_image_input=False, seperated_timestep=True, require_vae_embedding=False, require_clip_embedding=False,
-        fuse_vae_embedding_in_latents=True, video_attention_mask_mode="first_frame_causal", action_conditioned=False,
-        action_dim=s["action_dim"], action_group_causal_mask_mode="group_diagonal", use_gradient_checkpointing=False,
-        **common)
-    dino_expert = off.DinoVideoDiT(
-        hidden_dim=s["dino"][0], dino_dim=s["dino_embed"], ffn_dim=s["dino"][1],
-        video_attention_mask_mode="first_frame_causal", use_gradient_checkpointing=False, latent_patch_size=(1, 1, 1),
-        latent_patch_mode="flat", latent_num_views=1, output_patch_space="dense", **common)
-    action = off.ActionDiT(hidden_dim=s["action"][0], action_dim=s["action_dim"], ffn_dim=s["action"][1],
-                           use_gradient_checkpointing=False, **common)
-    mot = off.MoT(mixtures={"video": video, "dino": dino_expert, "action": action}, mot_checkpoint_mixed_attn=False)
-
-    # Wan2.2 VAE (z_dim 48) with encoder base dim --vae_dim. Its decoder never runs on the action
-    # path; build it at base dim 32 rather than the default 256 (same modules, far fewer weights).
-    orig_decoder = off.wan_video_vae.Decoder3d_38
-    off.wan_video_vae.Decoder3d_38 = lambda dim, *a, **k: orig_decoder(32, *a, **k)
+def load_sizes():
+    """The size dict (bench_official_model) and, with --config/--preset, our config.json as a dict."""
+    if ARGS.preset:
+        tool = _resolve_tool(ARGS.stwam_config, "stwam-config")
+        if not tool:
+            sys.exit("--preset needs stwam-config (build it, or give --stwam_config=PATH or --config=FILE)")
+        r = subprocess.run([tool, f"--preset={ARGS.preset}"], capture_output=True, text=True)
+        if r.returncode != 0:
+            sys.exit(f"{tool} --preset={ARGS.preset} failed (rc {r.returncode}): {r.stderr.strip()}")
+        config = json.loads(r.stdout)
+    elif ARGS.config:
+        config = bom.load_config(ARGS.config)
+    else:
+        return bom.sizes_from_flags(ARGS), None
     try:
-        vae = off.wan_video_vae.WanVideoVAE38(z_dim=48, dim=s["vae_dim"])
-    finally:
-        off.wan_video_vae.Decoder3d_38 = orig_decoder
-
-    dino_encoder = off.DinoVideoEncoder(
-        model_name="dinov3-vits16-timm", model_path=None, input_resolution=(s["H"], s["W"]), patch_size=16,
-        feature_dim=s["dino_embed"], use_cls_token=False, normalize_features=False, encode_microbatch_size=144)
-    backbone = off.DinoViT(image_size=s["H"], patch_size=16, embed_dim=s["dino_embed"], num_heads=s["dino_heads"],
-                           num_layers=s["dino_layers"], mlp_ratio=4.0, num_register_tokens=4, layer_scale_init=1e-5)
-    text_encoder = off.WanTextEncoder(vocab=512, dim=s["text_dim"], dim_attn=s["text_dim"], dim_ffn=2 * s["text_dim"],
-                                      num_heads=4, num_layers=2, num_buckets=32, shared_pos=False, dropout=0.0)
-
-    g = torch.Generator().manual_seed(seed + 1)
-    for m in (mot, vae.model.encoder, vae.model.conv1, backbone, text_encoder):
-        randomize(m, g)
-    backbone.eval().requires_grad_(False)
-    dino_encoder.backbone = backbone
-    dino_encoder._loaded = True  # what DinoVideoEncoder.load_backbone sets after loading a file
-
-    model = off.FastWAMVAEDinoMoT(
-        video_expert=video, dino_video_expert=dino_expert, action_expert=action, mot=mot, vae=vae,
-        dino_encoder=dino_encoder, text_encoder=None, tokenizer=None, text_dim=s["text_dim"],
-        proprio_dim=s["state_dim"], device="cpu", torch_dtype=torch.float32)
-    randomize(model.proprio_encoder, g)
-    model.eval().requires_grad_(False)
-    return model, text_encoder
+        s = bom.sizes_from_config(config)
+    except (KeyError, ValueError) as e:
+        sys.exit(f"{ARGS.config or ARGS.preset}: {e}")
+    if ARGS.no_cair:
+        s["cair"] = None
+    return s, config
 
 
-def cxx_config(s):
-    """Our ModelConfig (model/config.h) for the same sizes."""
-    v = s["view"] if "view" in s else s["H"]
-    return {
-        "name": "stwam-official-demo", "version": "0", "preset": "official-demo",
-        "image_height": s["H"], "image_width": s["W"],
-        "cameras": [{"name": "front", "width": v, "height": v, "x": 0, "y": 0, "rotate_180": False},
-                    {"name": "wrist", "width": v, "height": v, "x": v, "y": 0, "rotate_180": False}],
-        "action_dim": s["action_dim"], "state_dim": s["state_dim"], "action_horizon": s["horizon"],
-        "normalization": "min_max", "control_hz": 20.0, "replan_steps": min(8, s["horizon"]),
-        "history_offsets": [-24, -16, -8, -1], "num_inference_steps": ARGS.num_inference_steps, "sigma_shift": 5.0,
-        "action_noise_scale": 1.0, "num_train_timesteps": 1000,
-        "mot": {
-            "num_layers": s["layers"], "num_heads": s["heads"], "head_dim": s["head_dim"], "freq_dim": s["freq_dim"],
-            "text_dim": s["text_dim"], "eps": 1e-6, "rope_theta": 10000.0,
-            "video": {"hidden_dim": s["video"][0], "ffn_dim": s["video"][1], "in_dim": 48, "out_dim": 48,
-                      "patch_size": [1, 2, 2]},
-            "dino": {"hidden_dim": s["dino"][0], "ffn_dim": s["dino"][1], "in_dim": s["dino_embed"],
-                     "out_dim": s["dino_embed"], "patch_size": [1, 1, 1]},
-            "action": {"hidden_dim": s["action"][0], "ffn_dim": s["action"][1], "in_dim": s["action_dim"],
-                       "out_dim": s["action_dim"], "patch_size": [1, 1, 1]},
-        },
-        "dino": {"embed_dim": s["dino_embed"], "num_heads": s["dino_heads"], "num_layers": s["dino_layers"],
-                 "patch_size": 16, "num_register_tokens": 4, "mlp_ratio": 4.0, "rope_theta": 100.0, "eps": 1e-6,
-                 "weights": "dino.safetensors"},
-        "vae": {"z_dim": 48, "base_dim": s["vae_dim"], "dim_mult": [1, 2, 4, 4], "num_res_blocks": 2,
-                "temporal_downsample": [False, True, True], "weights": "vae.safetensors"},
-        "text": {"vocab_size": 512, "dim": s["text_dim"], "dim_attn": s["text_dim"], "ffn_dim": 2 * s["text_dim"],
-                 "num_heads": 4, "num_layers": 2, "num_buckets": 32, "max_distance": 128,
-                 "max_length": s["text_len"], "eps": 1e-6, "prompt_template": "{task}",
-                 "weights": "umt5.safetensors", "tokenizer": "spiece.model"},
-        "cair": {"enabled": False},
-        "checkpoint": "model.pt", "dataset_stats": "dataset_stats.json",
-    }
+S, CONFIG = load_sizes()
 
 
-def identity_stats(dim):
-    return {"global_min": [-1.0] * dim, "global_max": [1.0] * dim, "global_q01": [-1.0] * dim,
-            "global_q99": [1.0] * dim, "global_mean": [0.0] * dim, "global_std": [1.0] * dim}
-
-
-def export_model_dir(model, text_encoder, out_dir):
-    s = sizes()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(cxx_config(s), indent=2) + "\n")
-    # Identity normalisation ([-1, 1] min/max): the official infer_action works in normalised space,
-    # so both sides see the same numbers.
-    stats = {"action": {"default": identity_stats(s["action_dim"])},
-             "state": {"default": identity_stats(s["state_dim"])}}
-    (out_dir / "dataset_stats.json").write_text(json.dumps(stats, indent=1) + "\n")
-    model.save_checkpoint(str(out_dir / "model.pt"))  # the official writer
-    save_safetensors(dict(model.dino_encoder.backbone.state_dict()), out_dir / "dino.safetensors")
-    # Wan2.2_VAE.safetensors naming (no `model.` prefix; the official converter adds it): encoder + conv1.
-    vae_state = {k: v for k, v in model.vae.model.state_dict().items() if k.startswith(("encoder.", "conv1."))}
-    save_safetensors(vae_state, out_dir / "vae.safetensors")
-    # A random umT5 (official WanTextEncoder naming) + the bundled character-level sentencepiece model,
-    # only so that stwam-bench can encode its instruction; not part of the timed chunk.
-    save_safetensors(dict(text_encoder.state_dict()), out_dir / "umt5.safetensors")
-    spm = REPO_ROOT / "models" / "default" / "spiece.model"
-    if not spm.is_file():
-        sys.exit(f"{spm} is missing (the character-level sentencepiece model with 512 pieces)")
-    shutil.copyfile(spm, out_dir / "spiece.model")
-    n_mot = sum(p.numel() for p in model.mot.parameters())
-    log(f"exported {out_dir}: config.json, dataset_stats.json, model.pt (official save_checkpoint, "
-        f"{n_mot / 1e6:.2f}M MoT params), dino.safetensors, vae.safetensors, umt5.safetensors, spiece.model")
+def sync():
+    """Waits for the device (CUDA) so that a perf_counter reading covers the work queued before it."""
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize(DEVICE)
 
 
 # ----------------------------------------------------------------------------------------------
 # Inference: the official infer_action (batch 1) and its batched counterpart
 # ----------------------------------------------------------------------------------------------
 class StageTimer:
-    """Wraps official methods on the model instance with perf_counter accumulators."""
+    """Wraps official methods on the model instance with perf_counter accumulators (synchronised
+    on CUDA). `vae` covers the VAE encode whichever path calls it; `cair` covers
+    _encode_semantic_history_tokens less its VLM forward, which is `vlm`."""
 
     def __init__(self, model):
         self.t = {}
-        self.model = model
-        self._wrap("vae", "_encode_input_image_latents_tensor")
-        self._wrap("dino", "_encode_single_frame_dino")
-        self._wrap("prefill", "_prefill_action_static_cache")
-        self._wrap("denoise", "_predict_action_noise_with_static_cache")
-        sched = model.infer_action_scheduler
-        orig_step = sched.step
-        timer = self
+        self._depth = {}
+        self._wrap(model, "_encode_input_image_latents_tensor", "vae")
+        self._wrap(model.vae, "encode", "vae")  # Called directly by the batched path.
+        self._wrap(model, "_encode_single_frame_dino", "dino")
+        self._wrap(model, "_prefill_action_static_cache", "prefill")
+        self._wrap(model, "_predict_action_noise_with_static_cache", "denoise")
+        self._wrap(model.infer_action_scheduler, "step", "denoise")
+        if getattr(model, "semantic_history_encoder", None) is not None:
+            self._wrap(model, "_encode_semantic_history_tokens", "cair")
+            self._wrap(model.semantic_history_encoder, "encode_qwen_hidden", "vlm")
 
-        def step(*a, **k):
-            t0 = time.perf_counter()
-            r = orig_step(*a, **k)
-            timer.t["denoise"] = timer.t.get("denoise", 0.0) + time.perf_counter() - t0
-            return r
-
-        sched.step = step
-        # vae.encode is called directly by the batched path.
-        orig_vae = model.vae.encode
-
-        def vae_encode(*a, **k):
-            if self._inside_vae_wrapper:
-                return orig_vae(*a, **k)
-            t0 = time.perf_counter()
-            r = orig_vae(*a, **k)
-            timer.t["vae"] = timer.t.get("vae", 0.0) + time.perf_counter() - t0
-            return r
-
-        self._inside_vae_wrapper = False
-        model.vae.encode = vae_encode
-
-    def _wrap(self, stage, attr):
-        orig = getattr(self.model, attr)
+    def _wrap(self, obj, attr, stage):
+        orig = getattr(obj, attr)
         timer = self
 
         def wrapped(*a, **k):
-            if stage == "vae":
-                timer._inside_vae_wrapper = True
+            if timer._depth.get(stage, 0):  # Nested in a wrapper of the same stage: counted there.
+                return orig(*a, **k)
+            timer._depth[stage] = 1
+            sync()
             t0 = time.perf_counter()
             try:
                 return orig(*a, **k)
             finally:
+                sync()
                 timer.t[stage] = timer.t.get(stage, 0.0) + time.perf_counter() - t0
-                if stage == "vae":
-                    timer._inside_vae_wrapper = False
+                timer._depth[stage] = 0
 
-        setattr(self.model, attr, wrapped)
+        setattr(obj, attr, wrapped)
 
     def reset(self):
         self.t = {}
 
     def ms(self):
-        return {k: 1000.0 * v for k, v in self.t.items()}
+        out = {k: 1000.0 * v for k, v in self.t.items()}
+        if "cair" in out:
+            out["cair"] -= out.get("vlm", 0.0)
+        return out
 
 
 @torch.no_grad()
-def batched_infer_action(model, input_image, proprio, context, context_mask, seeds, num_inference_steps):
-    """FastWAMVAEDinoMoT.infer_action for B queries at once (model without CAIR/intent): the same
-    calls in the same order, with the batch-1 checks lifted. The initial noise of query i is
-    torch.randn((1, H, A), generator=Generator("cpu").manual_seed(seeds[i])), as infer_action draws it."""
+def batched_infer_action(model, input_image, proprio, context, context_mask, seeds, num_inference_steps,
+                         cair_inputs=None):
+    """FastWAMVAEDinoMoT.infer_action for B queries at once (a model with CAIR or none, no intent
+    encoder): the same calls in the same order, with the batch-1 checks lifted. The initial noise
+    of query i is torch.randn((1, H, A), generator=Generator("cpu").manual_seed(seeds[i])), as
+    infer_action draws it. `cair_inputs` = (prompts, history_dino_latents [B, D, T, h, w])."""
     B = input_image.shape[0]
     dev, dt = model.device, model.torch_dtype
     context = context.to(device=dev, dtype=dt)
     context_mask = context_mask.to(device=dev, dtype=torch.bool)
     context, context_mask = model._append_proprio_to_context(context, context_mask, proprio.to(device=dev, dtype=dt))
-    H = int(ARGS.horizon)
+    H = int(S["horizon"])
     latents_action = torch.cat([
         torch.randn((1, H, model.action_expert.action_dim), generator=torch.Generator(device="cpu").manual_seed(int(s)),
                     device="cpu", dtype=torch.float32) for s in seeds]).to(device=dev, dtype=dt)
@@ -419,6 +348,12 @@ def batched_infer_action(model, input_image, proprio, context, context_mask, see
                                                tiled=False, tile_size=(30, 52), tile_stride=(15, 26))
     first_frame_dino_latents = model._encode_single_frame_dino(input_image)
     fuse_flag = bool(getattr(model.video_expert, "fuse_vae_embedding_in_latents", False))
+    context_action, context_action_mask = context, context_mask
+    if getattr(model, "semantic_history_encoder", None) is not None:
+        prompts, history = cair_inputs
+        tokens = model._encode_semantic_history_tokens(prompts=prompts, semantic_image=input_image,
+                                                       history_dino_latents=history, tiled=False)
+        context_action, context_action_mask = model._append_intent_to_context(context, context_mask, tokens)
     static_kv_cache, static_attention_mask, static_seq_len = model._prefill_action_static_cache(
         first_frame_vae_latents=first_frame_vae_latents, first_frame_dino_latents=first_frame_dino_latents,
         latents_action=latents_action, context_video=context, context_video_mask=context_mask,
@@ -428,23 +363,29 @@ def batched_infer_action(model, input_image, proprio, context, context_mask, see
     for step_t, step_delta in zip(timesteps, deltas):
         timestep_action = step_t.unsqueeze(0).to(dtype=latents_action.dtype, device=dev)
         pred = model._predict_action_noise_with_static_cache(
-            latents_action=latents_action, timestep_action=timestep_action, context_action=context,
-            context_action_mask=context_mask, static_kv_cache=static_kv_cache, attention_mask=static_attention_mask,
-            static_seq_len=static_seq_len)
+            latents_action=latents_action, timestep_action=timestep_action, context_action=context_action,
+            context_action_mask=context_action_mask, static_kv_cache=static_kv_cache,
+            attention_mask=static_attention_mask, static_seq_len=static_seq_len)
         latents_action = model.infer_action_scheduler.step(pred, step_delta, latents_action)
     return {"action": latents_action.detach().to(device="cpu", dtype=torch.float32),
             "vae_latents": first_frame_vae_latents, "dino_latents": first_frame_dino_latents}
 
 
 def benchmark_inputs(model, batch):
-    """The official benchmark's inputs (scripts/benchmark_action_chunk_latency.py build_inputs)."""
-    s = sizes()
+    """The official benchmark's inputs (scripts/benchmark_action_chunk_latency.py build_inputs), on
+    the device in the model's dtype; with CAIR also the prompts and a random DINO history."""
     g = torch.Generator(device="cpu").manual_seed(20260721)
-    image = torch.rand((batch, 3, s["H"], s["W"]), generator=g, dtype=torch.float32).mul(2.0).sub(1.0)
-    context = torch.randn((batch, s["text_len"], int(model.text_dim)), generator=g, dtype=torch.float32)
-    context_mask = torch.ones((batch, s["text_len"]), dtype=torch.bool)
+    image = torch.rand((batch, 3, S["H"], S["W"]), generator=g, dtype=torch.float32).mul(2.0).sub(1.0)
+    context = torch.randn((batch, S["text_len"], int(model.text_dim)), generator=g, dtype=torch.float32)
+    context_mask = torch.ones((batch, S["text_len"]), dtype=torch.bool)
     proprio = torch.zeros((batch, int(model.proprio_dim)), dtype=torch.float32)
-    return image, context, context_mask, proprio
+    to = dict(device=model.device, dtype=model.torch_dtype)
+    cair = None
+    if getattr(model, "semantic_history_encoder", None) is not None:
+        history = torch.randn((batch, S["dino_embed"], len(S["history_offsets"]), S["H"] // 16, S["W"] // 16),
+                              generator=g, dtype=torch.float32)
+        cair = ([ARGS.cair_prompt] * batch, history.to(**to))
+    return image.to(**to), context.to(**to), context_mask.to(device=model.device), proprio.to(**to), cair
 
 
 def summarize(values):
@@ -456,34 +397,40 @@ def summarize(values):
             "p90": ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))], "min": ordered[0]}
 
 
-def time_official(model, timer, batch, mode):
-    image, context, context_mask, proprio = benchmark_inputs(model, batch)
+def official_call(model, batch, mode):
+    """The timed call: infer_action (batch 1), N infer_action calls, or batched_infer_action."""
+    image, context, context_mask, proprio, cair = benchmark_inputs(model, batch)
     seeds = [ARGS.seed + i for i in range(batch)]
+    steps, horizon = S["num_inference_steps"], S["horizon"]
+
+    def one(i):
+        extra = {} if cair is None else {"semantic_prompt": cair[0][i], "history_dino_latents": cair[1][i:i + 1]}
+        return model.infer_action(
+            prompt=None, input_image=image[i:i + 1], action_horizon=horizon, proprio=proprio[i:i + 1],
+            context=context[i:i + 1], context_mask=context_mask[i:i + 1], text_cfg_scale=1.0,
+            num_inference_steps=steps, seed=seeds[i], rand_device="cpu", tiled=False, use_static_kv_cache=True,
+            **extra)
 
     if mode == "infer_action":
-        def run():
-            return model.infer_action(
-                prompt=None, input_image=image, action_horizon=ARGS.horizon, proprio=proprio, context=context,
-                context_mask=context_mask, text_cfg_scale=1.0, num_inference_steps=ARGS.num_inference_steps,
-                seed=seeds[0], rand_device="cpu", tiled=False, use_static_kv_cache=True)
-    elif mode == "sequential":
-        def run():
-            return [model.infer_action(
-                prompt=None, input_image=image[i:i + 1], action_horizon=ARGS.horizon, proprio=proprio[i:i + 1],
-                context=context[i:i + 1], context_mask=context_mask[i:i + 1], text_cfg_scale=1.0,
-                num_inference_steps=ARGS.num_inference_steps, seed=seeds[i], rand_device="cpu", tiled=False,
-                use_static_kv_cache=True) for i in range(batch)]
-    else:
-        def run():
-            return batched_infer_action(model, image, proprio, context, context_mask, seeds, ARGS.num_inference_steps)
+        return lambda: one(0)
+    if mode == "sequential":
+        return lambda: [one(i) for i in range(batch)]
+    return lambda: batched_infer_action(model, image, proprio, context, context_mask, seeds, steps, cair)
 
+
+def time_official(model, timer, batch, mode):
+    run = official_call(model, batch, mode)
     for i in range(ARGS.warmup):
         run()
+    if DEVICE.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(DEVICE)
     totals, stages = [], {}
     for i in range(ARGS.iters):
         timer.reset()
+        sync()
         t0 = time.perf_counter()
         run()
+        sync()
         ms = 1000.0 * (time.perf_counter() - t0)
         totals.append(ms)
         st = timer.ms()
@@ -495,11 +442,16 @@ def time_official(model, timer, batch, mode):
     stages_ms = {k: summarize(v) for k, v in stages.items()}
     stages_ms["total"] = summarize(totals)
     med = stages_ms["total"]["median"]
-    return {"side": "official-python", "mode": mode, "batch": batch, "iters": ARGS.iters, "warmup": ARGS.warmup,
-            "threads": torch.get_num_threads(), "num_inference_steps": ARGS.num_inference_steps,
-            "action_horizon": ARGS.horizon, "static_cache": True, "stages_ms": stages_ms,
-            "mean_ms_per_action_chunk": stages_ms["total"]["mean"], "median_ms_per_action_chunk": med,
-            "chunks_per_second": 1000.0 * batch / med if med > 0 else 0.0, "latencies_ms": totals}
+    out = {"side": "official-python", "mode": mode, "batch": batch, "iters": ARGS.iters, "warmup": ARGS.warmup,
+           "device": str(DEVICE), "dtype": ARGS.dtype, "cuda_synchronized": DEVICE.type == "cuda",
+           "threads": torch.get_num_threads(), "num_inference_steps": S["num_inference_steps"],
+           "action_horizon": S["horizon"], "static_cache": True,
+           "cair": getattr(model, "semantic_history_encoder", None) is not None, "stages_ms": stages_ms,
+           "mean_ms_per_action_chunk": stages_ms["total"]["mean"], "median_ms_per_action_chunk": med,
+           "chunks_per_second": 1000.0 * batch / med if med > 0 else 0.0, "latencies_ms": totals}
+    if DEVICE.type == "cuda":
+        out["peak_memory_bytes"] = torch.cuda.max_memory_allocated(DEVICE)
+    return out
 
 
 def run_cxx_bench(model_dir, batch):
@@ -520,7 +472,7 @@ def run_cxx_bench(model_dir, batch):
 # Parity: same inputs + same initial noise on both sides
 # ----------------------------------------------------------------------------------------------
 def parity(model, out_dir, model_dir):
-    s = sizes()
+    s = S
     B = ARGS.parity_batch
     g = torch.Generator().manual_seed(ARGS.seed + 777)
     image = torch.rand((B, 3, s["H"], s["W"]), generator=g) * 2 - 1
@@ -534,16 +486,16 @@ def parity(model, out_dir, model_dir):
     single = []
     for i in range(B):
         single.append(model.infer_action(
-            prompt=None, input_image=image[i:i + 1], action_horizon=ARGS.horizon, proprio=state[i:i + 1],
-            context=context[i:i + 1], context_mask=context_mask[i:i + 1], num_inference_steps=ARGS.num_inference_steps,
+            prompt=None, input_image=image[i:i + 1], action_horizon=S["horizon"], proprio=state[i:i + 1],
+            context=context[i:i + 1], context_mask=context_mask[i:i + 1], num_inference_steps=S["num_inference_steps"],
             seed=int(seeds[i]), rand_device="cpu", tiled=False, use_static_kv_cache=True)["action"])
     single = torch.stack(single)
     uncached = model.infer_action(
-        prompt=None, input_image=image[:1], action_horizon=ARGS.horizon, proprio=state[:1], context=context[:1],
-        context_mask=context_mask[:1], num_inference_steps=ARGS.num_inference_steps, seed=int(seeds[0]),
+        prompt=None, input_image=image[:1], action_horizon=S["horizon"], proprio=state[:1], context=context[:1],
+        context_mask=context_mask[:1], num_inference_steps=S["num_inference_steps"], seed=int(seeds[0]),
         rand_device="cpu", tiled=False, use_static_kv_cache=False)["action"]
     batched = batched_infer_action(model, image, state, context, context_mask, seeds.tolist(),
-                                   ARGS.num_inference_steps)
+                                   S["num_inference_steps"])
     res = {
         "queries": B,
         "official_batched_vs_one_by_one_max_abs": float((batched["action"] - single).abs().max()),
@@ -562,7 +514,7 @@ def parity(model, out_dir, model_dir):
             model._encode_single_frame_dino = lambda *a, **k: orig(*a, **k) * 0.9
         try:
             moved = batched_infer_action(model, image, state, context, context_mask, seeds.tolist(),
-                                         ARGS.num_inference_steps)["action"]
+                                         S["num_inference_steps"])["action"]
         finally:
             if attr == "vae":
                 model.vae.encode = orig
@@ -625,82 +577,87 @@ def loaded_blas():
     return sorted(libs)
 
 
-def main():
-    out_dir = Path(ARGS.out).resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    model_dir = out_dir / "model"
-    batches = [int(b) for b in str(ARGS.batch).split(",") if b.strip()]
-    torch.set_num_threads(ARGS.threads)
-    off = import_official(ARGS.official_dir)
-    prov = official_provenance(ARGS.official_dir)
-    log(f"official code: {prov['path']} (commit {prov['commit'] or 'unknown'}, wan22 sha256 "
-        f"{prov['src_fastwam_models_wan22_sha256'][:12]})")
-    log("shims: " + ("; ".join(SHIMS) if SHIMS else "none needed"))
-    log(f"torch {torch.__version__}, threads {torch.get_num_threads()}, OPENBLAS_NUM_THREADS="
-        f"{os.environ.get('OPENBLAS_NUM_THREADS')}, BLAS {loaded_blas()}")
-    log(f"C++ side: stwam-bench {ARGS.cxx_bench or '(not run: not built or --cxx_bench=none)'}, "
-        f"stwam-act {ARGS.cxx_act or '(not run: not built or --cxx_act=none)'}")
+def build_model(off, notes):
+    """The official model of S on DEVICE in DTYPE. When CAIR cannot be built (no Qwen3-VL in the
+    installed transformers, say), builds it without CAIR and records why in `notes`."""
     t0 = time.perf_counter()
-    model, text_encoder = build_official_model(off, ARGS.seed)
+    try:
+        model, text_encoder, built = bom.build_official_model(off, S, ARGS.seed, DEVICE, DTYPE,
+                                                              perturb=not ARGS.no_export)
+    except Exception as e:  # noqa: BLE001  (only the CAIR part may fail over to the model without it)
+        if not S["cair"]:
+            raise
+        notes["cair_error"] = f"{type(e).__name__}: {e}"
+        log(f"CAIR could not be built ({notes['cair_error']}); building the official model without CAIR")
+        S["cair"] = None
+        gc.collect()
+        if DEVICE.type == "cuda":
+            torch.cuda.empty_cache()
+        model, text_encoder, built = bom.build_official_model(off, S, ARGS.seed, DEVICE, DTYPE,
+                                                              perturb=not ARGS.no_export)
+    notes.update(built)
+    notes["build_s"] = time.perf_counter() - t0
+    n = sum(p.numel() for p in model.parameters())
     log(f"built FastWAMVAEDinoMoT (WanVideoDiT + DinoVideoDiT + ActionDiT in MoT, WanVideoVAE38, DinoVideoEncoder, "
-        f"no CAIR) at {sizes()} in {time.perf_counter() - t0:.1f} s")
-    export_model_dir(model, text_encoder, model_dir)
-    summary = {"official": prov,
-               "official_config": "none: the official repo has no demo/tiny config (configs/model/*.yaml are "
-                                  "paper-sized); built from its classes FastWAMVAEDinoMoT(WanVideoDiT, DinoVideoDiT, "
-                                  "ActionDiT, MoT, WanVideoVAE38, DinoVideoEncoder/_DinoViT), no CAIR",
-               "shims": SHIMS, "sizes": sizes(), "model_dir": str(model_dir),
-               "torch": torch.__version__, "threads": ARGS.threads, "blas_threads_env": os.environ.get(
-                   "OPENBLAS_NUM_THREADS"), "blas": loaded_blas(), "iters": ARGS.iters, "warmup": ARGS.warmup,
-               "seed": ARGS.seed, "results": {}}
-    if ARGS.export_only:
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        return
-    if not ARGS.no_parity:
-        summary["parity"] = parity(model, out_dir, model_dir)
-    if not ARGS.parity_only:
-        timer = StageTimer(model)
-        rounds = {}  # batch -> list of per-round entries
-        for rnd in range(ARGS.rounds):
-            for b in batches:
-                modes = ["infer_action"] if b == 1 else (["batched"] + (["sequential"] if ARGS.sequential else []))
-                entry = {}
-                for mode in modes:
-                    log(f"round {rnd + 1}/{ARGS.rounds}: timing official {mode} at batch {b} "
-                        f"({ARGS.warmup} warm-up + {ARGS.iters} timed)")
-                    entry["official" if mode != "sequential" else "official_sequential"] = \
-                        time_official(model, timer, b, mode)
-                if ARGS.cxx_bench:
-                    entry["cxx"] = run_cxx_bench(model_dir, b)
-                rounds.setdefault(b, []).append(entry)
-        for b, entries in rounds.items():
-            # One round: that round's numbers. Several (alternating Python and C++ runs, which evens
-            # out a shared machine's load): the round with the median official total.
-            key = lambda e: e["official"]["stages_ms"]["total"]["median"]
-            entry = dict(sorted(entries, key=key)[(len(entries) - 1) // 2])
-            for side in ("official", "official_sequential", "cxx"):
-                if side in entry:
-                    suffix = {"official": "", "official_sequential": "_sequential", "cxx": ""}[side]
-                    name = ("cxx" if side == "cxx" else "official") + f"_b{b}{suffix}.json"
-                    (out_dir / name).write_text(json.dumps(entry[side], indent=2) + "\n")
-            off_meds = [key(e) for e in entries]
-            cxx_meds = [e["cxx"]["stages_ms"]["total"]["median"] for e in entries
-                        if "stages_ms" in e.get("cxx", {})]
-            if cxx_meds:
-                entry["ratio_official_over_cxx"] = statistics.median(off_meds) / statistics.median(cxx_meds)
-            if len(entries) > 1:
-                entry["rounds"] = {"official_total_medians_ms": off_meds, "cxx_total_medians_ms": cxx_meds}
-            summary["results"][str(b)] = entry
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        f"{'CAIR' if S['cair'] else 'no CAIR'}; {n / 1e6:.1f}M parameters) on {DEVICE} in {ARGS.dtype} "
+        f"in {notes['build_s']:.1f} s")
+    notes["parameters"] = n
+    return model, text_encoder
 
-    # Summary table.
-    print("\n=== official Python vs stwam-serve C++ (median ms per call; same weights, same machine) ===")
+
+def write_json(path, value):
+    path.write_text(json.dumps(value, indent=2) + "\n")
+
+
+def run_timing(model, out_dir, model_dir, batches, summary):
+    """Times every batch size (and the C++ side on the exported model) --rounds times; writes
+    official_b<N>.json (cxx_b<N>.json) as each finishes and the median round's at the end."""
+    timer = StageTimer(model)
+    rounds = {}  # batch -> list of per-round entries
+    key = lambda e: e["official"]["stages_ms"]["total"]["median"]  # noqa: E731
+    for rnd in range(ARGS.rounds):
+        for b in batches:
+            modes = ["infer_action"] if b == 1 else (["batched"] + (["sequential"] if ARGS.sequential else []))
+            entry = {}
+            for mode in modes:
+                log(f"round {rnd + 1}/{ARGS.rounds}: timing official {mode} at batch {b} "
+                    f"({ARGS.warmup} warm-up + {ARGS.iters} timed)")
+                entry["official" if mode != "sequential" else "official_sequential"] = \
+                    time_official(model, timer, b, mode)
+            if ARGS.cxx_bench:
+                entry["cxx"] = run_cxx_bench(model_dir, b)
+            rounds.setdefault(b, []).append(entry)
+            write_json(out_dir / f"official_b{b}.json", entry["official"])
+            summary["results"].setdefault(str(b), entry)
+            write_json(out_dir / "summary.json", summary)
+    for b, entries in rounds.items():
+        # One round: that round's numbers. Several (alternating Python and C++ runs, which evens
+        # out a shared machine's load): the round with the median official total.
+        entry = dict(sorted(entries, key=key)[(len(entries) - 1) // 2])
+        for side in ("official", "official_sequential", "cxx"):
+            if side in entry:
+                suffix = {"official": "", "official_sequential": "_sequential", "cxx": ""}[side]
+                name = ("cxx" if side == "cxx" else "official") + f"_b{b}{suffix}.json"
+                write_json(out_dir / name, entry[side])
+        off_meds = [key(e) for e in entries]
+        cxx_meds = [e["cxx"]["stages_ms"]["total"]["median"] for e in entries if "stages_ms" in e.get("cxx", {})]
+        if cxx_meds:
+            entry["ratio_official_over_cxx"] = statistics.median(off_meds) / statistics.median(cxx_meds)
+        if len(entries) > 1:
+            entry["rounds"] = {"official_total_medians_ms": off_meds, "cxx_total_medians_ms": cxx_meds}
+        summary["results"][str(b)] = entry
+
+
+def print_table(summary, out_dir):
+    print("\n=== official Python" + (" vs stwam-serve C++" if ARGS.cxx_bench else "") +
+          f" (median ms per call; {DEVICE}, {ARGS.dtype}) ===")
     print(f"threads={ARGS.threads} OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')} "
           f"iters={ARGS.iters} warmup={ARGS.warmup}")
     for b, e in summary["results"].items():
         o = e["official"]["stages_ms"]
         line = f"batch {b}: official {o['total']['median']:.1f} ms ("
-        line += ", ".join(f"{k} {o[k]['median']:.1f}" for k in ("vae", "dino", "prefill", "denoise", "other") if k in o)
+        line += ", ".join(f"{k} {o[k]['median']:.1f}" for k in ("vae", "dino", "vlm", "cair", "prefill", "denoise",
+                                                                 "other") if k in o)
         line += ")"
         if "official_sequential" in e:
             line += f"; {b} x infer_action {e['official_sequential']['stages_ms']['total']['median']:.1f} ms"
@@ -721,6 +678,58 @@ def main():
             print(f"parity: official side only (pass --cxx_act); batched vs one by one "
                   f"{p['official_batched_vs_one_by_one_max_abs']:.3g}")
     print(f"written: {out_dir}/summary.json")
+
+
+def describe_official_config():
+    what = ("built from its classes FastWAMVAEDinoMoT(WanVideoDiT, DinoVideoDiT, ActionDiT, MoT, WanVideoVAE38, "
+            "DinoVideoEncoder/_DinoViT" + (", QwenDINOHistoryActionAdapter with a random Qwen3-VL)" if S["cair"]
+                                          else "), no CAIR"))
+    if CONFIG is None:
+        return "none: the official repo has no demo/tiny config (configs/model/*.yaml are paper-sized); " + what
+    return f"our {ARGS.preset or ARGS.config} config.json (sizes mapped by scripts/bench_official_model.py); " + what
+
+
+def main():
+    out_dir = Path(ARGS.out).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model_dir = out_dir / "model"
+    batches = [int(b) for b in str(ARGS.batch).split(",") if b.strip()]
+    torch.set_num_threads(ARGS.threads)
+    off = import_official(ARGS.official_dir)
+    prov = official_provenance(ARGS.official_dir)
+    log(f"official code: {prov['path']} (commit {prov['commit'] or 'unknown'}, wan22 sha256 "
+        f"{prov['src_fastwam_models_wan22_sha256'][:12]})")
+    log("shims: " + ("; ".join(SHIMS) if SHIMS else "none needed"))
+    log(f"torch {torch.__version__}, threads {torch.get_num_threads()}, OPENBLAS_NUM_THREADS="
+        f"{os.environ.get('OPENBLAS_NUM_THREADS')}, BLAS {loaded_blas()}")
+    if ARGS.no_export:
+        log("--no_export: built on the device and timed only (no model directory, parity or C++ runs)")
+    else:
+        log(f"C++ side: stwam-bench {ARGS.cxx_bench or '(not run: not built or --cxx_bench=none)'}, "
+            f"stwam-act {ARGS.cxx_act or '(not run: not built or --cxx_act=none)'}")
+    if CONFIG is not None:
+        write_json(out_dir / "stwam_config.json", CONFIG)
+    notes = {}
+    model, text_encoder = build_model(off, notes)
+    summary = {"official": prov, "official_config": describe_official_config(), "shims": SHIMS, "sizes": S,
+               "device": str(DEVICE), "dtype": ARGS.dtype, "build": notes,
+               "device_name": torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else None,
+               "torch": torch.__version__, "torch_cuda": getattr(torch.version, "cuda", None),
+               "threads": ARGS.threads, "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS"),
+               "blas": loaded_blas(), "iters": ARGS.iters, "warmup": ARGS.warmup, "seed": ARGS.seed, "results": {}}
+    if not ARGS.no_export:
+        bom.export_model_dir(model, text_encoder, S, model_dir, save_safetensors,
+                             REPO_ROOT / "models" / "default" / "spiece.model", log)
+        summary["model_dir"] = str(model_dir)
+    if ARGS.export_only:
+        write_json(out_dir / "summary.json", summary)
+        return
+    if not ARGS.no_parity and not ARGS.no_export:
+        summary["parity"] = parity(model, out_dir, model_dir)
+    if not ARGS.parity_only:
+        run_timing(model, out_dir, model_dir, batches, summary)
+    write_json(out_dir / "summary.json", summary)
+    print_table(summary, out_dir)
 
 
 if __name__ == "__main__":
