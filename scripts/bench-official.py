@@ -6,7 +6,7 @@ github.com/Thu-WangMX/ST-WAM-Semantic-Temporal-World-Action-Model, never vendore
 scripts/bench_official_model.py) with random weights from --seed and times one action chunk of the
 official inference at each --batch, on --device in --dtype. Two modes:
 
-* Export (the default; CPU or CUDA, float32): the "official demo size" of issue 19 -- 4 layers, 4
+* Export (the default; CPU or CUDA, float32): the "official demo size" -- 4 layers, 4
   heads of dim 32, video/DINO/action hidden 256/128/128, two 96x96 views side by side (96x192),
   Wan2.2 VAE base dim 32, "Dual-Space w/o CAIR" -- or the size flags; writes a model directory that
   stwam-serve loads (config.json, dataset_stats.json, model.pt written by the official
@@ -134,7 +134,7 @@ def parse_args():
     p.add_argument("--sequential", action="store_true")
     p.add_argument("--rounds", type=int, default=1,
                    help="alternate Python and C++ timing this many times; the ratio uses the medians over rounds")
-    # Sizes of the export mode (defaults: the official demo size of issue 19; the unspecified ones follow our
+    # Sizes of the export mode (defaults: the official demo size; the unspecified ones follow our
     # demo preset).
     p.add_argument("--layers", type=int, default=4)
     p.add_argument("--heads", type=int, default=4)
