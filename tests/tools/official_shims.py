@@ -1,10 +1,12 @@
-"""Shims that let the official ST-WAM modules import and run on Debian bookworm's python3-torch 1.13.
+"""Shims that let the official ST-WAM modules import and run on Debian bookworm's python3-torch 1.13
+and on a plain PyTorch install (the GPU machine of scripts/gpu-check.sh, which may lack numpy too:
+only load_safetensors needs it).
 
 Each is installed only where the real package is missing, and none changes the arithmetic of the code
 it stands in for: a plain-math F.scaled_dot_product_attention (what PyTorch documents as equivalent),
-an einops.rearrange/repeat subset (reshape/permute/expand), a minimal safetensors reader/writer, and
-import stubs for transformers and imageio (their users are not called). Shared by the generators in
-tests/tools/ and by scripts/bench-official.py.
+an einops.rearrange/repeat subset (reshape/permute/expand), a minimal safetensors reader/writer, a
+pass-through tqdm, and import stubs for transformers, imageio and PIL (their users are not called).
+Shared by the generators in tests/tools/ and by scripts/bench-official.py.
 """
 
 import json
@@ -17,7 +19,6 @@ import types
 from pathlib import Path
 
 try:
-    import numpy as np
     import torch
     import torch.nn.functional as F
 except ImportError:
@@ -133,6 +134,7 @@ def save_safetensors(tensors, path, metadata=None):
 
 
 def load_safetensors(path):
+    import numpy as np  # Here only: a plain torch install (the GPU machine's) may lack numpy.
     np_types = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "I32": np.int32, "BOOL": np.bool_,
                 "F16": np.float16, "U8": np.uint8}
     with open(path, "rb") as f:
@@ -194,6 +196,27 @@ def install_shims():
         mod.AutoTokenizer = mod.AutoModel = mod.AutoProcessor = _Unavailable
         sys.modules["transformers"] = mod
         SHIMS.append("transformers (import stub: AutoTokenizer, unused)")
+    try:
+        import tqdm  # noqa: F401
+    except ImportError:
+        mod = types.ModuleType("tqdm")
+        mod.tqdm = lambda iterable=None, *a, **k: iterable
+        sys.modules["tqdm"] = mod
+        SHIMS.append("tqdm (progress bars off: returns the iterable)")
+    try:
+        import PIL  # noqa: F401
+    except ImportError:
+        mod, sub = types.ModuleType("PIL"), types.ModuleType("PIL.Image")
+
+        class _NoImage:
+            def __init__(self, *a, **k):
+                raise NotImplementedError("PIL shim: images are not available (CAIR's processor needs the real PIL)")
+
+        sub.Image = _NoImage
+        sub.fromarray = _NoImage
+        mod.Image = sub
+        sys.modules["PIL"], sys.modules["PIL.Image"] = mod, sub
+        SHIMS.append("PIL (import stub: the official VLM image path, unused without CAIR)")
     try:
         import imageio  # noqa: F401
     except ImportError:
