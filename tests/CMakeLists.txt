@@ -12,6 +12,20 @@ stwam_set_warnings(stwam_model_tests)
 target_compile_definitions(stwam_model_tests PRIVATE
   STWAM_DEFAULT_PARITY_DIR="${PROJECT_SOURCE_DIR}/../shared/fixtures/parity")
 
+# stwam-bench --print_config: the resolved config.json that another implementation builds the same model
+# from (scripts/bench-official.py --preset); the preset's sizes and the --cair switch must show in it.
+add_test(NAME tools.stwam_bench_print_config COMMAND stwam-bench --preset=paper-libero --print_config)
+set_tests_properties(tools.stwam_bench_print_config PROPERTIES LABELS "unit"
+                     PASS_REGULAR_EXPRESSION "\"image_width\": 448")
+add_test(NAME tools.stwam_bench_print_config_cair COMMAND stwam-bench --preset=demo --cair --print_config)
+set_tests_properties(tools.stwam_bench_print_config_cair PROPERTIES LABELS "unit"
+                     PASS_REGULAR_EXPRESSION "\"cair\": {[^}]*\"enabled\": true")
+# --batch=1,2: every size on one model, the reports in --batch order.
+add_test(NAME tools.stwam_bench_batch_list
+         COMMAND stwam-bench --preset=tiny --batch=1,2 --iters=1 --warmup=0 --threads=1 --json)
+set_tests_properties(tools.stwam_bench_batch_list PROPERTIES LABELS "unit"
+                     PASS_REGULAR_EXPRESSION "^\\[.*\"batch\": 1,.*\"batch\": 2,.*\\]")
+
 # Torch-free wrapper around the real libsentencepiece (it must never share a process with
 # LibTorch); the tokenizer tests run it as a subprocess to compare ids.
 if(TARGET PkgConfig::SENTENCEPIECE)

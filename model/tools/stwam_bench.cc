@@ -3,6 +3,7 @@
 //   stwam-bench --preset=demo --batch=4 --iters=20
 //   stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json
 //   stwam-bench --preset=paper-libero --count_params
+//   stwam-bench --preset=paper-libero --print_config > paper-libero.json
 #include <torch/torch.h>
 
 #include <algorithm>
@@ -11,6 +12,7 @@
 #include <iostream>
 #include <map>
 #include <nlohmann/json.hpp>
+#include <sstream>
 #include <string>
 #include <vector>
 
@@ -27,26 +29,48 @@ struct Flags {
   std::string config;
   std::string device = "cpu";
   std::string dtype = "fp32";
-  int batch = 1;
+  std::vector<int> batches = {1};  // --batch=1,4,8: each size on the one loaded model.
   int iters = 20;
   int warmup = 3;
   int threads = 0;
   bool no_static_cache = false;
   bool json = false;
   bool count_params = false;
+  bool print_config = false;
   bool cair = false;
 };
 
 [[noreturn]] void Usage(const std::string& error) {
   if (!error.empty()) std::cerr << "stwam-bench: " << error << "\n\n";
-  std::cerr << "usage: stwam-bench [--preset=NAME | --model_dir=DIR | --config=FILE] [--device=cpu|cuda[:N]] "
-               "[--dtype=fp32|bf16|fp16]\n"
-               "                   [--batch=N] [--iters=N] [--warmup=N] [--threads=N] [--no_static_cache] [--json]\n"
-               "                   [--count_params] [--cair]\n"
-               "--config runs a config.json with random weights (any size, no weight files)\n"
-               "--cair turns CAIR (and its Qwen3-VL) on for a preset that has it off (tiny, demo)\n"
-               "presets: paper-libero, paper-robotwin, tiny, demo\n";
+  std::cerr
+      << "usage: stwam-bench [--preset=NAME | --model_dir=DIR | --config=FILE] [--device=cpu|cuda[:N]] "
+         "[--dtype=fp32|bf16|fp16]\n"
+         "                   [--batch=N[,N...]] [--iters=N] [--warmup=N] [--threads=N] [--no_static_cache] [--json]\n"
+         "                   [--count_params] [--print_config] [--cair]\n"
+         "--config runs a config.json with random weights (any size, no weight files)\n"
+         "--cair turns CAIR (and its Qwen3-VL) on for a preset that has it off (tiny, demo)\n"
+         "--batch=1,4,8 times each size on one loaded model; --json then prints an array\n"
+         "--print_config writes the resolved config.json to stdout and exits (what another\n"
+         "implementation needs to build the same model; scripts/bench-official.py --config)\n"
+         "presets: paper-libero, paper-robotwin, tiny, demo\n";
   std::exit(error.empty() ? 0 : 2);
+}
+
+std::vector<int> ParseBatches(const std::string& value) {
+  std::vector<int> out;
+  std::stringstream list(value);
+  for (std::string item; std::getline(list, item, ',');) {
+    try {
+      size_t used = 0;
+      const int v = std::stoi(item, &used);
+      if (v < 1 || used != item.size()) throw std::out_of_range("");
+      out.push_back(v);
+    } catch (const std::exception&) {
+      Usage("--batch needs integers >= 1 separated by commas, got '" + value + "'");
+    }
+  }
+  if (out.empty()) Usage("--batch needs at least one size");
+  return out;
 }
 
 Flags ParseFlags(int argc, char** argv) {
@@ -78,7 +102,7 @@ Flags ParseFlags(int argc, char** argv) {
     else if (key == "dtype")
       f.dtype = value;
     else if (key == "batch")
-      f.batch = as_int(1);
+      f.batches = ParseBatches(value);
     else if (key == "iters")
       f.iters = as_int(1);
     else if (key == "warmup")
@@ -91,6 +115,8 @@ Flags ParseFlags(int argc, char** argv) {
       f.json = true;
     else if (key == "count_params")
       f.count_params = true;
+    else if (key == "print_config")
+      f.print_config = true;
     else if (key == "cair")
       f.cair = true;
     else
@@ -151,23 +177,114 @@ int CountParams(const stwam::ModelConfig& config, bool json) {
   return 0;
 }
 
+// The queries stwam-bench times: random images, states and DINO histories, one instruction.
+std::vector<stwam::PolicyQuery> MakeBatch(const stwam::ModelConfig& config, int size,
+                                          const std::shared_ptr<const stwam::TextContext>& text) {
+  torch::manual_seed(1);
+  std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(size));
+  for (size_t i = 0; i < batch.size(); ++i) {
+    auto& q = batch[i];
+    q.image = torch::rand({3, config.image_height, config.image_width}) * 2 - 1;
+    q.state = torch::randn({config.state_dim}) * 0.1;
+    q.history_dino =
+        torch::randn({config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
+    q.text = text;
+    q.noise_seed = i;
+    // With CAIR the policy runs its Qwen3-VL on the image and instruction (the `vlm` stage).
+  }
+  return batch;
+}
+
+const std::vector<std::string> kStageOrder = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
+
+// Times --iters chunks of `batch_size` queries after --warmup; the report of one batch size
+// (stages_ms: mean/median/p90 per stage; `text` is the instruction encoding, timed apart).
+nlohmann::json BenchBatch(stwam::Policy& policy, const stwam::ModelConfig& config, const Flags& flags,
+                          const stwam::CpuThreads& cpu_threads, int batch_size,
+                          const std::shared_ptr<const stwam::TextContext>& text, const std::vector<double>& text_ms) {
+  const auto batch = MakeBatch(config, batch_size, text);
+  std::map<std::string, std::vector<double>> stages;
+  const int total = flags.warmup + flags.iters;
+  for (int it = 0; it < total; ++it) {
+    auto out = policy.Act(batch);
+    if (it < flags.warmup) continue;
+    const auto& t = out.timings;
+    stages["vae"].push_back(t.vae);
+    stages["dino"].push_back(t.dino);
+    stages["vlm"].push_back(t.vlm);
+    stages["cair"].push_back(t.cair);
+    stages["prefill"].push_back(t.prefill);
+    stages["denoise"].push_back(t.denoise);
+    stages["total"].push_back(t.total);
+    if (!flags.json)
+      std::fprintf(stderr, "\r  batch %d iteration %d/%d: %.1f ms", batch_size, it - flags.warmup + 1, flags.iters,
+                   t.total);
+  }
+  if (!flags.json) std::fprintf(stderr, "\n");
+  stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());
+
+  nlohmann::json report = {
+      {"model", config.name},
+      {"device", flags.device},
+      {"dtype", flags.dtype},
+      {"batch", batch_size},
+      {"iters", flags.iters},
+      {"static_cache", !flags.no_static_cache},
+      {"threads", cpu_threads.intra_op},
+      {"blas",
+       {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
+  for (const auto& name : kStageOrder) {
+    auto s = Summarize(stages[name]);
+    report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
+  }
+  const double total_median = Summarize(stages["total"]).median;
+  report["chunks_per_second"] = total_median > 0 ? 1000.0 * batch_size / total_median : 0.0;
+  return report;
+}
+
+void PrintReport(const nlohmann::json& report, const stwam::ModelConfig& config, const Flags& flags,
+                 const stwam::CpuThreads& cpu_threads) {
+  std::printf("%s  device=%s dtype=%s batch=%d static_cache=%s threads=%d iters=%d (after %d warm-up)\n",
+              config.name.c_str(), flags.device.c_str(), flags.dtype.c_str(), report["batch"].get<int>(),
+              flags.no_static_cache ? "off" : "on", cpu_threads.intra_op, flags.iters, flags.warmup);
+  std::printf("  CPU threads: %s\n", stwam::Describe(cpu_threads).c_str());
+  std::printf("  %-8s %10s %10s %10s\n", "stage", "mean ms", "median ms", "p90 ms");
+  for (const auto& name : kStageOrder) {
+    const auto& s = report["stages_ms"][name];
+    std::printf("  %-8s %10.2f %10.2f %10.2f\n", name.c_str(), s["mean"].get<double>(), s["median"].get<double>(),
+                s["p90"].get<double>());
+  }
+  std::printf("  throughput: %.2f chunks/s (text encoded once per instruction, not in total)\n",
+              report["chunks_per_second"].get<double>());
+}
+
+// The model config of --model_dir, --config or --preset (default tiny), with --cair applied.
+stwam::ModelConfig ResolveConfig(const Flags& flags) {
+  if (!flags.model_dir.empty() + !flags.config.empty() + !flags.preset.empty() > 1)
+    Usage("give one of --preset, --model_dir and --config");
+  stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
+                              : !flags.config.empty()
+                                  ? stwam::LoadConfigFile(flags.config)
+                                  : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
+  if (flags.cair) {
+    if (!flags.model_dir.empty()) Usage("--cair applies to presets and --config only");
+    config.cair.enabled = true;
+    config.Validate();
+  }
+  return config;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   Flags flags = ParseFlags(argc, argv);
   try {
-    if (!flags.model_dir.empty() + !flags.config.empty() + !flags.preset.empty() > 1)
-      Usage("give one of --preset, --model_dir and --config");
-    stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
-                                : !flags.config.empty()
-                                    ? stwam::LoadConfigFile(flags.config)
-                                    : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
-    if (flags.cair) {
-      if (!flags.model_dir.empty()) Usage("--cair applies to presets and --config only");
-      config.cair.enabled = true;
-      config.Validate();
-    }
+    const stwam::ModelConfig config = ResolveConfig(flags);
     if (flags.count_params) return CountParams(config, flags.json);
+    if (flags.print_config) {
+      std::cout << stwam::ConfigToJson(config) << "\n";
+      return 0;
+    }
 
     stwam::PolicyOptions options;
     options.device = torch::Device(flags.device);
@@ -189,70 +306,14 @@ int main(int argc, char** argv) {
       text_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     }
 
-    torch::manual_seed(1);
-    std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(flags.batch));
-    for (size_t i = 0; i < batch.size(); ++i) {
-      auto& q = batch[i];
-      q.image = torch::rand({3, config.image_height, config.image_width}) * 2 - 1;
-      q.state = torch::randn({config.state_dim}) * 0.1;
-      q.history_dino = torch::randn(
-          {config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
-      q.text = text;
-      q.noise_seed = i;
-      // With CAIR the policy runs its Qwen3-VL on the image and instruction (the `vlm` stage).
+    nlohmann::json reports = nlohmann::json::array();
+    for (int batch_size : flags.batches) {
+      auto report = BenchBatch(*policy, config, flags, cpu_threads, batch_size, text, text_ms);
+      if (!flags.json) PrintReport(report, config, flags, cpu_threads);
+      reports.push_back(std::move(report));
     }
-
-    std::map<std::string, std::vector<double>> stages;
-    const int total = flags.warmup + flags.iters;
-    for (int it = 0; it < total; ++it) {
-      auto out = policy->Act(batch);
-      if (it < flags.warmup) continue;
-      const auto& t = out.timings;
-      stages["vae"].push_back(t.vae);
-      stages["dino"].push_back(t.dino);
-      stages["vlm"].push_back(t.vlm);
-      stages["cair"].push_back(t.cair);
-      stages["prefill"].push_back(t.prefill);
-      stages["denoise"].push_back(t.denoise);
-      stages["total"].push_back(t.total);
-      if (!flags.json)
-        std::fprintf(stderr, "\r  iteration %d/%d: %.1f ms", it - flags.warmup + 1, flags.iters, t.total);
-    }
-    if (!flags.json) std::fprintf(stderr, "\n");
-    stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());
-
-    const std::vector<std::string> order = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
-    nlohmann::json report = {
-        {"model", config.name},
-        {"device", flags.device},
-        {"dtype", flags.dtype},
-        {"batch", flags.batch},
-        {"iters", flags.iters},
-        {"static_cache", !flags.no_static_cache},
-        {"threads", cpu_threads.intra_op},
-        {"blas",
-         {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
-    for (const auto& name : order) {
-      auto s = Summarize(stages[name]);
-      report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
-    }
-    const double total_median = Summarize(stages["total"]).median;
-    report["chunks_per_second"] = total_median > 0 ? 1000.0 * flags.batch / total_median : 0.0;
-    if (flags.json) {
-      std::cout << report.dump(2) << "\n";
-      return 0;
-    }
-    std::printf("%s  device=%s dtype=%s batch=%d static_cache=%s threads=%d iters=%d (after %d warm-up)\n",
-                config.name.c_str(), flags.device.c_str(), flags.dtype.c_str(), flags.batch,
-                flags.no_static_cache ? "off" : "on", cpu_threads.intra_op, flags.iters, flags.warmup);
-    std::printf("  CPU threads: %s\n", stwam::Describe(cpu_threads).c_str());
-    std::printf("  %-8s %10s %10s %10s\n", "stage", "mean ms", "median ms", "p90 ms");
-    for (const auto& name : order) {
-      auto s = Summarize(stages[name]);
-      std::printf("  %-8s %10.2f %10.2f %10.2f\n", name.c_str(), s.mean, s.median, s.p90);
-    }
-    std::printf("  throughput: %.2f chunks/s (text encoded once per instruction, not in total)\n",
-                report["chunks_per_second"].get<double>());
+    // One batch size: its report object; several: an array of the reports, in --batch order.
+    if (flags.json) std::cout << (reports.size() == 1 ? reports[0] : reports).dump(2) << "\n";
     return 0;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "stwam-bench: %s\n", e.what());
