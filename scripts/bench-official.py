@@ -14,7 +14,7 @@ official inference at each --batch, on --device in --dtype. Two modes:
   optionally runs the C++ side on the same weights (stwam-bench for timings, stwam-act for a
   numerical check on the same inputs and initial noise) in the same run.
 * --no_export (implied by --config and --preset): every size from one of our config.json files
-  (--config, or --preset through `stwam-config --preset=NAME`), CAIR included when the config has
+  (--config, or --preset through `stwam-bench --preset=NAME --print_config`), CAIR included when the config has
   it, built directly on the device in the dtype; times only (paper sizes are billions of
   parameters). The caller runs stwam-bench at the same preset (scripts/gpu-check.sh does).
 
@@ -25,7 +25,7 @@ re-executes itself with /usr/bin/python3 when `python3` has no torch):
   /usr/bin/python3 scripts/bench-official.py --official_dir=/tmp/stwam-official --official_commit=df335b0 \
       --out=out/official --batch=1,4 --threads=2 --blas_threads=1 --iters=20 --warmup=3 --seed=0
   python3 scripts/bench-official.py --official_dir=... --out=out/gpu/official --preset=paper-libero \
-      --stwam_config=build/gpu/model/stwam-config --device=cuda --dtype=bf16 --batch=1,4,8,16
+      --cxx_bench=build/gpu/model/stwam-bench --device=cuda --dtype=bf16 --batch=1,4,8,16
 
   --official_dir    checkout of the official repo (needs src/fastwam)
   --official_commit recorded in the JSON when --official_dir has no .git (a git archive)
@@ -35,8 +35,7 @@ re-executes itself with /usr/bin/python3 when `python3` has no torch):
   --device          cpu (default), cuda or cuda:N; CUDA timings are synchronised (below)
   --dtype           fp32 (default) or bf16 (bf16 needs --no_export)
   --config FILE     our config.json: every size from it (implies --no_export)
-  --preset NAME     our preset: its config.json from --stwam_config (implies --no_export)
-  --stwam_config    stwam-config for --preset: 'auto' (default) = build/ci/model/stwam-config, or a path
+  --preset NAME     our preset: its config.json from `--cxx_bench --print_config` (implies --no_export)
   --no_export       build on the device and time only: no model directory, parity or C++ runs
   --no_cair         build the official model without CAIR even when the config has it
   --cair_prompt     the instruction CAIR's VLM reads (default: the official benchmark's)
@@ -88,6 +87,7 @@ import argparse
 import gc
 import hashlib
 import json
+import math
 import os
 import re
 import statistics
@@ -110,9 +110,8 @@ def parse_args():
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
     p.add_argument("--config", default=None, help="our config.json: every size from it (implies --no_export)")
-    p.add_argument("--preset", default=None, help="our preset, through --stwam_config (implies --no_export)")
-    p.add_argument("--stwam_config", default="auto",
-                   help="stwam-config for --preset; 'auto' = build/ci/model/stwam-config")
+    p.add_argument("--preset", default=None,
+                   help="our preset, through `--cxx_bench --print_config` (implies --no_export)")
     p.add_argument("--no_export", action="store_true", help="build on the device and time only")
     p.add_argument("--no_cair", action="store_true", help="no CAIR on the official side even when the config has it")
     p.add_argument("--cair_prompt", default="Adjust the bottle.")
@@ -182,6 +181,8 @@ def _resolve_tool(value, name):
     return value
 
 
+# --preset asks stwam-bench for the preset's config.json, also when it is not run for timings.
+CONFIG_TOOL = _resolve_tool(ARGS.cxx_bench, "stwam-bench") if ARGS.preset else None
 ARGS.cxx_bench = None if ARGS.no_export else _resolve_tool(ARGS.cxx_bench, "stwam-bench")
 ARGS.cxx_act = None if ARGS.no_export else _resolve_tool(ARGS.cxx_act, "stwam-act")
 
@@ -247,10 +248,10 @@ def official_provenance(official_dir):
 def load_sizes():
     """The size dict (bench_official_model) and, with --config/--preset, our config.json as a dict."""
     if ARGS.preset:
-        tool = _resolve_tool(ARGS.stwam_config, "stwam-config")
+        tool = CONFIG_TOOL
         if not tool:
-            sys.exit("--preset needs stwam-config (build it, or give --stwam_config=PATH or --config=FILE)")
-        r = subprocess.run([tool, f"--preset={ARGS.preset}"], capture_output=True, text=True)
+            sys.exit("--preset needs stwam-bench (build it, or give --cxx_bench=PATH or --config=FILE)")
+        r = subprocess.run([tool, f"--preset={ARGS.preset}", "--print_config"], capture_output=True, text=True)
         if r.returncode != 0:
             sys.exit(f"{tool} --preset={ARGS.preset} failed (rc {r.returncode}): {r.stderr.strip()}")
         config = json.loads(r.stdout)
@@ -454,6 +455,20 @@ def time_official(model, timer, batch, mode):
     return out
 
 
+def time_official_or_error(model, timer, batch, mode):
+    """time_official, or {"error": ...} when the batch fails (out of device memory at a large
+    batch, say), so that the other batch sizes still run."""
+    try:
+        return time_official(model, timer, batch, mode)
+    except Exception as e:  # noqa: BLE001  (recorded in the JSON; the next batch size runs)
+        log(f"official {mode} at batch {batch} failed: {type(e).__name__}: {str(e)[:500]}")
+        gc.collect()
+        if DEVICE.type == "cuda":
+            torch.cuda.empty_cache()
+        return {"side": "official-python", "mode": mode, "batch": batch, "device": str(DEVICE),
+                "dtype": ARGS.dtype, "error": f"{type(e).__name__}: {str(e)[:2000]}"}
+
+
 def run_cxx_bench(model_dir, batch):
     cmd = [ARGS.cxx_bench, f"--model_dir={model_dir}", f"--batch={batch}", f"--iters={ARGS.iters}",
            f"--warmup={ARGS.warmup}", f"--threads={ARGS.threads}", "--json"]
@@ -614,7 +629,9 @@ def run_timing(model, out_dir, model_dir, batches, summary):
     official_b<N>.json (cxx_b<N>.json) as each finishes and the median round's at the end."""
     timer = StageTimer(model)
     rounds = {}  # batch -> list of per-round entries
-    key = lambda e: e["official"]["stages_ms"]["total"]["median"]  # noqa: E731
+    def key(e):  # A batch that failed sorts last.
+        return e["official"]["stages_ms"]["total"]["median"] if "stages_ms" in e["official"] else math.inf
+
     for rnd in range(ARGS.rounds):
         for b in batches:
             modes = ["infer_action"] if b == 1 else (["batched"] + (["sequential"] if ARGS.sequential else []))
@@ -623,7 +640,7 @@ def run_timing(model, out_dir, model_dir, batches, summary):
                 log(f"round {rnd + 1}/{ARGS.rounds}: timing official {mode} at batch {b} "
                     f"({ARGS.warmup} warm-up + {ARGS.iters} timed)")
                 entry["official" if mode != "sequential" else "official_sequential"] = \
-                    time_official(model, timer, b, mode)
+                    time_official_or_error(model, timer, b, mode)
             if ARGS.cxx_bench:
                 entry["cxx"] = run_cxx_bench(model_dir, b)
             rounds.setdefault(b, []).append(entry)
@@ -639,9 +656,9 @@ def run_timing(model, out_dir, model_dir, batches, summary):
                 suffix = {"official": "", "official_sequential": "_sequential", "cxx": ""}[side]
                 name = ("cxx" if side == "cxx" else "official") + f"_b{b}{suffix}.json"
                 write_json(out_dir / name, entry[side])
-        off_meds = [key(e) for e in entries]
+        off_meds = [key(e) for e in entries if "stages_ms" in e["official"]]
         cxx_meds = [e["cxx"]["stages_ms"]["total"]["median"] for e in entries if "stages_ms" in e.get("cxx", {})]
-        if cxx_meds:
+        if cxx_meds and off_meds:
             entry["ratio_official_over_cxx"] = statistics.median(off_meds) / statistics.median(cxx_meds)
         if len(entries) > 1:
             entry["rounds"] = {"official_total_medians_ms": off_meds, "cxx_total_medians_ms": cxx_meds}
@@ -654,6 +671,9 @@ def print_table(summary, out_dir):
     print(f"threads={ARGS.threads} OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')} "
           f"iters={ARGS.iters} warmup={ARGS.warmup}")
     for b, e in summary["results"].items():
+        if "error" in e["official"]:
+            print(f"batch {b}: official FAILED: {e['official']['error'][:200]}")
+            continue
         o = e["official"]["stages_ms"]
         line = f"batch {b}: official {o['total']['median']:.1f} ms ("
         line += ", ".join(f"{k} {o[k]['median']:.1f}" for k in ("vae", "dino", "vlm", "cair", "prefill", "denoise",

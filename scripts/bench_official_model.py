@@ -1,7 +1,7 @@
 """The official ST-WAM model built from its classes at a given size, for scripts/bench-official.py.
 
-Sizes come either from bench-official.py's size flags (the "official demo size") or from
-one of our config.json files (model/config.h; `stwam-config --preset=NAME` writes a preset's), so
+Sizes come either from bench-official.py's size flags (the "official demo size") or from one of our
+config.json files (model/config.h; `stwam-bench --preset=NAME --print_config` writes a preset's), so
 that the official code and stwam-bench run the same configuration. The model is built directly on
 the target device: each part is constructed there in float32 (what the official constructors
 compute their tables in) and cast to the target dtype right away, so a paper-size model never
