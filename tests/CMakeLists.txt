@@ -3,6 +3,7 @@ include(GoogleTest)
 # One test binary per part keeps link time low and lets ctest run parts in parallel.
 # Tests that read ../shared fixtures carry the `parity` label; the rest are `unit`.
 file(GLOB STWAM_MODEL_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/model/*_test.cc)
+list(REMOVE_ITEM STWAM_MODEL_TEST_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/model/device_parity_test.cc)
 add_executable(stwam_model_tests ${STWAM_MODEL_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/test_util.cc
                ${CMAKE_CURRENT_SOURCE_DIR}/fixture_config.cc)
 target_link_libraries(stwam_model_tests PRIVATE stwam_training GTest::gtest GTest::gtest_main)
@@ -11,6 +12,18 @@ target_precompile_headers(stwam_model_tests REUSE_FROM stwam_model)
 stwam_set_warnings(stwam_model_tests)
 target_compile_definitions(stwam_model_tests PRIVATE
   STWAM_DEFAULT_PARITY_DIR="${PROJECT_SOURCE_DIR}/../shared/fixtures/parity")
+
+# ParityDevice.* in a binary of its own, linking stwam_model only: scripts/gpu-check.sh builds just this one
+# against a CUDA LibTorch (the whole model suite would cost minutes of GPU-machine time to compile).
+add_executable(stwam_device_tests ${CMAKE_CURRENT_SOURCE_DIR}/model/device_parity_test.cc
+               ${CMAKE_CURRENT_SOURCE_DIR}/test_util.cc ${CMAKE_CURRENT_SOURCE_DIR}/fixture_config.cc)
+target_link_libraries(stwam_device_tests PRIVATE stwam_model GTest::gtest GTest::gtest_main)
+target_include_directories(stwam_device_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+target_precompile_headers(stwam_device_tests REUSE_FROM stwam_model)
+stwam_set_warnings(stwam_device_tests)
+target_compile_definitions(stwam_device_tests PRIVATE
+  STWAM_DEFAULT_PARITY_DIR="${PROJECT_SOURCE_DIR}/../shared/fixtures/parity")
+gtest_discover_tests(stwam_device_tests PROPERTIES LABELS "parity" DISCOVERY_TIMEOUT 60)
 
 # stwam-bench --print_config: the resolved config.json that another implementation builds the same model
 # from (scripts/bench-official.py --preset); the preset's sizes and the --cair switch must show in it.

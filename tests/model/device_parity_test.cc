@@ -5,6 +5,7 @@
 #include <gtest/gtest.h>
 #include <torch/cuda.h>
 
+#include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <string>
@@ -16,9 +17,11 @@
 namespace stwam {
 namespace {
 
-// bfloat16 keeps 8 bits of mantissa (relative step 2^-8 = 0.0039); through the 2-layer fixture model and
-// 10 flow steps the CPU run lands at about 0.02 of the actions' scale (measured: max |diff| / max |official|).
-constexpr double kBf16RelativeTolerance = 0.08;
+// bfloat16 keeps 8 bits of mantissa (relative step 2^-8 = 0.0039). Measured on the CPU (LibTorch 1.13,
+// Debian 12) through the 2-layer fixture model and 10 flow steps: max |bf16 - official| 0.0353 of a scale
+// (max |official action|) of 3.27, relative 0.0108; the tolerance is about three times that. CUDA's bf16
+// kernels round and accumulate in another order, so their error may differ (the test prints it).
+constexpr double kBf16RelativeTolerance = 0.033;
 
 torch::Device TestDevice() {
   const char* env = std::getenv("STWAM_TEST_DEVICE");
@@ -73,6 +76,9 @@ TEST(ParityDevice, BFloat16CloseToOfficial) {
   const double err = (out.actions[0] - expected).abs().max().item<double>();
   RecordProperty("bf16_max_abs_diff", std::to_string(err));
   RecordProperty("bf16_relative_to_scale", std::to_string(err / scale));
+  // Printed so that a run on a new device shows the measured error next to the tolerance.
+  std::printf("[ParityDevice] %s bf16: max |diff| %.6g, scale %.6g, relative %.6g (tolerance %.6g)\n", device.c_str(),
+              err, scale, err / scale, kBf16RelativeTolerance);
   EXPECT_LE(err, kBf16RelativeTolerance * scale) << "max |bf16 - official| " << err << ", scale " << scale;
   // Far from float32 would mean bf16 ran a different computation, not just a coarser one.
   EXPECT_GT(err, 0.0) << "bf16 gave float32-identical actions: did the dtype reach the model?";
