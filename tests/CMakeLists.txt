@@ -39,6 +39,13 @@ add_test(NAME tools.stwam_bench_batch_list
 set_tests_properties(tools.stwam_bench_batch_list PROPERTIES LABELS "unit"
                      PASS_REGULAR_EXPRESSION "^\\[.*\"batch\": 1,.*\"batch\": 2,.*\\]")
 
+# scripts/gpu_check.py (env.json, summary.json, --stage_deps of scripts/gpu-check.sh) on synthetic inputs.
+find_program(STWAM_TOOLS_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+if(STWAM_TOOLS_PYTHON)
+  add_test(NAME tools.gpu_check COMMAND ${STWAM_TOOLS_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/tools/gpu_check_test.py)
+  set_tests_properties(tools.gpu_check PROPERTIES LABELS "unit" ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+endif()
+
 # Torch-free wrapper around the real libsentencepiece (it must never share a process with
 # LibTorch); the tokenizer tests run it as a subprocess to compare ids.
 if(TARGET PkgConfig::SENTENCEPIECE)
