@@ -15,6 +15,9 @@
 # call, CUDA-synchronised), --jobs=N (every core), --build_dir=DIR (build/gpu), --skip=STEP,... (steps
 # not to run, e.g. --skip=parity,cxx_nocair for a rerun that keeps the earlier build), --stage_deps
 # (with --official=DIR and, for a checkout without .git, --official_commit=SHA, recorded in the JSON).
+# Environment: PYTHON (the interpreter with torch; default python3, else /usr/bin/python3),
+# STWAM_PARITY_DIR (default .gpu-deps/parity, else ../shared/fixtures/parity), TORCH_CUDA_ARCH_LIST
+# (default: the GPU's compute capability).
 #
 # Steps (each one's exit status, time and log are recorded in steps.jsonl; a failed step does not stop
 # the run, the steps after it run with what there is):
@@ -64,9 +67,10 @@ for arg in "$@"; do
 done
 [[ $BATCHES =~ ^[0-9]+(,[0-9]+)*$ ]] || { echo "gpu-check: --batches=$BATCHES is not a comma list" >&2; exit 2; }
 
-# The interpreter with torch: python3, else the Debian one.
-PY=python3
-if ! python3 -c 'import torch' >/dev/null 2>&1 && /usr/bin/python3 -c 'import torch' >/dev/null 2>&1; then
+# The interpreter with torch: $PYTHON, else python3, else the Debian one.
+PY=${PYTHON:-python3}
+if [[ -z ${PYTHON:-} ]] && ! python3 -c 'import torch' >/dev/null 2>&1 && /usr/bin/python3 -c 'import torch' >/dev/null 2>&1
+then
   PY=/usr/bin/python3
 fi
 HELPER=(/usr/bin/env "$PY" "$ROOT/scripts/gpu_check.py")
@@ -134,7 +138,7 @@ skip() {
 # ---- env -------------------------------------------------------------------------------------------------
 step env 300 0 "${HELPER[@]}" env --out="$OUT" --deps="$DEPS" --torch_python="$PY" --device="$DEVICE"
 TORCH_OK=0 TORCH_PREFIX="" TORCH_CXX11_ABI=1 HAVE_NINJA=0 NEED_PREFIX=0 HAVE_PKG_CONFIG=1 NVCC="" SYSTEM_GTEST=0
-OFFICIAL_CAIR=0
+OFFICIAL_CAIR=0 CUDA_ARCH=""
 # shellcheck disable=SC1091
 [[ -f $OUT/env.sh ]] && source "$OUT/env.sh"
 command -v nvidia-smi >/dev/null && nvidia-smi -L 2>/dev/null | sed 's/^/[gpu-check] /' >&2
@@ -178,7 +182,13 @@ if [[ $SYSTEM_GTEST == 0 || $GTEST_FROM_SOURCE == 1 ]]; then
     skip gtest "no googletest sources (/usr/src/googletest or the staged prefix)"
   fi
 fi
-[[ -n $NVCC ]] && CMAKE_EXTRA+=("-DCUDAToolkit_ROOT=$(dirname "$(dirname "$NVCC")")" "-DCMAKE_CUDA_COMPILER=$NVCC")
+# A CUDA torch's CMake config needs the toolkit (CUDAToolkit_ROOT; CUDA_TOOLKIT_ROOT_DIR for older torch)
+# and otherwise probes the GPU's architecture by compiling with nvcc; the env step read it from torch.
+if [[ -n $NVCC ]]; then
+  CUDA_ROOT=$(dirname "$(dirname "$NVCC")")
+  CMAKE_EXTRA+=("-DCUDAToolkit_ROOT=$CUDA_ROOT" "-DCUDA_TOOLKIT_ROOT_DIR=$CUDA_ROOT" "-DCMAKE_CUDA_COMPILER=$NVCC")
+fi
+[[ -n ${CUDA_ARCH:-} ]] && export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-$CUDA_ARCH}
 
 # ---- configure, build ------------------------------------------------------------------------------------
 BENCH=$ROOT/$BUILD_DIR/model/stwam-bench

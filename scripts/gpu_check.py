@@ -181,7 +181,8 @@ def cmd_env(a):
                                                                       "icu-uc"))),
              "HAVE_PKG_CONFIG": int(prereq["pkg-config"]["found"]), "NVCC": nvcc or "",
              "SYSTEM_GTEST": int(prereq["googletest"]["found"]),
-             "OFFICIAL_CAIR": int(bool(torch.get("transformers_qwen3_vl")))}
+             "OFFICIAL_CAIR": int(bool(torch.get("transformers_qwen3_vl"))),
+             "CUDA_ARCH": ".".join(map(str, torch["devices"][0]["capability"])) if torch.get("devices") else ""}
     (out / "env.sh").write_text("".join(f"{k}='{v}'\n" for k, v in facts.items()))
     return 0
 
