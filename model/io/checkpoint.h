@@ -2,84 +2,21 @@
 // is a protocol-2 pickle of nested (Ordered)dicts of tensors, with one `data/<key>` record per storage.
 //
 // LibTorch 1.13's torch::pickle_load cannot read these, so this module has its own unpickler for the
-// state-dict subset of pickle. A checkpoint is untrusted input: only a fixed whitelist of globals is
-// accepted (collections.OrderedDict, torch._utils._rebuild_tensor_v2 / _rebuild_parameter and the
-// torch.*Storage types), nothing is ever executed, and every offset, size and stride is checked against
-// the storage it refers to.
+// state-dict subset of pickle (unpickler.h). A checkpoint is untrusted input: the zip guard (zip_guard.h)
+// checks the archive before LibTorch's reader opens it, only a fixed whitelist of globals is accepted,
+// nothing is ever executed, and every offset, size and stride is checked against the storage it refers
+// to. The values are PickleValues (pickle_value.h, part of this interface, with ToJson and FromJson);
+// the writer is pickler.h.
 #pragma once
 
-#include <memory>
 #include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
 
+#include "model/io/pickle_value.h"
 #include "model/io/tensor_map.h"
 
 namespace stwam {
-
-// A Python value as found in a checkpoint pickle. Lists, tuples and dicts are reference types, as in
-// Python: copying a PickleValue shares the contents, and Append/Set are seen through every copy. Not
-// thread-safe for concurrent mutation; concurrent reads are fine.
-class PickleValue {
- public:
-  enum class Kind { kNone, kBool, kInt, kDouble, kString, kList, kTuple, kDict, kTensor };
-
-  PickleValue();  // None.
-  static PickleValue Bool(bool value);
-  static PickleValue Int(int64_t value);
-  static PickleValue Double(double value);
-  static PickleValue String(std::string value);
-  static PickleValue List(std::vector<PickleValue> items = {});
-  static PickleValue Tuple(std::vector<PickleValue> items = {});
-  // An empty dict; `ordered` marks a collections.OrderedDict (what torch state_dict() returns). Both
-  // kinds keep insertion order; the flag only decides how the dict is pickled again.
-  static PickleValue Dict(bool ordered = false);
-  static PickleValue Tensor(torch::Tensor tensor);
-
-  Kind kind() const { return kind_; }
-  bool is_none() const { return kind_ == Kind::kNone; }
-  bool is_dict() const { return kind_ == Kind::kDict; }
-  bool is_tensor() const { return kind_ == Kind::kTensor; }
-  static const char* KindName(Kind kind);
-
-  // Typed access. Each throws std::invalid_argument naming the actual kind when it does not match;
-  // AsDouble also accepts an int.
-  bool AsBool() const;
-  int64_t AsInt() const;
-  double AsDouble() const;
-  const std::string& AsString() const;
-  const torch::Tensor& AsTensor() const;
-  const std::vector<PickleValue>& Items() const;  // List or tuple elements.
-
-  // Dict access: keys (strings or ints) and values in insertion order. Throw std::invalid_argument
-  // for a non-dict. Find returns nullptr for an absent key; the pointer lives as long as the dict is
-  // not mutated.
-  bool IsOrderedDict() const;
-  const std::vector<PickleValue>& Keys() const;
-  const std::vector<PickleValue>& Values() const;
-  const PickleValue* Find(const std::string& key) const;
-  size_t size() const;  // Elements of a list, tuple or dict.
-
-  // Building values to write. Append needs a list; Set needs a dict and a str or int key, and
-  // replaces the value of an existing key in place (as Python does). Throw std::invalid_argument.
-  void Append(PickleValue item);
-  void Set(PickleValue key, PickleValue value);
-  void Set(const std::string& key, PickleValue value) { Set(String(key), std::move(value)); }
-
- private:
-  friend struct PickleValueAccess;  // The unpickler's bookkeeping (see checkpoint.cc).
-  struct Container;
-
-  explicit PickleValue(Kind kind);
-
-  Kind kind_;
-  bool bool_ = false;
-  int64_t int_ = 0;
-  double double_ = 0;
-  std::string string_;
-  torch::Tensor tensor_;
-  std::shared_ptr<Container> container_;  // List, tuple and dict contents.
-};
 
 // The unpickled content of a checkpoint file.
 struct CheckpointPayload {
@@ -110,12 +47,6 @@ TensorMap FlattenStateDicts(const CheckpointPayload& payload,
 // Python's json.dumps: None -> null, tuples -> arrays, int dict keys -> strings. Throws WeightError if
 // the root is not a dict.
 nlohmann::ordered_json NonTensorEntries(const CheckpointPayload& payload);
-
-// JSON conversions of values without tensors (see NonTensorEntries). ToJson throws
-// std::invalid_argument for a tensor; FromJson maps arrays to lists and objects to plain dicts, and
-// throws std::invalid_argument for binary values or integers above INT64_MAX.
-nlohmann::ordered_json ToJson(const PickleValue& value);
-PickleValue FromJson(const nlohmann::ordered_json& json);
 
 // The payload the official `save_checkpoint` writes, rebuilt from tensors flattened as by
 // FlattenStateDicts and the non-tensor entries: top-level keys in the official order (mot, step,

@@ -41,8 +41,10 @@ function(stwam_add_fuzzer name)
 endfunction()
 
 # ---- LibTorch readers: only the io/ translation units they need, not the whole stwam_model. ----
-add_library(stwam_fuzz_model_io STATIC ${PROJECT_SOURCE_DIR}/model/io/safetensors.cc
-                                       ${PROJECT_SOURCE_DIR}/model/io/checkpoint.cc)
+set(STWAM_FUZZ_MODEL_IO_SOURCES safetensors.cc checkpoint.cc checkpoint_internal.cc pickle_value.cc unpickler.cc
+    pickler.cc zip_guard.cc)
+list(TRANSFORM STWAM_FUZZ_MODEL_IO_SOURCES PREPEND ${PROJECT_SOURCE_DIR}/model/io/)
+add_library(stwam_fuzz_model_io STATIC ${STWAM_FUZZ_MODEL_IO_SOURCES})
 target_include_directories(stwam_fuzz_model_io PUBLIC ${PROJECT_SOURCE_DIR})
 target_include_directories(stwam_fuzz_model_io SYSTEM PUBLIC ${TORCH_INCLUDE_DIRS})
 target_link_libraries(stwam_fuzz_model_io PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
