@@ -35,7 +35,7 @@ struct PickleValueAccess {
 };
 
 // The container of a list, tuple or dict (its identity: copies share it); nullptr for other kinds.
-inline PickleValue::Container* ContainerOf(const PickleValue& v) {
+inline PickleValueAccess::Container* ContainerOf(const PickleValue& v) {
   switch (v.kind()) {
     case PickleValue::Kind::kList:
     case PickleValue::Kind::kTuple:

@@ -218,7 +218,7 @@ class Pickler {
 
   // A tuple, list or dict, memoized by identity: a container shared by several parents is written once.
   void SaveContainer(const PickleValue& v, int depth) {
-    const PickleValue::Container* c = ContainerOf(v);
+    const PickleValueAccess::Container* c = ContainerOf(v);
     // Python would pickle a cycle as a reference to the memo; the reader refuses cycles, so the writer
     // does too.
     if (in_progress_.count(c)) Fail("cyclic value (a container contains itself)");

@@ -41,9 +41,9 @@ class ArchiveBytes {
 };
 
 struct CentralDirectory {
-  uint64_t entries;
-  uint64_t size;
-  uint64_t offset;
+  uint64_t entries = 0;
+  uint64_t size = 0;
+  uint64_t offset = 0;
 };
 
 // Locates the central directory as miniz does; false when miniz would refuse the archive.
