@@ -96,5 +96,25 @@ TEST(CheckpointUnpicklerTest, ErrorsNameTheOffsetAndOpcode) {
             "t.pt: data.pkl offset 7 (opcode 'a'): a container is inserted into itself (cyclic pickle)");
 }
 
+TEST(CheckpointUnpicklerTest, RefusesMalformedPicklesPrecisely) {
+  EXPECT_EQ(UnpickleError(Bytes("\200\006N.")), "t.pt: data.pkl offset 0 (opcode 0x80): unsupported pickle protocol 6");
+  EXPECT_EQ(UnpickleError(Bytes("\200\002I1\n.")),
+            "t.pt: data.pkl offset 2 (opcode 'I'): unsupported pickle opcode (not part of the state-dict subset)");
+  EXPECT_EQ(UnpickleError(Bytes("\200\002a.")), "t.pt: data.pkl offset 2 (opcode 'a'): stack underflow");
+  EXPECT_EQ(UnpickleError(Bytes("\200\002h\005.")),
+            "t.pt: data.pkl offset 2 (opcode 'h'): memo entry 5 is not defined");
+  EXPECT_EQ(UnpickleError(Bytes("\200\002ccollections\nOrderedDict\n.")),
+            "t.pt: data.pkl offset 27 (opcode '.'): the pickled object is the global collections.OrderedDict, which "
+            "is not a value");
+  // list A is appended to list B, then modified: what a cycle would need.
+  EXPECT_EQ(UnpickleError(Bytes("\200\002]q\000]h\000ah\000K\001a.")),
+            "t.pt: data.pkl offset 13 (opcode 'a'): a list is modified after being nested in another container "
+            "(cyclic or non-standard pickle)");
+  // 101 empty lists, each appended to the one below it: the 100th APPEND makes a 101-level value.
+  const std::string deep = Bytes("\200\002") + std::string(101, ']') + std::string(100, 'a') + ".";
+  EXPECT_EQ(UnpickleError(deep), "t.pt: data.pkl offset 202 (opcode 'a'): values are nested deeper than 100 levels");
+  EXPECT_EQ(UnpickleString(Bytes("\200\002") + std::string(100, ']') + std::string(99, 'a') + ".").size(), 1u);
+}
+
 }  // namespace
 }  // namespace stwam
