@@ -33,12 +33,13 @@ find_package(PkgConfig REQUIRED)
 # links libprotobuf) it interposes protobuf symbols and crashes at start-up. The model therefore
 # has a native sentencepiece reader; the library is only used by a torch-free reference tool.
 pkg_check_modules(SENTENCEPIECE IMPORTED_TARGET sentencepiece)
+# Abseil: every binary's flags (common/flags.h); the server and clients use its status types too.
+find_package(absl CONFIG REQUIRED)
 
 if(STWAM_BUILD_SERVER OR STWAM_BUILD_CLIENTS)
   # Debian's gRPC config lacks the codegen helpers; proto/ calls protoc + grpc_cpp_plugin itself.
   find_package(Protobuf REQUIRED)
   find_package(gRPC CONFIG REQUIRED)
-  find_package(absl CONFIG REQUIRED)
 endif()
 if(STWAM_BUILD_SERVER)
   find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
@@ -71,6 +72,7 @@ if(STWAM_BUILD_FUZZERS)
 endif()
 # ---- end of fuzzing -----------------------------------------------------------------------------------------
 
+add_subdirectory(common)
 if(STWAM_BUILD_MODEL)
   add_subdirectory(model)
 endif()

@@ -8,8 +8,14 @@ find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
 add_library(stwam_client STATIC policy_client.cc image_encoding.cc chunk_executor.cc)
 target_include_directories(stwam_client PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(stwam_client PUBLIC stwam_proto gRPC::grpc++ absl::status absl::statusor
-                      PRIVATE opencv_core opencv_imgproc opencv_imgcodecs)
+                      PRIVATE stwam_common opencv_core opencv_imgproc opencv_imgcodecs)
 stwam_set_warnings(stwam_client)
+
+# The connection flags of every client binary (--server, --tls*, --auth_token_file, timeouts) and the
+# ClientOptions they make (connection_flags.h).
+add_library(stwam_connection_flags STATIC connection_flags.cc)
+target_link_libraries(stwam_connection_flags PUBLIC stwam_client absl::flags)
+stwam_set_warnings(stwam_connection_flags)
 
 if(NOT STWAM_BUILD_CLIENTS)
   return()
@@ -39,8 +45,8 @@ if(TARGET mujoco::mujoco AND TARGET PkgConfig::OSMESA)
   stwam_set_warnings(stwam_sim)
 
   add_executable(stwam-sim sim/sim_main.cc)
-  target_link_libraries(stwam-sim PRIVATE stwam_sim stwam_client nlohmann_json::nlohmann_json opencv_core
-                        opencv_imgproc opencv_videoio absl::flags absl::flags_parse absl::flags_usage absl::strings)
+  target_link_libraries(stwam-sim PRIVATE stwam_sim stwam_client stwam_connection_flags stwam_flags
+                        nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_videoio absl::strings)
   stwam_set_warnings(stwam-sim)
 else()
   message(STATUS "stwam-sim disabled: MuJoCo (libmujoco-dev) or OSMesa (pkg-config osmesa) not found")

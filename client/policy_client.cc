@@ -2,20 +2,19 @@
 
 #include <algorithm>
 #include <cstdio>
-#include <fstream>
 #include <random>
-#include <sstream>
+
+#include "common/file_util.h"
 
 namespace stwam::client {
 
 namespace {
 
-absl::StatusOr<std::string> ReadFile(const std::string& path, const std::string& what) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::InvalidArgumentError(what + ": cannot read '" + path + "'");
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
+// The bytes of `path`; INVALID_ARGUMENT "<what>: cannot read '<path>'" when it cannot be read.
+absl::StatusOr<std::string> ReadNamedFile(const std::string& path, const std::string& what) {
+  std::string bytes;
+  if (!stwam::ReadFile(path, &bytes)) return absl::InvalidArgumentError(what + ": cannot read '" + path + "'");
+  return bytes;
 }
 
 // CANCELLED too: the library never cancels its own unary calls, so a CANCELLED one was cut off by a
@@ -33,7 +32,7 @@ void SleepWithJitter(std::chrono::milliseconds base) {
 }  // namespace
 
 absl::StatusOr<std::string> ReadTokenFile(const std::string& path) {
-  auto text = ReadFile(path, "auth token file");
+  auto text = ReadNamedFile(path, "auth token file");
   if (!text.ok()) return absl::NotFoundError(text.status().message());
   std::string t = *text;
   const auto b = t.find_first_not_of(" \t\r\n");
@@ -98,7 +97,7 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Connect(const Client
   if (options.use_tls) {
     grpc::SslCredentialsOptions ssl;
     if (!options.tls_root_certs_file.empty()) {
-      auto pem = ReadFile(options.tls_root_certs_file, "tls_root_certs_file");
+      auto pem = ReadNamedFile(options.tls_root_certs_file, "tls_root_certs_file");
       if (!pem.ok()) return pem.status();
       ssl.pem_root_certs = *pem;
     }
@@ -106,9 +105,9 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Connect(const Client
       return absl::InvalidArgumentError("mutual TLS needs both tls_client_cert_file and tls_client_key_file");
     }
     if (!options.tls_client_cert_file.empty()) {
-      auto cert = ReadFile(options.tls_client_cert_file, "tls_client_cert_file");
+      auto cert = ReadNamedFile(options.tls_client_cert_file, "tls_client_cert_file");
       if (!cert.ok()) return cert.status();
-      auto key = ReadFile(options.tls_client_key_file, "tls_client_key_file");
+      auto key = ReadNamedFile(options.tls_client_key_file, "tls_client_key_file");
       if (!key.ok()) return key.status();
       ssl.pem_cert_chain = *cert;
       ssl.pem_private_key = *key;

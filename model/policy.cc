@@ -247,6 +247,13 @@ class StwamPolicy final : public Policy {
 
 }  // namespace
 
+torch::ScalarType ParseDtype(const std::string& name) {
+  if (name == "float32" || name == "fp32") return torch::kFloat32;
+  if (name == "bfloat16" || name == "bf16") return torch::kBFloat16;
+  if (name == "float16" || name == "fp16") return torch::kFloat16;
+  throw std::invalid_argument("dtype must be float32, bfloat16 or float16 (or fp32, bf16, fp16), not '" + name + "'");
+}
+
 std::unique_ptr<Policy> Policy::FromConfig(const ModelConfig& config, uint64_t seed, const PolicyOptions& options) {
   return std::make_unique<StwamPolicy>(StwamModel::Random(config, seed), options);
 }

@@ -22,6 +22,10 @@ struct PolicyOptions {
   bool static_cache = true;  // Reuse the prefix K/V across denoising steps (exact; off only for checks).
 };
 
+// The compute dtype a flag or option names: float32 (fp32), bfloat16 (bf16) or float16 (fp16).
+// Throws std::invalid_argument naming the accepted names for anything else.
+torch::ScalarType ParseDtype(const std::string& name);
+
 // An instruction encoded once and shared by every session that uses it. Immutable.
 struct TextContext {
   std::string instruction;

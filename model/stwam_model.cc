@@ -3,9 +3,10 @@
 
 #include <filesystem>
 #include <fstream>
-#include <sstream>
 #include <stdexcept>
 
+#include "absl/strings/match.h"
+#include "common/file_util.h"
 #include "model/encoders/character_vocabulary.h"
 #include "model/encoders/qwen3_vl/hf_config.h"
 #include "model/io/checkpoint.h"
@@ -22,18 +23,6 @@ std::string Resolve(const std::string& dir, const std::string& file) {
   return (fs::path(dir) / file).string();
 }
 
-bool EndsWith(const std::string& s, const std::string& suffix) {
-  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
-}
-
-std::string ReadFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw std::runtime_error("cannot open " + path);
-  std::stringstream buffer;
-  buffer << in.rdbuf();
-  return buffer.str();
-}
-
 void WriteFile(const std::string& path, const std::string& bytes) {
   std::ofstream out(path, std::ios::binary | std::ios::trunc);
   out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
@@ -42,7 +31,7 @@ void WriteFile(const std::string& path, const std::string& bytes) {
 
 // The official checkpoint (torch.save zip, `.pt`/`.pth`/`.ckpt`) or its safetensors flattening.
 TensorMap ReadCheckpointTensors(const std::string& path) {
-  if (EndsWith(path, ".safetensors")) return ReadSafetensors(path).tensors;
+  if (absl::EndsWith(path, ".safetensors")) return ReadSafetensors(path).tensors;
   return FlattenStateDicts(ReadTorchCheckpoint(path));
 }
 
@@ -173,7 +162,7 @@ void StwamModel::LoadWeights(const std::string& dir) {
   }
   if (!config_.text.weights.empty()) {
     const std::string spm_path = Resolve(dir, config_.text.tokenizer);
-    spm_model = ReadFile(spm_path);
+    if (!ReadFile(spm_path, &spm_model)) throw std::runtime_error("cannot open " + spm_path);
     auto tokenizer = SentencePieceTokenizer::FromSerialized(spm_model, spm_path);
     const std::string text_path = Resolve(dir, config_.text.weights);
     text = std::make_unique<TextPipeline>(config_.text, std::move(tokenizer), ReadSafetensors(text_path).tensors,
@@ -196,7 +185,7 @@ void StwamModel::Save(const std::string& dir) const {
   add("proprio_encoder.", *proprio_encoder);
   if (cair) add("semantic_history_encoder.", *cair);
   const std::string checkpoint = Resolve(dir, config_.checkpoint);
-  if (EndsWith(checkpoint, ".safetensors")) {
+  if (absl::EndsWith(checkpoint, ".safetensors")) {
     WriteSafetensors(checkpoint, flat);
   } else {
     nlohmann::ordered_json extra = {{"step", nullptr}, {"torch_dtype", "torch.float32"}};

@@ -29,7 +29,7 @@ if(TARGET stwam_model)
 
   add_executable(stwam-server server_main.cc)
   target_link_libraries(stwam-server PRIVATE stwam_server_core stwam_server_policy stwam_model gRPC::grpc++_reflection
-                        absl::flags absl::flags_parse absl::flags_usage absl::strings)
+                        stwam_common stwam_flags absl::strings)
   stwam_set_warnings(stwam-server)
   # Served when neither --model_dir nor --preset is given (STWAM_MODEL_DIR overrides it).
   target_compile_definitions(stwam-server PRIVATE STWAM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/default")
@@ -37,11 +37,10 @@ endif()
 
 # The load generator is a client of the server (stwam_client, client/CMakeLists.txt): no LibTorch.
 add_executable(stwam-loadgen tools/loadgen.cc)
-target_link_libraries(stwam-loadgen PRIVATE stwam_client absl::flags absl::flags_parse absl::flags_usage
-                      nlohmann_json::nlohmann_json)
+target_link_libraries(stwam-loadgen PRIVATE stwam_client stwam_connection_flags stwam_flags nlohmann_json::nlohmann_json)
 stwam_set_warnings(stwam-loadgen)
 
-# grpc.health.v1 probe for container health checks (issue 8): gRPC + the health stub only.
+# grpc.health.v1 probe for container health checks: gRPC, the health stub and the flags helper.
 add_executable(stwam-health tools/health_probe.cc)
-target_link_libraries(stwam-health PRIVATE stwam_health_proto gRPC::grpc++)
+target_link_libraries(stwam-health PRIVATE stwam_health_proto gRPC::grpc++ stwam_common stwam_flags)
 stwam_set_warnings(stwam-health)

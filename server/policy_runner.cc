@@ -12,13 +12,6 @@ namespace stwam::server {
 
 namespace {
 
-absl::StatusOr<torch::ScalarType> ParseDtype(const std::string& s) {
-  if (s == "float32" || s == "fp32") return torch::kFloat32;
-  if (s == "bfloat16" || s == "bf16") return torch::kBFloat16;
-  if (s == "float16" || s == "fp16") return torch::kFloat16;
-  return absl::InvalidArgumentError("--dtype must be float32, bfloat16 or float16, not '" + s + "'");
-}
-
 std::string DtypeName(torch::ScalarType t) {
   switch (t) {
     case torch::kBFloat16:
@@ -181,9 +174,12 @@ absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunn
   if (options.model_dir.empty() == options.preset.empty()) {
     return absl::InvalidArgumentError("give exactly one of --model_dir and --preset");
   }
-  auto dtype = ParseDtype(options.dtype);
-  if (!dtype.ok()) return dtype.status();
   PolicyOptions po;
+  try {
+    po.dtype = ParseDtype(options.dtype);
+  } catch (const std::invalid_argument& e) {
+    return absl::InvalidArgumentError(std::string("--") + e.what());
+  }
   try {
     po.device = torch::Device(options.device);
   } catch (const std::exception& e) {
@@ -192,7 +188,6 @@ absl::StatusOr<std::unique_ptr<ModelWorker>> CreatePolicyWorker(const PolicyRunn
   if (po.device.is_cuda() && !torch::cuda::is_available()) {
     return absl::InvalidArgumentError("--device " + options.device + " requested but CUDA is not available");
   }
-  po.dtype = *dtype;
   try {
     std::unique_ptr<Policy> policy = options.preset.empty()
                                          ? Policy::Load(options.model_dir, po)

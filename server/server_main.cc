@@ -18,14 +18,13 @@
 #include <fstream>
 #include <memory>
 #include <mutex>
-#include <sstream>
 #include <string>
 #include <thread>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/strings/str_split.h"
+#include "common/file_util.h"
+#include "common/flags.h"
 #include "server/auth.h"
 #include "server/dynamic_batcher.h"
 #include "server/logging.h"
@@ -79,15 +78,6 @@ namespace stwam::server {
 namespace {
 
 constexpr char kServiceName[] = "stwam.v1.PolicyService";
-
-bool ReadFile(const std::string& path, std::string* out) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return false;
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  *out = ss.str();
-  return true;
-}
 
 // Waits for SIGTERM/SIGINT on a dedicated thread (the signals are blocked everywhere else).
 class SignalWaiter {
@@ -363,8 +353,6 @@ int Run() {
 }  // namespace stwam::server
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage(
-      "Serves an ST-WAM policy over gRPC. Example: stwam-server --preset tiny --listen :50051");
-  absl::ParseCommandLine(argc, argv);
+  stwam::ParseFlags(argc, argv, "Serves an ST-WAM policy over gRPC. Example: stwam-server --preset tiny --listen :50051");
   return stwam::server::Run();
 }

@@ -28,6 +28,38 @@ gtest_discover_tests(stwam_model_tests TEST_FILTER "-Parity*" PROPERTIES LABELS 
 gtest_discover_tests(stwam_model_tests TEST_FILTER "Parity*" PROPERTIES LABELS "parity" DISCOVERY_TIMEOUT 60
                      TEST_LIST stwam_model_parity_tests)
 
+# The helpers of common/ (flags, file reading): torch- and gRPC-free.
+file(GLOB STWAM_COMMON_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/common/*_test.cc)
+add_executable(stwam_common_tests ${STWAM_COMMON_TEST_SOURCES})
+target_link_libraries(stwam_common_tests PRIVATE stwam_common stwam_flags GTest::gtest GTest::gtest_main)
+stwam_set_warnings(stwam_common_tests)
+gtest_discover_tests(stwam_common_tests PROPERTIES LABELS "unit" DISCOVERY_TIMEOUT 60)
+
+# Python 3 (standard library; the deploy checks also PyYAML) for the script tests below, the system's first.
+find_program(STWAM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+if(NOT STWAM_PYTHON)
+  find_program(STWAM_PYTHON NAMES python3)
+endif()
+
+# Command lines of every binary (tests/cli/cli_test.py): --help lists the binary's own flags, --version,
+# the `--flag value` form and usage errors (exit 2). One test per binary; one this configuration does
+# not build (stwam-sim without MuJoCo, the server's without STWAM_BUILD_SERVER, ...) reports a skip.
+if(STWAM_PYTHON)
+  foreach(bin stwam-server stwam-loadgen stwam-health stwam-sim stwam-piper stwam-bench stwam-train stwam-act)
+    if(TARGET ${bin})
+      set(binary $<TARGET_FILE:${bin}>)
+    else()
+      set(binary "")
+    endif()
+    add_test(NAME cli.${bin} COMMAND ${STWAM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/cli/cli_test.py ${bin}
+                                     --binary=${binary})
+    set_tests_properties(cli.${bin} PROPERTIES LABELS "unit" TIMEOUT 120 SKIP_RETURN_CODE 77
+                         ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+  endforeach()
+else()
+  message(STATUS "python3 not found: the command-line checks (tests/cli) are not registered")
+endif()
+
 # Server tests: a separate, torch-free binary. Unit tests need no model; ServerIntegration* suites
 # start a real `stwam-server --preset tiny` process and carry the `integration` label.
 if(STWAM_BUILD_SERVER)
@@ -64,8 +96,9 @@ if(STWAM_BUILD_CLIENTS AND TARGET stwam_client)
     list(FILTER STWAM_CLIENT_TEST_SOURCES EXCLUDE REGEX "/sim_[^/]*_test\\.cc$")
   endif()
   add_executable(stwam_client_tests ${STWAM_CLIENT_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/server/server_process.cc)
-  target_link_libraries(stwam_client_tests PRIVATE stwam_client stwam_health_proto nlohmann_json::nlohmann_json
-                        opencv_core opencv_imgproc opencv_imgcodecs GTest::gtest GTest::gtest_main)
+  target_link_libraries(stwam_client_tests PRIVATE stwam_client stwam_connection_flags stwam_health_proto
+                        nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs GTest::gtest
+                        GTest::gtest_main)
   if(TARGET stwam_sim)
     target_link_libraries(stwam_client_tests PRIVATE stwam_sim)
   endif()
@@ -96,11 +129,7 @@ endif()
 # `integration`: real Prometheus, nginx and stwam-server processes. Each exits 77 (reported as
 # skipped, with the reason) when prometheus, nginx or a binary is missing.
 if(STWAM_BUILD_SERVER)
-  find_program(STWAM_DEPLOY_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
-  if(NOT STWAM_DEPLOY_PYTHON)
-    find_program(STWAM_DEPLOY_PYTHON NAMES python3)
-  endif()
-  if(STWAM_DEPLOY_PYTHON)
+  if(STWAM_PYTHON)
     set(STWAM_DEPLOY_DIR ${CMAKE_CURRENT_SOURCE_DIR}/deploy)
     set(STWAM_DEPLOY_ENV "PYTHONDONTWRITEBYTECODE=1" "STWAM_SOURCE_DIR=${PROJECT_SOURCE_DIR}"
                          "STWAM_HEALTH_BINARY=$<TARGET_FILE:stwam-health>"
@@ -112,19 +141,19 @@ if(STWAM_BUILD_SERVER)
       list(APPEND STWAM_DEPLOY_ENV "STWAM_SIM_BINARY=$<TARGET_FILE:stwam-sim>")
     endif()
     foreach(check promtool-config promtool-rules yaml dashboard metric-names nginx-config)
-      add_test(NAME deploy.config.${check} COMMAND ${STWAM_DEPLOY_PYTHON} ${STWAM_DEPLOY_DIR}/config_check.py ${check})
+      add_test(NAME deploy.config.${check} COMMAND ${STWAM_PYTHON} ${STWAM_DEPLOY_DIR}/config_check.py ${check})
       set_tests_properties(deploy.config.${check} PROPERTIES LABELS "unit" TIMEOUT 120 SKIP_RETURN_CODE 77
                            ENVIRONMENT "${STWAM_DEPLOY_ENV}")
     endforeach()
     foreach(test health_probe prometheus_scrape nginx_affinity)
-      add_test(NAME deploy.${test} COMMAND ${STWAM_DEPLOY_PYTHON} ${STWAM_DEPLOY_DIR}/${test}_test.py)
+      add_test(NAME deploy.${test} COMMAND ${STWAM_PYTHON} ${STWAM_DEPLOY_DIR}/${test}_test.py)
       set_tests_properties(deploy.${test} PROPERTIES LABELS "integration" TIMEOUT 240 SKIP_RETURN_CODE 77
                            ENVIRONMENT "${STWAM_DEPLOY_ENV}")
     endforeach()
     # Soak (issue 9): 64 sessions through stwam-loadgen against the tiny preset; CI runs 30 s,
     # scripts/soak.py --duration_s=N runs it longer. Checks errors, p99 and flat resident memory.
     if(TARGET stwam-server)
-      add_test(NAME soak.short COMMAND ${STWAM_DEPLOY_PYTHON} ${PROJECT_SOURCE_DIR}/scripts/soak.py
+      add_test(NAME soak.short COMMAND ${STWAM_PYTHON} ${PROJECT_SOURCE_DIR}/scripts/soak.py
                --server_binary=$<TARGET_FILE:stwam-server> --loadgen_binary=$<TARGET_FILE:stwam-loadgen>
                --sessions=64 --duration_s=30 --out=${CMAKE_CURRENT_BINARY_DIR}/soak-short)
       set_tests_properties(soak.short PROPERTIES LABELS "integration" TIMEOUT 300 ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")

@@ -16,27 +16,18 @@
 #include <thread>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_split.h"
 #include "client/chunk_executor.h"
+#include "client/connection_flags.h"
 #include "client/image_encoding.h"
 #include "client/piper/cameras.h"
 #include "client/piper/can_bus.h"
 #include "client/piper/piper_controller.h"
 #include "client/piper/sim_piper.h"
 #include "client/policy_client.h"
+#include "common/flags.h"
 
-ABSL_FLAG(std::string, server, "127.0.0.1:50051", "policy server address host:port");
-ABSL_FLAG(bool, tls, false, "use TLS to the server");
-ABSL_FLAG(std::string, tls_root_certs, "", "PEM file of root certificates (empty: system roots)");
-ABSL_FLAG(std::string, tls_client_cert, "", "PEM client certificate (mutual TLS)");
-ABSL_FLAG(std::string, tls_client_key, "", "PEM client private key (mutual TLS)");
-ABSL_FLAG(std::string, tls_server_name, "", "override of the server name checked against its certificate");
-ABSL_FLAG(std::string, auth_token_file, "", "file holding the bearer token");
-ABSL_FLAG(int, act_timeout_ms, 10000, "deadline of one Act call");
-ABSL_FLAG(int, connect_timeout_s, 60, "how long to wait for the server to become ready");
 ABSL_FLAG(std::string, instruction, "", "task instruction (required)");
 ABSL_FLAG(std::string, can, "can0", "SocketCAN interface (e.g. can0), or sim for the simulated arm");
 ABSL_FLAG(
@@ -100,23 +91,6 @@ template <typename T>
 T OrDie(absl::StatusOr<T> v) {
   if (!v.ok()) Die(v.status().ToString());
   return std::move(*v);
-}
-
-client::ClientOptions ClientOptionsFromFlags() {
-  client::ClientOptions co;
-  co.target = absl::GetFlag(FLAGS_server);
-  co.use_tls = absl::GetFlag(FLAGS_tls);
-  co.tls_root_certs_file = absl::GetFlag(FLAGS_tls_root_certs);
-  co.tls_client_cert_file = absl::GetFlag(FLAGS_tls_client_cert);
-  co.tls_client_key_file = absl::GetFlag(FLAGS_tls_client_key);
-  co.tls_server_name = absl::GetFlag(FLAGS_tls_server_name);
-  co.act_timeout = std::chrono::milliseconds(absl::GetFlag(FLAGS_act_timeout_ms));
-  co.connect_timeout = std::chrono::seconds(absl::GetFlag(FLAGS_connect_timeout_s));
-  co.client_name = "stwam-piper";
-  if (!absl::GetFlag(FLAGS_auth_token_file).empty())
-    co.auth_token = OrDie(client::ReadTokenFile(absl::GetFlag(FLAGS_auth_token_file)));
-
-  return co;
 }
 
 // The flags of the control loop; `transport` gets --transport.
@@ -272,10 +246,10 @@ piper::RunResult RunWithKeys(piper::PiperController* controller, bool interactiv
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("Agilex Piper client of stwam-server (see client/piper/README.md)");
-  absl::ParseCommandLine(argc, argv);
+  stwam::ParseFlags(argc, argv, "Agilex Piper client of stwam-server (see client/piper/README.md)");
   if (absl::GetFlag(FLAGS_instruction).empty()) Die("--instruction is required");
-  const client::ClientOptions co = ClientOptionsFromFlags();
+  const client::ClientOptions co =
+      OrDie(client::ClientOptionsFromFlags({"stwam-piper", std::chrono::milliseconds(10000)}));
   std::string transport;
   piper::ControllerOptions o = ControllerOptionsFromFlags(&transport);
 

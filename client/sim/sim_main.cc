@@ -22,12 +22,11 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "client/chunk_executor.h"
+#include "client/connection_flags.h"
 #include "client/image_encoding.h"
 #include "client/policy_client.h"
 #include "client/sim/env.h"
@@ -35,19 +34,9 @@
 #include "client/sim/render.h"
 #include "client/sim/shift.h"
 #include "client/sim/tasks.h"
+#include "common/flags.h"
 
 ABSL_FLAG(std::string, policy, "server", "server (query a stwam-server) or expert (scripted, privileged state)");
-ABSL_FLAG(std::string, server, "127.0.0.1:50051", "policy server address host:port");
-ABSL_FLAG(bool, tls, false, "use TLS to the server");
-ABSL_FLAG(std::string, tls_root_certs, "", "PEM file of root certificates (empty: system roots)");
-ABSL_FLAG(std::string, tls_client_cert, "", "PEM client certificate (mutual TLS)");
-ABSL_FLAG(std::string, tls_client_key, "", "PEM client private key (mutual TLS)");
-ABSL_FLAG(std::string, tls_server_name, "", "override of the server name checked against its certificate");
-ABSL_FLAG(std::string, auth_token_file, "", "file holding the bearer token");
-ABSL_FLAG(std::string, affinity_header, "x-stwam-session",
-          "metadata key of the session-affinity routing key sent on every call of a session (empty: none)");
-ABSL_FLAG(int, act_timeout_ms, 60000, "deadline of one Act call");
-ABSL_FLAG(int, connect_timeout_s, 60, "how long to wait for the server to become ready");
 ABSL_FLAG(std::string, transport, "unary", "unary (Act/PushFrames) or stream (StreamSession)");
 ABSL_FLAG(std::string, encoding, "raw", "image encoding on the wire: raw, jpeg or png");
 ABSL_FLAG(int, jpeg_quality, 90, "JPEG quality 1..100");
@@ -205,8 +194,7 @@ struct ExpertDetour {
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("MuJoCo simulator client of stwam-server (see client/sim/README.md)");
-  absl::ParseCommandLine(argc, argv);
+  stwam::ParseFlags(argc, argv, "MuJoCo simulator client of stwam-server (see client/sim/README.md)");
 
   const std::string policy = absl::GetFlag(FLAGS_policy);
   if (policy != "server" && policy != "expert") Die("--policy must be server or expert");
@@ -274,22 +262,9 @@ int main(int argc, char** argv) {
   std::optional<v1::PolicyInfo> info;
   client::EncodeOptions enc;
   if (policy == "server") {
-    client::ClientOptions o;
-    o.target = absl::GetFlag(FLAGS_server);
-    o.use_tls = absl::GetFlag(FLAGS_tls);
-    o.tls_root_certs_file = absl::GetFlag(FLAGS_tls_root_certs);
-    o.tls_client_cert_file = absl::GetFlag(FLAGS_tls_client_cert);
-    o.tls_client_key_file = absl::GetFlag(FLAGS_tls_client_key);
-    o.tls_server_name = absl::GetFlag(FLAGS_tls_server_name);
-    o.act_timeout = std::chrono::milliseconds(absl::GetFlag(FLAGS_act_timeout_ms));
-    o.connect_timeout = std::chrono::seconds(absl::GetFlag(FLAGS_connect_timeout_s));
-    o.client_name = "stwam-sim";
-    o.affinity_header = absl::GetFlag(FLAGS_affinity_header);
-    if (!absl::GetFlag(FLAGS_auth_token_file).empty()) {
-      auto tok = client::ReadTokenFile(absl::GetFlag(FLAGS_auth_token_file));
-      if (!tok.ok()) Die(std::string(tok.status().message()));
-      o.auth_token = *tok;
-    }
+    auto options = client::ClientOptionsFromFlags({"stwam-sim", std::chrono::milliseconds(60000)});
+    if (!options.ok()) Die(std::string(options.status().message()));
+    const client::ClientOptions& o = *options;
     auto c = client::PolicyClient::Connect(o);
     if (!c.ok()) Die(c.status().ToString());
     pc = std::move(*c);

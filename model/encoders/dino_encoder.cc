@@ -7,6 +7,8 @@
 #include <sstream>
 #include <stdexcept>
 
+#include "absl/strings/match.h"
+
 namespace stwam {
 
 namespace {
@@ -365,10 +367,6 @@ torch::Tensor DinoEncoderImpl::EncodeVideo(const torch::Tensor& video) const {
 
 namespace {
 
-bool EndsWith(const std::string& s, const std::string& suffix) {
-  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
-}
-
 struct Remapped {
   TensorMap tensors;
   std::map<std::string, std::string> source;  // Native name -> timm name it came from.
@@ -494,7 +492,7 @@ void LoadDinoWeights(DinoEncoderImpl& model, const TensorMap& file, const std::s
   }
   // timm checkpoints without qkv bias and without mask_token: those are zeros (as in the official).
   for (const auto& [name, target] : targets) {
-    if (EndsWith(name, "attention.q_proj.bias") || EndsWith(name, "attention.v_proj.bias") ||
+    if (absl::EndsWith(name, "attention.q_proj.bias") || absl::EndsWith(name, "attention.v_proj.bias") ||
         name == "embeddings.mask_token") {
       remapped.tensors.emplace(name, torch::zeros(target.sizes()));
     }

@@ -14,6 +14,8 @@
 #include <unordered_set>
 #include <utility>
 
+#include "absl/strings/match.h"
+
 namespace stwam {
 namespace {
 
@@ -337,9 +339,6 @@ bool DecodeUtf8Prefix(std::string_view input, size_t* length) {
   return cp != 0xFFFD || *length == 3;
 }
 
-bool EndsWith(const std::string& s, std::string_view suffix) {
-  return s.size() >= suffix.size() && std::string_view(s).substr(s.size() - suffix.size()) == suffix;
-}
 
 std::string ByteToPiece(uint8_t byte) {
   char buffer[8];
@@ -515,7 +514,7 @@ struct SentencePieceTokenizer::Model {
     }
     if (remove_ws) {
       const std::string_view space = escape_ws ? kSpaceSymbol : std::string_view(" ");
-      while (EndsWith(out, space)) out.resize(out.size() - space.size());
+      while (absl::EndsWith(out, absl::string_view(space.data(), space.size()))) out.resize(out.size() - space.size());
     }
     if (suffix && normalizer.add_dummy_prefix) add_ws();
     return out;

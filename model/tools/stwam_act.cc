@@ -14,15 +14,26 @@
 #include <torch/torch.h>
 
 #include <cstdio>
-#include <iostream>
 #include <map>
 #include <memory>
 #include <string>
 #include <vector>
 
+#include "absl/flags/flag.h"
+#include "common/flags.h"
 #include "model/cpu_threads.h"
 #include "model/io/safetensors.h"
 #include "model/policy.h"
+
+ABSL_FLAG(std::string, model_dir, "", "model directory to load (required)");
+ABSL_FLAG(std::string, inputs, "",
+          "safetensors file of the queries (required): image [B,3,H,W], state [B,S], context [B,L,D], noise_seed [B] "
+          "(int64) and optionally history_dino [B,D,T,h,w]");
+ABSL_FLAG(std::string, out, "",
+          "safetensors file to write (required): actions [B,horizon,action_dim] and current_dino [B,D,h,w]");
+ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0: the CPUs this process may use)");
+ABSL_FLAG(bool, no_static_cache, false, "recompute the prefix K/V at every denoising step");
+ABSL_FLAG(bool, one_by_one, false, "also run the queries one Act call each (actions_one_by_one)");
 
 namespace {
 
@@ -35,44 +46,20 @@ struct Flags {
   bool one_by_one = false;
 };
 
-[[noreturn]] void Usage(const std::string& error) {
-  if (!error.empty()) std::cerr << "stwam-act: " << error << "\n\n";
-  std::cerr << "usage: stwam-act --model_dir=DIR --inputs=IN.safetensors --out=OUT.safetensors [--threads=N]\n"
-               "                 [--no_static_cache] [--one_by_one]\n"
-               "IN holds image [B,3,H,W], state [B,S], context [B,L,D], noise_seed [B] (int64) and optionally\n"
-               "history_dino [B,D,T,h,w]; OUT gets actions [B,horizon,action_dim] and current_dino [B,D,h,w].\n";
-  std::exit(error.empty() ? 0 : 2);
-}
-
-Flags ParseFlags(int argc, char** argv) {
+Flags FlagsFromCommandLine(int argc, char** argv) {
+  stwam::ParseFlags(argc, argv,
+                    "Runs Policy::Act once on queries from a safetensors file and writes the chunks.\n"
+                    "  stwam-act --model_dir=DIR --inputs=IN.safetensors --out=OUT.safetensors");
   Flags f;
-  for (int i = 1; i < argc; ++i) {
-    std::string arg = argv[i];
-    if (arg == "--help" || arg == "-h") Usage("");
-    if (arg.rfind("--", 0) != 0) Usage("unexpected argument " + arg);
-    auto eq = arg.find('=');
-    std::string key = arg.substr(2, eq == std::string::npos ? std::string::npos : eq - 2);
-    std::string value = eq == std::string::npos ? "" : arg.substr(eq + 1);
-    if (key == "model_dir")
-      f.model_dir = value;
-    else if (key == "inputs")
-      f.inputs = value;
-    else if (key == "out")
-      f.out = value;
-    else if (key == "threads")
-      try {
-        f.threads = std::stoi(value);
-      } catch (const std::exception&) {
-        Usage("--threads needs an integer, got '" + value + "'");
-      }
-    else if (key == "no_static_cache")
-      f.static_cache = false;
-    else if (key == "one_by_one")
-      f.one_by_one = true;
-    else
-      Usage("unknown flag --" + key);
+  f.model_dir = absl::GetFlag(FLAGS_model_dir);
+  f.inputs = absl::GetFlag(FLAGS_inputs);
+  f.out = absl::GetFlag(FLAGS_out);
+  f.threads = absl::GetFlag(FLAGS_threads);
+  f.static_cache = !absl::GetFlag(FLAGS_no_static_cache);
+  f.one_by_one = absl::GetFlag(FLAGS_one_by_one);
+  if (f.model_dir.empty() || f.inputs.empty() || f.out.empty()) {
+    stwam::FlagError("--model_dir, --inputs and --out are required");
   }
-  if (f.model_dir.empty() || f.inputs.empty() || f.out.empty()) Usage("--model_dir, --inputs and --out are required");
   return f;
 }
 
@@ -85,7 +72,7 @@ const torch::Tensor& Need(const stwam::TensorMap& m, const std::string& name, co
 }  // namespace
 
 int main(int argc, char** argv) {
-  Flags flags = ParseFlags(argc, argv);
+  const Flags flags = FlagsFromCommandLine(argc, argv);
   try {
     torch::NoGradGuard no_grad;
     stwam::ConfigureCpuThreads(flags.threads);

@@ -14,10 +14,28 @@
 #include <string>
 #include <vector>
 
+#include "absl/flags/flag.h"
+#include "common/flags.h"
 #include "model/config.h"
 #include "model/cpu_threads.h"
 #include "model/param_count.h"
 #include "model/policy.h"
+
+ABSL_FLAG(std::string, preset, "",
+          "preset with random weights: paper-libero, paper-robotwin, tiny, demo (tiny when neither --model_dir nor "
+          "--config is given)");
+ABSL_FLAG(std::string, model_dir, "", "model directory to load (config.json, dataset stats, weights)");
+ABSL_FLAG(std::string, config, "", "config.json to run with random weights (any size, no weight files)");
+ABSL_FLAG(std::string, device, "cpu", "torch device: cpu, cuda or cuda:N");
+ABSL_FLAG(std::string, dtype, "fp32", "compute dtype: fp32, bf16 or fp16 (or float32, bfloat16, float16)");
+ABSL_FLAG(int, batch, 1, "queries per Act call (>= 1)");
+ABSL_FLAG(int, iters, 20, "timed Act calls (>= 1)");
+ABSL_FLAG(int, warmup, 3, "untimed Act calls before them (>= 0)");
+ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0: the CPUs this process may use)");
+ABSL_FLAG(bool, no_static_cache, false, "recompute the prefix K/V at every denoising step");
+ABSL_FLAG(bool, json, false, "print one JSON report instead of the table");
+ABSL_FLAG(bool, count_params, false, "print the parameter counts of the config (nothing allocated) and exit");
+ABSL_FLAG(bool, cair, false, "turn CAIR (and its Qwen3-VL) on for a preset or --config that has it off (tiny, demo)");
 
 namespace {
 
@@ -25,8 +43,8 @@ struct Flags {
   std::string preset;  // Default: tiny.
   std::string model_dir;
   std::string config;
-  std::string device = "cpu";
-  std::string dtype = "fp32";
+  std::string device;
+  std::string dtype;
   int batch = 1;
   int iters = 20;
   int warmup = 3;
@@ -37,73 +55,36 @@ struct Flags {
   bool cair = false;
 };
 
-[[noreturn]] void Usage(const std::string& error) {
-  if (!error.empty()) std::cerr << "stwam-bench: " << error << "\n\n";
-  std::cerr << "usage: stwam-bench [--preset=NAME | --model_dir=DIR | --config=FILE] [--device=cpu|cuda[:N]] "
-               "[--dtype=fp32|bf16|fp16]\n"
-               "                   [--batch=N] [--iters=N] [--warmup=N] [--threads=N] [--no_static_cache] [--json]\n"
-               "                   [--count_params] [--cair]\n"
-               "--config runs a config.json with random weights (any size, no weight files)\n"
-               "--cair turns CAIR (and its Qwen3-VL) on for a preset that has it off (tiny, demo)\n"
-               "presets: paper-libero, paper-robotwin, tiny, demo\n";
-  std::exit(error.empty() ? 0 : 2);
-}
-
-Flags ParseFlags(int argc, char** argv) {
+Flags FlagsFromCommandLine(int argc, char** argv) {
+  stwam::ParseFlags(argc, argv,
+                    "Per-stage latency of the ST-WAM action path, and parameter counts.\n"
+                    "  stwam-bench --preset=demo --batch=4 --iters=20\n"
+                    "  stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json\n"
+                    "  stwam-bench --preset=paper-libero --count_params");
   Flags f;
-  for (int i = 1; i < argc; ++i) {
-    std::string arg = argv[i];
-    if (arg == "--help" || arg == "-h") Usage("");
-    if (arg.rfind("--", 0) != 0) Usage("unexpected argument " + arg);
-    auto eq = arg.find('=');
-    std::string key = arg.substr(2, eq == std::string::npos ? std::string::npos : eq - 2);
-    std::string value = eq == std::string::npos ? "" : arg.substr(eq + 1);
-    auto as_int = [&](int min) {
-      try {
-        int v = std::stoi(value);
-        if (v < min) throw std::out_of_range("");
-        return v;
-      } catch (const std::exception&) {
-        Usage("--" + key + " needs an integer >= " + std::to_string(min) + ", got '" + value + "'");
-      }
-    };
-    if (key == "preset")
-      f.preset = value;
-    else if (key == "model_dir")
-      f.model_dir = value;
-    else if (key == "config")
-      f.config = value;
-    else if (key == "device")
-      f.device = value;
-    else if (key == "dtype")
-      f.dtype = value;
-    else if (key == "batch")
-      f.batch = as_int(1);
-    else if (key == "iters")
-      f.iters = as_int(1);
-    else if (key == "warmup")
-      f.warmup = as_int(0);
-    else if (key == "threads")
-      f.threads = as_int(0);
-    else if (key == "no_static_cache")
-      f.no_static_cache = true;
-    else if (key == "json")
-      f.json = true;
-    else if (key == "count_params")
-      f.count_params = true;
-    else if (key == "cair")
-      f.cair = true;
-    else
-      Usage("unknown flag --" + key);
+  f.preset = absl::GetFlag(FLAGS_preset);
+  f.model_dir = absl::GetFlag(FLAGS_model_dir);
+  f.config = absl::GetFlag(FLAGS_config);
+  f.device = absl::GetFlag(FLAGS_device);
+  f.dtype = absl::GetFlag(FLAGS_dtype);
+  f.batch = stwam::GetFlagAtLeast(FLAGS_batch, 1);
+  f.iters = stwam::GetFlagAtLeast(FLAGS_iters, 1);
+  f.warmup = stwam::GetFlagAtLeast(FLAGS_warmup, 0);
+  f.threads = stwam::GetFlagAtLeast(FLAGS_threads, 0);
+  f.no_static_cache = absl::GetFlag(FLAGS_no_static_cache);
+  f.json = absl::GetFlag(FLAGS_json);
+  f.count_params = absl::GetFlag(FLAGS_count_params);
+  f.cair = absl::GetFlag(FLAGS_cair);
+  if (!f.model_dir.empty() + !f.config.empty() + !f.preset.empty() > 1) {
+    stwam::FlagError("give one of --preset, --model_dir and --config");
+  }
+  if (f.cair && !f.model_dir.empty()) stwam::FlagError("--cair applies to presets and --config only");
+  try {
+    stwam::ParseDtype(f.dtype);
+  } catch (const std::invalid_argument& e) {
+    stwam::FlagError(std::string("--") + e.what());
   }
   return f;
-}
-
-torch::ScalarType ParseDtype(const std::string& s) {
-  if (s == "fp32" || s == "float32") return torch::kFloat32;
-  if (s == "bf16" || s == "bfloat16") return torch::kBFloat16;
-  if (s == "fp16" || s == "float16") return torch::kFloat16;
-  Usage("unknown --dtype " + s);
 }
 
 struct Summary {
@@ -154,16 +135,13 @@ int CountParams(const stwam::ModelConfig& config, bool json) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  Flags flags = ParseFlags(argc, argv);
+  const Flags flags = FlagsFromCommandLine(argc, argv);
   try {
-    if (!flags.model_dir.empty() + !flags.config.empty() + !flags.preset.empty() > 1)
-      Usage("give one of --preset, --model_dir and --config");
     stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
                                 : !flags.config.empty()
                                     ? stwam::LoadConfigFile(flags.config)
                                     : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
     if (flags.cair) {
-      if (!flags.model_dir.empty()) Usage("--cair applies to presets and --config only");
       config.cair.enabled = true;
       config.Validate();
     }
@@ -171,7 +149,7 @@ int main(int argc, char** argv) {
 
     stwam::PolicyOptions options;
     options.device = torch::Device(flags.device);
-    options.dtype = ParseDtype(flags.dtype);
+    options.dtype = stwam::ParseDtype(flags.dtype);
     options.static_cache = !flags.no_static_cache;
     const stwam::CpuThreads cpu_threads = stwam::ConfigureCpuThreads(flags.threads);
     if (!flags.json)

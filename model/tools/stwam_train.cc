@@ -13,11 +13,14 @@
 #include <fstream>
 #include <iostream>
 #include <nlohmann/json.hpp>
-#include <set>
 #include <sstream>
 #include <string>
 #include <vector>
 
+#include "absl/flags/flag.h"
+#include "absl/flags/reflection.h"
+#include "absl/strings/str_cat.h"
+#include "common/flags.h"
 #include "model/config.h"
 #include "model/cpu_threads.h"
 #include "model/param_count.h"
@@ -30,138 +33,109 @@
 #include <opencv2/imgproc.hpp>
 #endif
 
+ABSL_FLAG(std::string, data, "", "recorded episodes to train on (stwam-sim --record); required");
+ABSL_FLAG(std::string, preset, "demo", "start from random weights of this preset (demo, tiny, ...)");
+ABSL_FLAG(std::string, init, "", "fine-tune this model directory (its dataset stats are recomputed)");
+ABSL_FLAG(std::string, resume, "",
+          "continue the run in this model directory: loads the model, optimizer.pt and trainer_state.json; "
+          "settings not given on the command line (lr, schedule, batch size, ...) are the run's own");
+ABSL_FLAG(std::string, out, "", "where checkpoints go (default: the --resume directory)");
+ABSL_FLAG(std::string, device, "cpu", "torch device: cpu, cuda or cuda:N");
+ABSL_FLAG(int64_t, steps, stwam::TrainerOptions().steps, "optimizer steps in all (>= 1)");
+ABSL_FLAG(int64_t, batch_size, stwam::TrainerOptions().batch_size, "samples per step (>= 1)");
+ABSL_FLAG(double, lr, stwam::TrainerOptions().lr, "peak learning rate (>= 0)");
+ABSL_FLAG(double, weight_decay, stwam::TrainerOptions().weight_decay, "AdamW weight decay (>= 0)");
+ABSL_FLAG(double, grad_clip, stwam::TrainerOptions().grad_clip, "gradient-norm clip (>= 0)");
+ABSL_FLAG(int64_t, warmup_steps, stwam::TrainerOptions().warmup_steps,
+          "linear warm-up steps before the cosine decay (>= 0)");
+ABSL_FLAG(double, final_lr_ratio, stwam::TrainerOptions().final_lr_ratio,
+          "the cosine ends at lr * final_lr_ratio (>= 0)");
+ABSL_FLAG(uint64_t, seed, stwam::TrainerOptions().seed, "seed of the weights (--preset), sampling and noise");
+ABSL_FLAG(int64_t, checkpoint_every, stwam::TrainerOptions().checkpoint_every,
+          "steps between checkpoints into --out (0: only at the end)");
+ABSL_FLAG(int64_t, video_frames, stwam::TrainerOptions().video_frames,
+          "clip frames per sample, 1 + 4k: the current frame and its futures (>= 5)");
+ABSL_FLAG(int64_t, video_stride, stwam::TrainerOptions().video_stride, "control steps between clip frames (>= 1)");
+ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0: the CPUs this process may use)");
+ABSL_FLAG(int, log_every, 10, "steps between progress lines (>= 1)");
+ABSL_FLAG(int, max_episodes, 0, "use at most this many episodes (0: all)");
+ABSL_FLAG(bool, all_episodes, false, "train on failed episodes too (default: successful ones only)");
+ABSL_FLAG(bool, keep_stats, false,
+          "with --init: keep the model's dataset statistics instead of recomputing them (data whose ranges differ, "
+          "such as policy-driven recordings, would otherwise renormalise the model)");
+ABSL_FLAG(bool, train_dino, stwam::TrainerOptions().train_dino,
+          "train the DINO encoder with the policy (for presets whose encoder starts random, such as demo); without "
+          "it every encoder is frozen, as in the paper");
+ABSL_FLAG(double, ema_decay, stwam::TrainerOptions().ema_decay,
+          "keep an exponential moving average of the weights with this decay (e.g. 0.998, below 1) and save the "
+          "average as the model; 0 saves the last step's weights");
+ABSL_FLAG(bool, plot_only, false, "only redraw --out's loss_curve.png from its losses.csv");
+
 namespace {
 
 namespace fs = std::filesystem;
 
 struct Flags {
-  std::string data, preset = "demo", init, resume, out, device = "cpu";
+  std::string data, preset, init, resume, out, device;
   stwam::TrainerOptions trainer;
   int threads = 0, log_every = 10, max_episodes = 0;
   bool all_episodes = false;
   bool keep_stats = false;
   bool plot_only = false;
-  std::set<std::string> given;  // Flags set on the command line (a resume keeps the others).
 };
 
-[[noreturn]] void Usage(const std::string& error) {
-  if (!error.empty()) std::cerr << "stwam-train: " << error << "\n\n";
-  std::cerr
-      << "usage: stwam-train --data=DIR (--preset=NAME | --init=MODEL_DIR | --resume=MODEL_DIR) [--out=MODEL_DIR]\n"
-         "                   [--steps=N] [--batch_size=N] [--lr=X] [--weight_decay=X] [--grad_clip=X]\n"
-         "                   [--warmup_steps=N] [--final_lr_ratio=X] [--seed=N] [--checkpoint_every=N]\n"
-         "                   [--device=cpu|cuda[:N]] [--threads=N] [--video_frames=9] [--video_stride=4]\n"
-         "                   [--max_episodes=N] [--all_episodes] [--log_every=N] [--train_dino]\n"
-         "                   [--ema_decay=X] [--keep_stats]\n"
-         "       stwam-train --plot_only --out=MODEL_DIR   (redraws loss_curve.png from MODEL_DIR/losses.csv)\n"
-         "  --preset   start from random weights of a preset (demo, tiny, ...)\n"
-         "  --init     fine-tune an existing model directory (its dataset stats are recomputed)\n"
-         "  --resume   continue a run: loads the model, optimizer.pt and trainer_state.json from DIR; settings\n"
-         "             not given on the command line (lr, schedule, batch size, ...) are the run's own\n"
-         "  --out      where checkpoints go (default: the --resume directory)\n"
-         "  --train_dino  train the DINO encoder with the policy (for presets whose encoder starts random, such as\n"
-         "             demo); without it every encoder is frozen, as in the paper\n"
-         "  --keep_stats  with --init: keep the model's dataset statistics instead of recomputing them (data whose\n"
-         "             ranges differ, such as policy-driven recordings, would otherwise renormalise the model)\n"
-         "  --ema_decay  keep an exponential moving average of the weights with this decay (e.g. 0.998) and\n"
-         "             save the average as the model; 0 (default) saves the last step's weights\n";
-  std::exit(error.empty() ? 0 : 2);
+constexpr char kUsage[] =
+    "Trains ST-WAM on recorded episodes (stwam-sim --record) and writes a model directory.\n"
+    "  stwam-train --data=DIR (--preset=NAME | --init=MODEL_DIR | --resume=MODEL_DIR) [--out=MODEL_DIR] ...\n"
+    "  stwam-train --plot_only --out=MODEL_DIR   (redraws loss_curve.png from MODEL_DIR/losses.csv)";
+
+// The trainer's settings, each checked against its lower limit.
+stwam::TrainerOptions TrainerOptionsFromFlags() {
+  stwam::TrainerOptions t;
+  t.steps = stwam::GetFlagAtLeast<int64_t>(FLAGS_steps, 1);
+  t.batch_size = stwam::GetFlagAtLeast<int64_t>(FLAGS_batch_size, 1);
+  t.lr = stwam::GetFlagAtLeast(FLAGS_lr, 0.0);
+  t.weight_decay = stwam::GetFlagAtLeast(FLAGS_weight_decay, 0.0);
+  t.grad_clip = stwam::GetFlagAtLeast(FLAGS_grad_clip, 0.0);
+  t.warmup_steps = stwam::GetFlagAtLeast<int64_t>(FLAGS_warmup_steps, 0);
+  t.final_lr_ratio = stwam::GetFlagAtLeast(FLAGS_final_lr_ratio, 0.0);
+  t.seed = absl::GetFlag(FLAGS_seed);
+  t.checkpoint_every = stwam::GetFlagAtLeast<int64_t>(FLAGS_checkpoint_every, 0);
+  t.video_frames = stwam::GetFlagAtLeast<int64_t>(FLAGS_video_frames, 5);
+  t.video_stride = stwam::GetFlagAtLeast<int64_t>(FLAGS_video_stride, 1);
+  t.train_dino = absl::GetFlag(FLAGS_train_dino);
+  t.ema_decay = stwam::GetFlagAtLeast(FLAGS_ema_decay, 0.0);
+  if (t.ema_decay >= 1) {
+    stwam::FlagError("--ema_decay must be below 1 (0 = off), got '" + absl::StrCat(t.ema_decay) + "'");
+  }
+  return t;
 }
 
-Flags ParseFlags(int argc, char** argv) {
+Flags FlagsFromCommandLine(int argc, char** argv) {
+  stwam::ParseFlags(argc, argv, kUsage);
   Flags f;
-  for (int i = 1; i < argc; ++i) {
-    std::string arg = argv[i];
-    if (arg == "--help" || arg == "-h") Usage("");
-    if (arg.rfind("--", 0) != 0) Usage("unexpected argument " + arg);
-    const auto eq = arg.find('=');
-    const std::string key = arg.substr(2, eq == std::string::npos ? std::string::npos : eq - 2);
-    const std::string value = eq == std::string::npos ? "" : arg.substr(eq + 1);
-    auto as_int = [&](long long min) -> long long {
-      try {
-        size_t used = 0;
-        long long v = std::stoll(value, &used);
-        if (used != value.size() || v < min) throw std::out_of_range("");
-        return v;
-      } catch (const std::exception&) {
-        Usage("--" + key + " needs an integer >= " + std::to_string(min) + ", got '" + value + "'");
-      }
-    };
-    auto as_double = [&](double min) -> double {
-      try {
-        size_t used = 0;
-        double v = std::stod(value, &used);
-        if (used != value.size() || v < min) throw std::out_of_range("");
-        return v;
-      } catch (const std::exception&) {
-        Usage("--" + key + " needs a number >= " + std::to_string(min) + ", got '" + value + "'");
-      }
-    };
-    auto& t = f.trainer;
-    f.given.insert(key);
-    if (key == "data")
-      f.data = value;
-    else if (key == "preset")
-      f.preset = value;
-    else if (key == "init")
-      f.init = value;
-    else if (key == "resume")
-      f.resume = value;
-    else if (key == "out")
-      f.out = value;
-    else if (key == "device")
-      f.device = value;
-    else if (key == "steps")
-      t.steps = as_int(1);
-    else if (key == "batch_size")
-      t.batch_size = as_int(1);
-    else if (key == "lr")
-      t.lr = as_double(0);
-    else if (key == "weight_decay")
-      t.weight_decay = as_double(0);
-    else if (key == "grad_clip")
-      t.grad_clip = as_double(0);
-    else if (key == "warmup_steps")
-      t.warmup_steps = as_int(0);
-    else if (key == "final_lr_ratio")
-      t.final_lr_ratio = as_double(0);
-    else if (key == "seed")
-      t.seed = static_cast<uint64_t>(as_int(0));
-    else if (key == "checkpoint_every")
-      t.checkpoint_every = as_int(0);
-    else if (key == "video_frames")
-      t.video_frames = as_int(5);
-    else if (key == "video_stride")
-      t.video_stride = as_int(1);
-    else if (key == "threads")
-      f.threads = static_cast<int>(as_int(0));
-    else if (key == "log_every")
-      f.log_every = static_cast<int>(as_int(1));
-    else if (key == "max_episodes")
-      f.max_episodes = static_cast<int>(as_int(0));
-    else if (key == "all_episodes")
-      f.all_episodes = true;
-    else if (key == "keep_stats")
-      f.keep_stats = true;
-    else if (key == "train_dino")
-      t.train_dino = value.empty() || value == "true" || value == "1";
-    else if (key == "ema_decay") {
-      t.ema_decay = as_double(0);
-      if (t.ema_decay >= 1) Usage("--ema_decay must be below 1 (0 = off), got '" + value + "'");
-    } else if (key == "plot_only")
-      f.plot_only = true;
-    else
-      Usage("unknown flag --" + key);
-  }
+  f.data = absl::GetFlag(FLAGS_data);
+  f.preset = absl::GetFlag(FLAGS_preset);
+  f.init = absl::GetFlag(FLAGS_init);
+  f.resume = absl::GetFlag(FLAGS_resume);
+  f.out = absl::GetFlag(FLAGS_out);
+  f.device = absl::GetFlag(FLAGS_device);
+  f.trainer = TrainerOptionsFromFlags();
+  f.threads = stwam::GetFlagAtLeast(FLAGS_threads, 0);
+  f.log_every = stwam::GetFlagAtLeast(FLAGS_log_every, 1);
+  f.max_episodes = stwam::GetFlagAtLeast(FLAGS_max_episodes, 0);
+  f.all_episodes = absl::GetFlag(FLAGS_all_episodes);
+  f.keep_stats = absl::GetFlag(FLAGS_keep_stats);
+  f.plot_only = absl::GetFlag(FLAGS_plot_only);
   if (f.plot_only) {
-    if (f.out.empty()) Usage("--plot_only needs --out=MODEL_DIR");
+    if (f.out.empty()) stwam::FlagError("--plot_only needs --out=MODEL_DIR");
     return f;
   }
-  if (f.data.empty()) Usage("--data is required");
-  if (!f.init.empty() && !f.resume.empty()) Usage("--init and --resume are exclusive");
-  if (f.keep_stats && f.init.empty()) Usage("--keep_stats needs --init (a --resume always keeps them)");
+  if (f.data.empty()) stwam::FlagError("--data is required");
+  if (!f.init.empty() && !f.resume.empty()) stwam::FlagError("--init and --resume are exclusive");
+  if (f.keep_stats && f.init.empty()) stwam::FlagError("--keep_stats needs --init (a --resume always keeps them)");
   if (f.out.empty()) f.out = f.resume;
-  if (f.out.empty()) Usage("--out is required");
+  if (f.out.empty()) stwam::FlagError("--out is required");
   return f;
 }
 
@@ -256,7 +230,8 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   const auto state = nlohmann::json::parse(in);
   std::string restored;
   auto take = [&](const char* key, auto* field) {
-    if (f.given.count(key) || !state.contains(key)) return;
+    const absl::CommandLineFlag* flag = absl::FindCommandLineFlag(key);
+    if ((flag != nullptr && stwam::GivenOnCommandLine(*flag)) || !state.contains(key)) return;
     *field = state.at(key).get<std::decay_t<decltype(*field)>>();
     std::ostringstream v;
     v << *field;
@@ -385,7 +360,7 @@ int Run(const Flags& f) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Flags flags = ParseFlags(argc, argv);
+  const Flags flags = FlagsFromCommandLine(argc, argv);
   if (flags.plot_only) {
     WriteCurves(flags.out);
     std::cerr << "drew " << (fs::path(flags.out) / "loss_curve.png").string() << "\n";

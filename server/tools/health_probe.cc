@@ -1,5 +1,6 @@
 // stwam-health: a grpc.health.v1 Check for container health checks and scripts. Torch-free and
-// absl-free (gRPC + the health stub only), so it is small enough to ship in every image.
+// small (gRPC, the health stub and abseil's flags, which gRPC's own abseil brings along), so it
+// ships in every image.
 //
 //   stwam-health [--target=127.0.0.1:50051] [--service=] [--timeout_ms=2000] [--wait_s=0]
 //                [--accept_not_serving] [--tls_ca=PEM] [--tls_cert=PEM --tls_key=PEM]
@@ -15,101 +16,64 @@
 #include <grpcpp/grpcpp.h>
 
 #include <chrono>
+#include <cstdint>
 #include <cstdio>
-#include <cstdlib>
-#include <fstream>
-#include <sstream>
 #include <string>
 #include <thread>
 
+#include "absl/flags/flag.h"
+#include "common/file_util.h"
+#include "common/flags.h"
 #include "grpc/health/v1/health.grpc.pb.h"
+
+ABSL_FLAG(std::string, target, "127.0.0.1:50051", "server address host:port");
+ABSL_FLAG(std::string, service, "", "service to check (empty: the server as a whole; or stwam.v1.PolicyService)");
+ABSL_FLAG(int64_t, timeout_ms, 2000, "deadline of one check (>= 1)");
+ABSL_FLAG(double, wait_s, 0, "keep checking until SERVING or this many seconds have passed (>= 0)");
+ABSL_FLAG(bool, accept_not_serving, false, "exit 0 for any answer of the health service (liveness checks)");
+ABSL_FLAG(bool, quiet, false, "print nothing");
+ABSL_FLAG(std::string, tls_ca, "", "PEM CA of the server certificate (enables TLS)");
+ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate (mutual TLS; enables TLS, needs --tls_key)");
+ABSL_FLAG(std::string, tls_key, "", "PEM client private key of --tls_cert");
+ABSL_FLAG(std::string, authority, "", "override of the :authority (and TLS server name) sent");
 
 namespace {
 
 struct Options {
-  std::string target = "127.0.0.1:50051";
+  std::string target;
   std::string service;  // "" = the server as a whole; "stwam.v1.PolicyService" works too.
-  long timeout_ms = 2000;
+  int64_t timeout_ms = 2000;
   double wait_s = 0;
   bool accept_not_serving = false;
   bool quiet = false;
   std::string tls_ca, tls_cert, tls_key, authority;
 };
 
-[[noreturn]] void Usage(const std::string& why) {
-  std::fprintf(stderr,
-               "stwam-health: %s\n"
-               "usage: stwam-health [--target=HOST:PORT] [--service=NAME] [--timeout_ms=N] [--wait_s=S]\n"
-               "                    [--accept_not_serving] [--tls_ca=PEM] [--tls_cert=PEM --tls_key=PEM]\n"
-               "                    [--authority=NAME] [--quiet]\n"
-               "exit 0 SERVING, 1 not serving, 3 health RPC failed, 2 usage\n",
-               why.c_str());
-  std::exit(2);
-}
-
-// Accepts --name=value and --name value; booleans take no value.
-Options Parse(int argc, char** argv) {
+Options OptionsFromFlags(int argc, char** argv) {
+  stwam::ParseFlags(argc, argv,
+                    "grpc.health.v1 check of a stwam-server; exit 0 SERVING, 1 not serving, 3 health RPC failed, "
+                    "2 usage");
   Options o;
-  for (int i = 1; i < argc; ++i) {
-    std::string arg = argv[i];
-    if (arg == "-h" || arg == "--help") Usage("grpc.health.v1 check");
-    if (arg.rfind("--", 0) != 0) Usage("unexpected argument '" + arg + "'");
-    std::string name = arg.substr(2), value;
-    const std::string bare = name.substr(0, name.find('='));
-    const bool is_bool = bare == "accept_not_serving" || bare == "quiet";
-    if (!is_bool && bare != "target" && bare != "service" && bare != "timeout_ms" && bare != "wait_s" &&
-        bare != "tls_ca" && bare != "tls_cert" && bare != "tls_key" && bare != "authority") {
-      Usage("unknown flag --" + bare);
-    }
-    if (const auto eq = name.find('='); eq != std::string::npos) {
-      if (is_bool) Usage("--" + bare + " takes no value");
-      value = name.substr(eq + 1);
-      name = name.substr(0, eq);
-    } else if (!is_bool) {
-      if (i + 1 >= argc) Usage("--" + name + " needs a value");
-      value = argv[++i];
-    }
-    char* end = nullptr;
-    if (name == "target") {
-      o.target = value;
-    } else if (name == "service") {
-      o.service = value;
-    } else if (name == "timeout_ms") {
-      o.timeout_ms = std::strtol(value.c_str(), &end, 10);
-      if (*end != '\0' || o.timeout_ms <= 0) Usage("--timeout_ms must be a positive integer");
-    } else if (name == "wait_s") {
-      o.wait_s = std::strtod(value.c_str(), &end);
-      if (*end != '\0' || o.wait_s < 0) Usage("--wait_s must be a number >= 0");
-    } else if (name == "accept_not_serving") {
-      o.accept_not_serving = true;
-    } else if (name == "quiet") {
-      o.quiet = true;
-    } else if (name == "tls_ca") {
-      o.tls_ca = value;
-    } else if (name == "tls_cert") {
-      o.tls_cert = value;
-    } else if (name == "tls_key") {
-      o.tls_key = value;
-    } else if (name == "authority") {
-      o.authority = value;
-    } else {
-      Usage("unknown flag --" + name);
-    }
-  }
-  if (o.target.empty()) Usage("--target must not be empty");
-  if (o.tls_cert.empty() != o.tls_key.empty()) Usage("--tls_cert and --tls_key go together");
+  o.target = absl::GetFlag(FLAGS_target);
+  o.service = absl::GetFlag(FLAGS_service);
+  o.timeout_ms = stwam::GetFlagAtLeast<int64_t>(FLAGS_timeout_ms, 1);
+  o.wait_s = stwam::GetFlagAtLeast(FLAGS_wait_s, 0.0);
+  o.accept_not_serving = absl::GetFlag(FLAGS_accept_not_serving);
+  o.quiet = absl::GetFlag(FLAGS_quiet);
+  o.tls_ca = absl::GetFlag(FLAGS_tls_ca);
+  o.tls_cert = absl::GetFlag(FLAGS_tls_cert);
+  o.tls_key = absl::GetFlag(FLAGS_tls_key);
+  o.authority = absl::GetFlag(FLAGS_authority);
+  if (o.target.empty()) stwam::FlagError("--target must not be empty");
+  if (o.tls_cert.empty() != o.tls_key.empty()) stwam::FlagError("--tls_cert and --tls_key go together");
   return o;
 }
 
-std::string ReadFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) {
-    std::fprintf(stderr, "stwam-health: cannot read %s\n", path.c_str());
-    std::exit(2);
-  }
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
+// The file's bytes; exits 2 when it cannot be read.
+std::string ReadFlagFile(const std::string& path) {
+  std::string bytes;
+  if (!stwam::ReadFile(path, &bytes)) stwam::FlagError("cannot read " + path);
+  return bytes;
 }
 
 const char* StatusName(grpc::health::v1::HealthCheckResponse::ServingStatus s) {
@@ -128,14 +92,14 @@ const char* StatusName(grpc::health::v1::HealthCheckResponse::ServingStatus s) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Options o = Parse(argc, argv);
+  const Options o = OptionsFromFlags(argc, argv);
   std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
   if (!o.tls_ca.empty() || !o.tls_cert.empty()) {
     grpc::SslCredentialsOptions ssl;
-    if (!o.tls_ca.empty()) ssl.pem_root_certs = ReadFile(o.tls_ca);
+    if (!o.tls_ca.empty()) ssl.pem_root_certs = ReadFlagFile(o.tls_ca);
     if (!o.tls_cert.empty()) {
-      ssl.pem_cert_chain = ReadFile(o.tls_cert);
-      ssl.pem_private_key = ReadFile(o.tls_key);
+      ssl.pem_cert_chain = ReadFlagFile(o.tls_cert);
+      ssl.pem_private_key = ReadFlagFile(o.tls_key);
     }
     creds = grpc::SslCredentials(ssl);
   }

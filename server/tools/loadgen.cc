@@ -16,13 +16,12 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/status/status.h"
+#include "client/connection_flags.h"
 #include "client/image_encoding.h"
 #include "client/policy_client.h"
+#include "common/flags.h"
 
-ABSL_FLAG(std::string, target, "127.0.0.1:50051", "Server address.");
 ABSL_FLAG(int32_t, sessions, 1, "Concurrent sessions (one thread each).");
 ABSL_FLAG(double, duration_s, 10.0, "Measured duration.");
 ABSL_FLAG(double, warmup_s, 1.0, "Run this long before measuring.");
@@ -31,15 +30,7 @@ ABSL_FLAG(int32_t, replan_steps, 0, "Query every this many steps; 0 = the server
 ABSL_FLAG(bool, push_frames, true, "Push a history frame at every non-query step.");
 ABSL_FLAG(std::string, encoding, "raw", "Image encoding: raw, jpeg or png.");
 ABSL_FLAG(std::string, instruction, "put the red block in the bowl", "Instruction for every session.");
-ABSL_FLAG(double, deadline_ms, 0, "Per-Act deadline (0 = none).");
-ABSL_FLAG(std::string, auth_token_file, "", "Bearer token file.");
-ABSL_FLAG(std::string, tls_ca, "", "PEM CA of the server certificate (enables TLS).");
-ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate (mutual TLS).");
-ABSL_FLAG(std::string, tls_key, "", "PEM client key (mutual TLS).");
 ABSL_FLAG(bool, json, false, "Print one JSON object instead of text.");
-ABSL_FLAG(std::string, affinity_header, "x-stwam-session",
-          "Metadata key of the session-affinity routing key sent on CreateSession and every later call of "
-          "the session (a fresh random key per session; see proto/stwam/v1/policy.proto). Empty = send none.");
 
 namespace {
 
@@ -172,8 +163,7 @@ void RunSession(int index, client::PolicyClient* pc, const client::EncodeOptions
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("Load generator for stwam-server. Example: stwam-loadgen --sessions 8 --duration_s 20");
-  absl::ParseCommandLine(argc, argv);
+  stwam::ParseFlags(argc, argv, "Load generator for stwam-server. Example: stwam-loadgen --sessions 8 --duration_s 20");
   const int n = absl::GetFlag(FLAGS_sessions);
   const std::string encoding = absl::GetFlag(FLAGS_encoding);
   if (n < 1 || (encoding != "raw" && encoding != "jpeg" && encoding != "png")) {
@@ -188,33 +178,16 @@ int main(int argc, char** argv) {
   client::EncodeOptions encode;
   encode.encoding = *enc;
 
-  client::ClientOptions o;
-  o.target = absl::GetFlag(FLAGS_target);
-  o.client_name = "stwam-loadgen";
-  o.affinity_header = absl::GetFlag(FLAGS_affinity_header);
-  if (const auto path = absl::GetFlag(FLAGS_auth_token_file); !path.empty()) {
-    auto token = client::ReadTokenFile(path);
-    if (!token.ok()) {
-      std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(token.status().message()).c_str());
-      return 2;
-    }
-    o.auth_token = *token;
+  // No Act deadline unless --act_timeout_ms sets one.
+  absl::StatusOr<client::ClientOptions> options = client::ClientOptionsFromFlags({"stwam-loadgen", std::chrono::hours(1)});
+  if (!options.ok()) {
+    std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(options.status().message()).c_str());
+    return 2;
   }
-  if (const auto ca = absl::GetFlag(FLAGS_tls_ca); !ca.empty()) {
-    o.use_tls = true;
-    o.tls_root_certs_file = ca;
-    o.tls_client_cert_file = absl::GetFlag(FLAGS_tls_cert);
-    o.tls_client_key_file = absl::GetFlag(FLAGS_tls_key);
-  }
+  client::ClientOptions& o = *options;
   // A load generator measures the server: one attempt per call, no re-created sessions.
   o.max_attempts = 1;
   o.reopen_lost_sessions = false;
-  if (const double d = absl::GetFlag(FLAGS_deadline_ms); d > 0) {
-    o.act_timeout = std::chrono::milliseconds(std::max<int64_t>(1, static_cast<int64_t>(d)));
-  } else {
-    o.act_timeout = std::chrono::hours(1);
-  }
-  o.connect_timeout = std::chrono::seconds(30);
   auto connected = client::PolicyClient::Connect(o);
   if (!connected.ok()) {
     std::fprintf(stderr, "stwam-loadgen: %s\n", connected.status().ToString().c_str());
@@ -250,7 +223,7 @@ int main(int argc, char** argv) {
   int errors = 0;
   for (const auto& [k, v] : shared.errors) errors += v;
   nlohmann::json j;
-  j["target"] = absl::GetFlag(FLAGS_target);
+  j["target"] = o.target;
   j["model"] = info.model_name();
   j["device"] = info.device();
   j["sessions"] = n;
@@ -277,7 +250,7 @@ int main(int argc, char** argv) {
   j["errors"] = errors;
   j["sessions_created"] = shared.sessions_created;
   j["sessions_failed"] = shared.sessions_failed;
-  j["affinity_header"] = absl::GetFlag(FLAGS_affinity_header);
+  j["affinity_header"] = o.affinity_header;
   j["error_kinds"] = shared.errors;
   if (absl::GetFlag(FLAGS_json)) {
     std::printf("%s\n", j.dump().c_str());

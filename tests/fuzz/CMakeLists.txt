@@ -81,6 +81,6 @@ if(STWAM_BUILD_SERVER)
                  ${PROJECT_SOURCE_DIR}/client/piper/piper_protocol.cc)
   target_include_directories(stwam_fuzz_make_seeds PRIVATE ${PROJECT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/tests)
   target_link_libraries(stwam_fuzz_make_seeds PRIVATE stwam_fuzz_model_io stwam_server_core stwam_fuzz_config opencv_core
-                        opencv_imgproc opencv_imgcodecs absl::str_format)
+                        opencv_imgproc opencv_imgcodecs absl::str_format stwam_common)
   stwam_set_warnings(stwam_fuzz_make_seeds)
 endif()

@@ -19,6 +19,7 @@
 #include <vector>
 
 #include "client/piper/piper_protocol.h"
+#include "common/file_util.h"
 #include "fuzz/checkpoint_storages.h"
 #include "fuzz/observation_config.h"
 #include "model/io/checkpoint.h"
@@ -192,11 +193,10 @@ void ObservationSeeds() {
 
 // ---- safetensors: whole files ----
 
-std::string ReadFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  std::stringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
+std::string ReadSeed(const std::string& path) {
+  std::string bytes;
+  if (!ReadFile(path, &bytes)) throw std::runtime_error("cannot read " + path);
+  return bytes;
 }
 
 void SafetensorsSeeds() {
@@ -215,13 +215,13 @@ void SafetensorsSeeds() {
     m["i32"] = torch::tensor({-7, 9}, opts(torch::kInt32));
     m["i16"] = torch::tensor({-300}, opts(torch::kInt16));
     WriteSafetensors(tmp, m, {{"format", "pt"}, {"note", "fuzz seed"}});
-    Write("safetensors", "all_dtypes", ReadFile(tmp));
+    Write("safetensors", "all_dtypes", ReadSeed(tmp));
   }
   {
     TensorMap m;
     m["w"] = torch::arange(8, opts(torch::kFloat32));
     WriteSafetensors(tmp, m);
-    Write("safetensors", "one_tensor", ReadFile(tmp));
+    Write("safetensors", "one_tensor", ReadSeed(tmp));
   }
   {  // Hand-made: metadata with a non-string value, tensors out of order, unpadded header.
     const std::string header =
@@ -377,7 +377,7 @@ void CheckpointSeeds() {
   Write("checkpoint", "archive_no_tensors", std::string(1, '\0') + SerializeTorchCheckpoint(small, "seed"));
   // The pickle-only seeds must parse (a typo in HandPickle would make a shallow seed).
   for (const std::string& name : {"pickle_state_dicts", "pickle_protocol4"}) {
-    const std::string seed = ReadFile(g_root + "/checkpoint/" + name);
+    const std::string seed = ReadSeed(g_root + "/checkpoint/" + name);
     std::string packed;
     {
       caffe2::serialize::PyTorchStreamWriter writer([&packed](const void* d, size_t n) {

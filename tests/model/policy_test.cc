@@ -83,6 +83,21 @@ PolicyQuery RandomQuery(Policy& policy, const std::shared_ptr<const TextContext>
   return q;
 }
 
+TEST(Policy, ParseDtypeTakesBothSpellingsAndNamesTheChoices) {
+  EXPECT_EQ(ParseDtype("float32"), torch::kFloat32);
+  EXPECT_EQ(ParseDtype("fp32"), torch::kFloat32);
+  EXPECT_EQ(ParseDtype("bfloat16"), torch::kBFloat16);
+  EXPECT_EQ(ParseDtype("bf16"), torch::kBFloat16);
+  EXPECT_EQ(ParseDtype("float16"), torch::kFloat16);
+  EXPECT_EQ(ParseDtype("fp16"), torch::kFloat16);
+  try {
+    ParseDtype("fp8");
+    FAIL() << "fp8 accepted";
+  } catch (const std::invalid_argument& e) {
+    EXPECT_STREQ(e.what(), "dtype must be float32, bfloat16 or float16 (or fp32, bf16, fp16), not 'fp8'");
+  }
+}
+
 TEST(Policy, BatchedEqualsOneByOneAndSeedsAreDeterministic) {
   auto policy = Policy::FromConfig(PresetConfig("tiny"), 42);
   auto a = policy->EncodeInstruction("open the drawer");

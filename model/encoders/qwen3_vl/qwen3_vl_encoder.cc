@@ -8,6 +8,7 @@
 #include <sstream>
 #include <stdexcept>
 
+#include "absl/strings/match.h"
 #include "model/encoders/qwen3_vl/image_processor.h"
 #include "model/io/safetensors.h"
 
@@ -17,9 +18,6 @@ namespace {
 
 namespace fs = std::filesystem;
 
-bool EndsWith(const std::string& s, const std::string& suffix) {
-  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
-}
 
 // Qwen3-VL's chat template for one user turn with add_generation_prompt and no system turn: texts as
 // they are, each image as <|vision_start|> <|image_pad|> x tokens <|vision_end|>.
@@ -75,7 +73,7 @@ int64_t Qwen3VlParameterCount(const VlmConfig& c) {
 
 void LoadQwen3VlWeights(Qwen3VlModelImpl& model, const std::string& path) {
   std::vector<std::string> files;
-  if (EndsWith(path, ".json")) {
+  if (absl::EndsWith(path, ".json")) {
     std::ifstream in(path);
     if (!in) throw WeightError("cannot open Qwen3-VL shard index " + path);
     nlohmann::json index;
@@ -112,7 +110,7 @@ void SaveQwen3VlWeights(const Qwen3VlModelImpl& model, const std::string& path) 
   TensorMap flat;
   for (const auto& [k, t] : StateDict(model)) flat["model." + k] = t.detach().to(torch::kCPU, torch::kFloat32);
   if (!fs::path(path).parent_path().empty()) fs::create_directories(fs::path(path).parent_path());
-  if (!EndsWith(path, ".json")) {
+  if (!absl::EndsWith(path, ".json")) {
     WriteSafetensors(path, flat);
     return;
   }
