@@ -16,7 +16,7 @@ add_library(stwam_server_core STATIC
   session_store.cc)
 target_include_directories(stwam_server_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(stwam_server_core
-  PUBLIC stwam_proto gRPC::grpc++ absl::status absl::statusor prometheus-cpp::core spdlog::spdlog
+  PUBLIC stwam_config stwam_proto gRPC::grpc++ absl::status absl::statusor prometheus-cpp::core spdlog::spdlog
   PRIVATE opencv_core opencv_imgcodecs PkgConfig::HTTPLIB)
 stwam_set_warnings(stwam_server_core)
 
