@@ -21,8 +21,8 @@ namespace stwam::client {
 
 // What the clients choose differently, for flags left at their defaults.
 struct ConnectionDefaults {
-  std::string client_name = "stwam_client";            // ClientOptions::client_name.
-  std::chrono::milliseconds act_timeout{60000};        // The Act deadline for --act_timeout_ms=0.
+  std::string client_name = "stwam_client";      // ClientOptions::client_name.
+  std::chrono::milliseconds act_timeout{60000};  // The Act deadline for --act_timeout_ms=0.
 };
 
 // ClientOptions from the parsed connection flags and `defaults`; reads --auth_token_file.

@@ -92,8 +92,7 @@ void ParseFlags(int argc, char** argv, absl::string_view usage) {
 }
 
 void FlagError(absl::string_view message) {
-  std::fprintf(stderr, "%s: %.*s\n", ProgramName().c_str(), static_cast<int>(message.size()),
-               message.data());
+  std::fprintf(stderr, "%s: %.*s\n", ProgramName().c_str(), static_cast<int>(message.size()), message.data());
   std::exit(2);
 }
 

@@ -353,6 +353,7 @@ int Run() {
 }  // namespace stwam::server
 
 int main(int argc, char** argv) {
-  stwam::ParseFlags(argc, argv, "Serves an ST-WAM policy over gRPC. Example: stwam-server --preset tiny --listen :50051");
+  stwam::ParseFlags(argc, argv,
+                    "Serves an ST-WAM policy over gRPC. Example: stwam-server --preset tiny --listen :50051");
   return stwam::server::Run();
 }

@@ -339,7 +339,6 @@ bool DecodeUtf8Prefix(std::string_view input, size_t* length) {
   return cp != 0xFFFD || *length == 3;
 }
 
-
 std::string ByteToPiece(uint8_t byte) {
   char buffer[8];
   std::snprintf(buffer, sizeof(buffer), "<0x%02X>", byte);

@@ -37,32 +37,6 @@ ABSL_FLAG(bool, one_by_one, false, "also run the queries one Act call each (acti
 
 namespace {
 
-struct Flags {
-  std::string model_dir;
-  std::string inputs;
-  std::string out;
-  int threads = 0;
-  bool static_cache = true;
-  bool one_by_one = false;
-};
-
-Flags FlagsFromCommandLine(int argc, char** argv) {
-  stwam::ParseFlags(argc, argv,
-                    "Runs Policy::Act once on queries from a safetensors file and writes the chunks.\n"
-                    "  stwam-act --model_dir=DIR --inputs=IN.safetensors --out=OUT.safetensors");
-  Flags f;
-  f.model_dir = absl::GetFlag(FLAGS_model_dir);
-  f.inputs = absl::GetFlag(FLAGS_inputs);
-  f.out = absl::GetFlag(FLAGS_out);
-  f.threads = absl::GetFlag(FLAGS_threads);
-  f.static_cache = !absl::GetFlag(FLAGS_no_static_cache);
-  f.one_by_one = absl::GetFlag(FLAGS_one_by_one);
-  if (f.model_dir.empty() || f.inputs.empty() || f.out.empty()) {
-    stwam::FlagError("--model_dir, --inputs and --out are required");
-  }
-  return f;
-}
-
 const torch::Tensor& Need(const stwam::TensorMap& m, const std::string& name, const std::string& file) {
   auto it = m.find(name);
   if (it == m.end()) throw std::runtime_error(file + ": no tensor '" + name + "'");
@@ -72,23 +46,32 @@ const torch::Tensor& Need(const stwam::TensorMap& m, const std::string& name, co
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Flags flags = FlagsFromCommandLine(argc, argv);
+  stwam::ParseFlags(argc, argv,
+                    "Runs Policy::Act once on queries from a safetensors file and writes the chunks.\n"
+                    "  stwam-act --model_dir=DIR --inputs=IN.safetensors --out=OUT.safetensors");
+  const std::string model_dir = absl::GetFlag(FLAGS_model_dir);
+  const std::string inputs = absl::GetFlag(FLAGS_inputs);
+  const std::string out_path = absl::GetFlag(FLAGS_out);
+  if (model_dir.empty() || inputs.empty() || out_path.empty()) {
+    stwam::FlagError("--model_dir, --inputs and --out are required");
+  }
+  const int threads = stwam::GetFlagAtLeast(FLAGS_threads, 0);
   try {
     torch::NoGradGuard no_grad;
-    stwam::ConfigureCpuThreads(flags.threads);
+    stwam::ConfigureCpuThreads(threads);
     stwam::PolicyOptions options;
-    options.static_cache = flags.static_cache;
-    auto policy = stwam::Policy::Load(flags.model_dir, options);
+    options.static_cache = !absl::GetFlag(FLAGS_no_static_cache);
+    auto policy = stwam::Policy::Load(model_dir, options);
 
-    const auto in = stwam::ReadSafetensors(flags.inputs).tensors;
-    const auto image = Need(in, "image", flags.inputs).to(torch::kFloat32);
-    const auto state = Need(in, "state", flags.inputs).to(torch::kFloat32);
-    const auto context = Need(in, "context", flags.inputs).to(torch::kFloat32);
-    const auto seeds = Need(in, "noise_seed", flags.inputs).to(torch::kInt64);
+    const auto in = stwam::ReadSafetensors(inputs).tensors;
+    const auto image = Need(in, "image", inputs).to(torch::kFloat32);
+    const auto state = Need(in, "state", inputs).to(torch::kFloat32);
+    const auto context = Need(in, "context", inputs).to(torch::kFloat32);
+    const auto seeds = Need(in, "noise_seed", inputs).to(torch::kInt64);
     const bool has_history = in.count("history_dino") > 0;
     const int64_t b = image.size(0);
     if (state.size(0) != b || context.size(0) != b || seeds.numel() != b)
-      throw std::runtime_error(flags.inputs + ": image, state, context and noise_seed must have the same batch size");
+      throw std::runtime_error(inputs + ": image, state, context and noise_seed must have the same batch size");
 
     std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(b));
     for (int64_t i = 0; i < b; ++i) {
@@ -106,18 +89,18 @@ int main(int argc, char** argv) {
     auto out = policy->Act(batch);
     stwam::TensorMap result = {{"actions", out.actions}, {"current_dino", out.current_dino}};
     std::map<std::string, std::string> meta = {{"batch_total_ms", std::to_string(out.timings.total)}};
-    if (flags.one_by_one) {
+    if (absl::GetFlag(FLAGS_one_by_one)) {
       std::vector<torch::Tensor> single;
       for (const auto& q : batch) single.push_back(policy->Act({q}).actions);
       result["actions_one_by_one"] = torch::cat(single);
       const double diff = (result["actions_one_by_one"] - out.actions).abs().max().item<double>();
       meta["batched_vs_one_by_one_max_abs"] = std::to_string(diff);
     }
-    stwam::WriteSafetensors(flags.out, result, meta);
+    stwam::WriteSafetensors(out_path, result, meta);
     std::string shape;
     for (auto d : out.actions.sizes()) shape += (shape.empty() ? "" : "x") + std::to_string(d);
     std::printf("stwam-act: %lld queries, actions %s, batched Act %.1f ms -> %s\n", static_cast<long long>(b),
-                shape.c_str(), out.timings.total, flags.out.c_str());
+                shape.c_str(), out.timings.total, out_path.c_str());
     return 0;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "stwam-act: %s\n", e.what());

@@ -39,52 +39,56 @@ ABSL_FLAG(bool, cair, false, "turn CAIR (and its Qwen3-VL) on for a preset or --
 
 namespace {
 
-struct Flags {
-  std::string preset;  // Default: tiny.
-  std::string model_dir;
-  std::string config;
-  std::string device;
-  std::string dtype;
-  int batch = 1;
-  int iters = 20;
-  int warmup = 3;
-  int threads = 0;
-  bool no_static_cache = false;
-  bool json = false;
-  bool count_params = false;
-  bool cair = false;
+constexpr char kUsage[] =
+    "Per-stage latency of the ST-WAM action path, and parameter counts.\n"
+    "  stwam-bench --preset=demo --batch=4 --iters=20\n"
+    "  stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json\n"
+    "  stwam-bench --preset=paper-libero --count_params";
+
+// The settings of one timed run, from the flags (checked by FlagsOrExit).
+struct RunSettings {
+  std::string device, dtype;
+  int batch = 1, iters = 20, warmup = 3, threads = 0;
+  bool static_cache = true, json = false;
 };
 
-Flags FlagsFromCommandLine(int argc, char** argv) {
-  stwam::ParseFlags(argc, argv,
-                    "Per-stage latency of the ST-WAM action path, and parameter counts.\n"
-                    "  stwam-bench --preset=demo --batch=4 --iters=20\n"
-                    "  stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json\n"
-                    "  stwam-bench --preset=paper-libero --count_params");
-  Flags f;
-  f.preset = absl::GetFlag(FLAGS_preset);
-  f.model_dir = absl::GetFlag(FLAGS_model_dir);
-  f.config = absl::GetFlag(FLAGS_config);
-  f.device = absl::GetFlag(FLAGS_device);
-  f.dtype = absl::GetFlag(FLAGS_dtype);
-  f.batch = stwam::GetFlagAtLeast(FLAGS_batch, 1);
-  f.iters = stwam::GetFlagAtLeast(FLAGS_iters, 1);
-  f.warmup = stwam::GetFlagAtLeast(FLAGS_warmup, 0);
-  f.threads = stwam::GetFlagAtLeast(FLAGS_threads, 0);
-  f.no_static_cache = absl::GetFlag(FLAGS_no_static_cache);
-  f.json = absl::GetFlag(FLAGS_json);
-  f.count_params = absl::GetFlag(FLAGS_count_params);
-  f.cair = absl::GetFlag(FLAGS_cair);
-  if (!f.model_dir.empty() + !f.config.empty() + !f.preset.empty() > 1) {
+// Checks the flags that go together and the numeric limits; exits 2 naming the problem.
+RunSettings FlagsOrExit() {
+  const bool model_dir = !absl::GetFlag(FLAGS_model_dir).empty();
+  if (model_dir + !absl::GetFlag(FLAGS_config).empty() + !absl::GetFlag(FLAGS_preset).empty() > 1) {
     stwam::FlagError("give one of --preset, --model_dir and --config");
   }
-  if (f.cair && !f.model_dir.empty()) stwam::FlagError("--cair applies to presets and --config only");
+  if (absl::GetFlag(FLAGS_cair) && model_dir) stwam::FlagError("--cair applies to presets and --config only");
+  RunSettings r;
+  r.device = absl::GetFlag(FLAGS_device);
+  r.dtype = absl::GetFlag(FLAGS_dtype);
   try {
-    stwam::ParseDtype(f.dtype);
+    stwam::ParseDtype(r.dtype);
   } catch (const std::invalid_argument& e) {
     stwam::FlagError(std::string("--") + e.what());
   }
-  return f;
+  r.batch = stwam::GetFlagAtLeast(FLAGS_batch, 1);
+  r.iters = stwam::GetFlagAtLeast(FLAGS_iters, 1);
+  r.warmup = stwam::GetFlagAtLeast(FLAGS_warmup, 0);
+  r.threads = stwam::GetFlagAtLeast(FLAGS_threads, 0);
+  r.static_cache = !absl::GetFlag(FLAGS_no_static_cache);
+  r.json = absl::GetFlag(FLAGS_json);
+  return r;
+}
+
+// --model_dir's config, --config's or the preset's (tiny by default), with CAIR on for --cair.
+// Throws what loading the config throws.
+stwam::ModelConfig ConfigFromFlags() {
+  const std::string model_dir = absl::GetFlag(FLAGS_model_dir), file = absl::GetFlag(FLAGS_config),
+                    preset = absl::GetFlag(FLAGS_preset);
+  stwam::ModelConfig config = !model_dir.empty() ? stwam::LoadConfigFile(model_dir + "/config.json")
+                              : !file.empty()    ? stwam::LoadConfigFile(file)
+                                                 : stwam::PresetConfig(preset.empty() ? "tiny" : preset);
+  if (absl::GetFlag(FLAGS_cair)) {
+    config.cair.enabled = true;
+    config.Validate();
+  }
+  return config;
 }
 
 struct Summary {
@@ -132,105 +136,109 @@ int CountParams(const stwam::ModelConfig& config, bool json) {
   return 0;
 }
 
+using StageTimes = std::map<std::string, std::vector<double>>;
+
+// Milliseconds of each stage over r.iters Act calls on r.batch random queries after r.warmup
+// untimed ones, and of encoding an instruction ("text"); progress on stderr unless r.json.
+StageTimes TimeStages(stwam::Policy& policy, const stwam::ModelConfig& config, const RunSettings& r) {
+  // Text is encoded once per instruction (cached by the server), so it is timed on its own.
+  std::vector<double> text_ms;
+  std::shared_ptr<const stwam::TextContext> text;
+  for (int i = 0; i < std::max(3, r.warmup); ++i) {
+    auto t0 = std::chrono::steady_clock::now();
+    text = policy.EncodeInstruction("put the red block on the green plate " + std::to_string(i));
+    text_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+  }
+
+  torch::manual_seed(1);
+  std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(r.batch));
+  for (size_t i = 0; i < batch.size(); ++i) {
+    auto& q = batch[i];
+    q.image = torch::rand({3, config.image_height, config.image_width}) * 2 - 1;
+    q.state = torch::randn({config.state_dim}) * 0.1;
+    q.history_dino =
+        torch::randn({config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
+    q.text = text;
+    q.noise_seed = i;
+    // With CAIR the policy runs its Qwen3-VL on the image and instruction (the `vlm` stage).
+  }
+
+  std::map<std::string, std::vector<double>> stages;
+  const int total = r.warmup + r.iters;
+  for (int it = 0; it < total; ++it) {
+    auto out = policy.Act(batch);
+    if (it < r.warmup) continue;
+    const auto& t = out.timings;
+    stages["vae"].push_back(t.vae);
+    stages["dino"].push_back(t.dino);
+    stages["vlm"].push_back(t.vlm);
+    stages["cair"].push_back(t.cair);
+    stages["prefill"].push_back(t.prefill);
+    stages["denoise"].push_back(t.denoise);
+    stages["total"].push_back(t.total);
+    if (!r.json) std::fprintf(stderr, "\r  iteration %d/%d: %.1f ms", it - r.warmup + 1, r.iters, t.total);
+  }
+  if (!r.json) std::fprintf(stderr, "\n");
+  stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());
+  return stages;
+}
+
+// Prints the table (or with r.json one JSON report) of the stage times.
+void Report(const stwam::ModelConfig& config, const RunSettings& r, const stwam::CpuThreads& cpu_threads,
+            const StageTimes& stages) {
+  const std::vector<std::string> order = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
+  nlohmann::json report = {
+      {"model", config.name},
+      {"device", r.device},
+      {"dtype", r.dtype},
+      {"batch", r.batch},
+      {"iters", r.iters},
+      {"static_cache", r.static_cache},
+      {"threads", cpu_threads.intra_op},
+      {"blas",
+       {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
+  for (const auto& name : order) {
+    auto s = Summarize(stages.at(name));
+    report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
+  }
+  const double total_median = Summarize(stages.at("total")).median;
+  report["chunks_per_second"] = total_median > 0 ? 1000.0 * r.batch / total_median : 0.0;
+  if (r.json) {
+    std::cout << report.dump(2) << "\n";
+    return;
+  }
+  std::printf("%s  device=%s dtype=%s batch=%d static_cache=%s threads=%d iters=%d (after %d warm-up)\n",
+              config.name.c_str(), r.device.c_str(), r.dtype.c_str(), r.batch, r.static_cache ? "on" : "off",
+              cpu_threads.intra_op, r.iters, r.warmup);
+  std::printf("  CPU threads: %s\n", stwam::Describe(cpu_threads).c_str());
+  std::printf("  %-8s %10s %10s %10s\n", "stage", "mean ms", "median ms", "p90 ms");
+  for (const auto& name : order) {
+    auto s = Summarize(stages.at(name));
+    std::printf("  %-8s %10.2f %10.2f %10.2f\n", name.c_str(), s.mean, s.median, s.p90);
+  }
+  std::printf("  throughput: %.2f chunks/s (text encoded once per instruction, not in total)\n",
+              report["chunks_per_second"].get<double>());
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Flags flags = FlagsFromCommandLine(argc, argv);
+  stwam::ParseFlags(argc, argv, kUsage);
+  const RunSettings r = FlagsOrExit();
   try {
-    stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
-                                : !flags.config.empty()
-                                    ? stwam::LoadConfigFile(flags.config)
-                                    : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
-    if (flags.cair) {
-      config.cair.enabled = true;
-      config.Validate();
-    }
-    if (flags.count_params) return CountParams(config, flags.json);
-
+    const stwam::ModelConfig config = ConfigFromFlags();
+    if (absl::GetFlag(FLAGS_count_params)) return CountParams(config, r.json);
     stwam::PolicyOptions options;
-    options.device = torch::Device(flags.device);
-    options.dtype = stwam::ParseDtype(flags.dtype);
-    options.static_cache = !flags.no_static_cache;
-    const stwam::CpuThreads cpu_threads = stwam::ConfigureCpuThreads(flags.threads);
-    if (!flags.json)
-      std::fprintf(stderr, "loading %s on %s (%s)...\n", config.name.c_str(), flags.device.c_str(),
-                   flags.dtype.c_str());
-    auto policy = flags.model_dir.empty() ? stwam::Policy::Random(config, /*seed=*/0, options)
-                                          : stwam::Policy::Load(flags.model_dir, options);
-
-    // Text is encoded once per instruction (cached by the server), so it is timed on its own.
-    std::vector<double> text_ms;
-    std::shared_ptr<const stwam::TextContext> text;
-    for (int i = 0; i < std::max(3, flags.warmup); ++i) {
-      auto t0 = std::chrono::steady_clock::now();
-      text = policy->EncodeInstruction("put the red block on the green plate " + std::to_string(i));
-      text_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-    }
-
-    torch::manual_seed(1);
-    std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(flags.batch));
-    for (size_t i = 0; i < batch.size(); ++i) {
-      auto& q = batch[i];
-      q.image = torch::rand({3, config.image_height, config.image_width}) * 2 - 1;
-      q.state = torch::randn({config.state_dim}) * 0.1;
-      q.history_dino = torch::randn(
-          {config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
-      q.text = text;
-      q.noise_seed = i;
-      // With CAIR the policy runs its Qwen3-VL on the image and instruction (the `vlm` stage).
-    }
-
-    std::map<std::string, std::vector<double>> stages;
-    const int total = flags.warmup + flags.iters;
-    for (int it = 0; it < total; ++it) {
-      auto out = policy->Act(batch);
-      if (it < flags.warmup) continue;
-      const auto& t = out.timings;
-      stages["vae"].push_back(t.vae);
-      stages["dino"].push_back(t.dino);
-      stages["vlm"].push_back(t.vlm);
-      stages["cair"].push_back(t.cair);
-      stages["prefill"].push_back(t.prefill);
-      stages["denoise"].push_back(t.denoise);
-      stages["total"].push_back(t.total);
-      if (!flags.json)
-        std::fprintf(stderr, "\r  iteration %d/%d: %.1f ms", it - flags.warmup + 1, flags.iters, t.total);
-    }
-    if (!flags.json) std::fprintf(stderr, "\n");
-    stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());
-
-    const std::vector<std::string> order = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
-    nlohmann::json report = {
-        {"model", config.name},
-        {"device", flags.device},
-        {"dtype", flags.dtype},
-        {"batch", flags.batch},
-        {"iters", flags.iters},
-        {"static_cache", !flags.no_static_cache},
-        {"threads", cpu_threads.intra_op},
-        {"blas",
-         {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
-    for (const auto& name : order) {
-      auto s = Summarize(stages[name]);
-      report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
-    }
-    const double total_median = Summarize(stages["total"]).median;
-    report["chunks_per_second"] = total_median > 0 ? 1000.0 * flags.batch / total_median : 0.0;
-    if (flags.json) {
-      std::cout << report.dump(2) << "\n";
-      return 0;
-    }
-    std::printf("%s  device=%s dtype=%s batch=%d static_cache=%s threads=%d iters=%d (after %d warm-up)\n",
-                config.name.c_str(), flags.device.c_str(), flags.dtype.c_str(), flags.batch,
-                flags.no_static_cache ? "off" : "on", cpu_threads.intra_op, flags.iters, flags.warmup);
-    std::printf("  CPU threads: %s\n", stwam::Describe(cpu_threads).c_str());
-    std::printf("  %-8s %10s %10s %10s\n", "stage", "mean ms", "median ms", "p90 ms");
-    for (const auto& name : order) {
-      auto s = Summarize(stages[name]);
-      std::printf("  %-8s %10.2f %10.2f %10.2f\n", name.c_str(), s.mean, s.median, s.p90);
-    }
-    std::printf("  throughput: %.2f chunks/s (text encoded once per instruction, not in total)\n",
-                report["chunks_per_second"].get<double>());
+    options.device = torch::Device(r.device);
+    options.dtype = stwam::ParseDtype(r.dtype);
+    options.static_cache = r.static_cache;
+    const stwam::CpuThreads cpu_threads = stwam::ConfigureCpuThreads(r.threads);
+    if (!r.json)
+      std::fprintf(stderr, "loading %s on %s (%s)...\n", config.name.c_str(), r.device.c_str(), r.dtype.c_str());
+    const std::string model_dir = absl::GetFlag(FLAGS_model_dir);
+    auto policy = model_dir.empty() ? stwam::Policy::Random(config, /*seed=*/0, options)
+                                    : stwam::Policy::Load(model_dir, options);
+    Report(config, r, cpu_threads, TimeStages(*policy, config, r));
     return 0;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "stwam-bench: %s\n", e.what());

@@ -39,41 +39,36 @@ ABSL_FLAG(std::string, authority, "", "override of the :authority (and TLS serve
 
 namespace {
 
-struct Options {
-  std::string target;
-  std::string service;  // "" = the server as a whole; "stwam.v1.PolicyService" works too.
-  int64_t timeout_ms = 2000;
-  double wait_s = 0;
-  bool accept_not_serving = false;
-  bool quiet = false;
-  std::string tls_ca, tls_cert, tls_key, authority;
-};
-
-Options OptionsFromFlags(int argc, char** argv) {
-  stwam::ParseFlags(argc, argv,
-                    "grpc.health.v1 check of a stwam-server; exit 0 SERVING, 1 not serving, 3 health RPC failed, "
-                    "2 usage");
-  Options o;
-  o.target = absl::GetFlag(FLAGS_target);
-  o.service = absl::GetFlag(FLAGS_service);
-  o.timeout_ms = stwam::GetFlagAtLeast<int64_t>(FLAGS_timeout_ms, 1);
-  o.wait_s = stwam::GetFlagAtLeast(FLAGS_wait_s, 0.0);
-  o.accept_not_serving = absl::GetFlag(FLAGS_accept_not_serving);
-  o.quiet = absl::GetFlag(FLAGS_quiet);
-  o.tls_ca = absl::GetFlag(FLAGS_tls_ca);
-  o.tls_cert = absl::GetFlag(FLAGS_tls_cert);
-  o.tls_key = absl::GetFlag(FLAGS_tls_key);
-  o.authority = absl::GetFlag(FLAGS_authority);
-  if (o.target.empty()) stwam::FlagError("--target must not be empty");
-  if (o.tls_cert.empty() != o.tls_key.empty()) stwam::FlagError("--tls_cert and --tls_key go together");
-  return o;
-}
-
 // The file's bytes; exits 2 when it cannot be read.
 std::string ReadFlagFile(const std::string& path) {
   std::string bytes;
   if (!stwam::ReadFile(path, &bytes)) stwam::FlagError("cannot read " + path);
   return bytes;
+}
+
+// The channel to --target with the TLS flags' credentials and --authority; exits 2 for bad flags or
+// unreadable PEM files.
+std::shared_ptr<grpc::Channel> ChannelFromFlags() {
+  const std::string target = absl::GetFlag(FLAGS_target);
+  const std::string ca = absl::GetFlag(FLAGS_tls_ca), cert = absl::GetFlag(FLAGS_tls_cert),
+                    key = absl::GetFlag(FLAGS_tls_key);
+  if (target.empty()) stwam::FlagError("--target must not be empty");
+  if (cert.empty() != key.empty()) stwam::FlagError("--tls_cert and --tls_key go together");
+  std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
+  if (!ca.empty() || !cert.empty()) {
+    grpc::SslCredentialsOptions ssl;
+    if (!ca.empty()) ssl.pem_root_certs = ReadFlagFile(ca);
+    if (!cert.empty()) {
+      ssl.pem_cert_chain = ReadFlagFile(cert);
+      ssl.pem_private_key = ReadFlagFile(key);
+    }
+    creds = grpc::SslCredentials(ssl);
+  }
+  grpc::ChannelArguments args;
+  if (const std::string authority = absl::GetFlag(FLAGS_authority); !authority.empty()) {
+    args.SetString(GRPC_ARG_DEFAULT_AUTHORITY, authority);
+  }
+  return grpc::CreateCustomChannel(target, creds, args);
 }
 
 const char* StatusName(grpc::health::v1::HealthCheckResponse::ServingStatus s) {
@@ -92,37 +87,31 @@ const char* StatusName(grpc::health::v1::HealthCheckResponse::ServingStatus s) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Options o = OptionsFromFlags(argc, argv);
-  std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
-  if (!o.tls_ca.empty() || !o.tls_cert.empty()) {
-    grpc::SslCredentialsOptions ssl;
-    if (!o.tls_ca.empty()) ssl.pem_root_certs = ReadFlagFile(o.tls_ca);
-    if (!o.tls_cert.empty()) {
-      ssl.pem_cert_chain = ReadFlagFile(o.tls_cert);
-      ssl.pem_private_key = ReadFlagFile(o.tls_key);
-    }
-    creds = grpc::SslCredentials(ssl);
-  }
-  grpc::ChannelArguments args;
-  if (!o.authority.empty()) args.SetString(GRPC_ARG_DEFAULT_AUTHORITY, o.authority);
-  auto stub = grpc::health::v1::Health::NewStub(grpc::CreateCustomChannel(o.target, creds, args));
+  stwam::ParseFlags(argc, argv,
+                    "grpc.health.v1 check of a stwam-server; exit 0 SERVING, 1 not serving, 3 health RPC failed, "
+                    "2 usage");
+  const int64_t timeout_ms = stwam::GetFlagAtLeast<int64_t>(FLAGS_timeout_ms, 1);
+  const double wait_s = stwam::GetFlagAtLeast(FLAGS_wait_s, 0.0);
+  auto stub = grpc::health::v1::Health::NewStub(ChannelFromFlags());
 
-  const auto give_up = std::chrono::steady_clock::now() + std::chrono::duration<double>(o.wait_s);
+  const auto give_up = std::chrono::steady_clock::now() + std::chrono::duration<double>(wait_s);
   int rc = 3;
   std::string what;
   for (;;) {
     grpc::ClientContext ctx;
     // Wait for the connection within the deadline rather than failing on the first refused
     // connect, so a probe right after start-up reports the real state.
-    ctx.set_wait_for_ready(o.wait_s > 0);
-    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(o.timeout_ms));
+    ctx.set_wait_for_ready(wait_s > 0);
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(timeout_ms));
     grpc::health::v1::HealthCheckRequest req;
-    req.set_service(o.service);
+    req.set_service(absl::GetFlag(FLAGS_service));
     grpc::health::v1::HealthCheckResponse resp;
     const grpc::Status st = stub->Check(&ctx, req, &resp);
     if (st.ok()) {
       what = StatusName(resp.status());
-      rc = resp.status() == grpc::health::v1::HealthCheckResponse::SERVING || o.accept_not_serving ? 0 : 1;
+      rc = resp.status() == grpc::health::v1::HealthCheckResponse::SERVING || absl::GetFlag(FLAGS_accept_not_serving)
+               ? 0
+               : 1;
     } else {
       what = "health check failed: code " + std::to_string(st.error_code()) + ": " + st.error_message();
       rc = 3;
@@ -130,6 +119,8 @@ int main(int argc, char** argv) {
     if (rc == 0 || std::chrono::steady_clock::now() >= give_up) break;
     std::this_thread::sleep_for(std::chrono::milliseconds(200));
   }
-  if (!o.quiet) std::fprintf(rc == 0 ? stdout : stderr, "%s %s\n", o.target.c_str(), what.c_str());
+  if (!absl::GetFlag(FLAGS_quiet)) {
+    std::fprintf(rc == 0 ? stdout : stderr, "%s %s\n", absl::GetFlag(FLAGS_target).c_str(), what.c_str());
+  }
   return rc;
 }

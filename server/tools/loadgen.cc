@@ -179,7 +179,8 @@ int main(int argc, char** argv) {
   encode.encoding = *enc;
 
   // No Act deadline unless --act_timeout_ms sets one.
-  absl::StatusOr<client::ClientOptions> options = client::ClientOptionsFromFlags({"stwam-loadgen", std::chrono::hours(1)});
+  absl::StatusOr<client::ClientOptions> options =
+      client::ClientOptionsFromFlags({"stwam-loadgen", std::chrono::hours(1)});
   if (!options.ok()) {
     std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(options.status().message()).c_str());
     return 2;

@@ -18,7 +18,6 @@ namespace {
 
 namespace fs = std::filesystem;
 
-
 // Qwen3-VL's chat template for one user turn with add_generation_prompt and no system turn: texts as
 // they are, each image as <|vision_start|> <|image_pad|> x tokens <|vision_end|>.
 constexpr const char* kTurnOpen = "<|im_start|>user\n";
