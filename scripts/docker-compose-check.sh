@@ -63,7 +63,7 @@ done
 [ "$health" = healthy ] || fail "stwam-server is '$health'"
 step "stack up, stwam-server healthy"
 
-docker exec "$server" stwam-loadgen --target=127.0.0.1:50051 --sessions=2 --duration_s=5 --warmup_s=0 --json \
+docker exec "$server" stwam-loadgen --server=127.0.0.1:50051 --sessions=2 --duration_s=5 --warmup_s=0 --json \
   >"$OUT/loadgen.json" || fail "stwam-loadgen in the server container"
 step "stwam-loadgen"
 

@@ -140,7 +140,7 @@ def main():
               f"(warm-up {a.warmup_fraction * 100:.0f}%), output in {out}", flush=True)
         loadgen_out = open(os.path.join(out, "loadgen.json"), "w")
         loadgen_log = open(os.path.join(out, "loadgen.log"), "w")
-        loadgen = subprocess.Popen([loadgen_bin, "--target=" + target, f"--sessions={a.sessions}",
+        loadgen = subprocess.Popen([loadgen_bin, "--server=" + target, f"--sessions={a.sessions}",
                                     f"--duration_s={a.duration_s}", "--warmup_s=0", "--json",
                                     "--encoding=" + a.encoding],
                                    stdout=loadgen_out, stderr=loadgen_log)

@@ -192,7 +192,7 @@ def metric(samples, name, **labels):
 
 def loadgen(target, extra_args, timeout):
     """Runs stwam-loadgen --json; returns (rc, parsed JSON)."""
-    rc, out, err = run([require_binary("STWAM_LOADGEN_BINARY"), f"--target={target}", "--json", *extra_args], timeout)
+    rc, out, err = run([require_binary("STWAM_LOADGEN_BINARY"), f"--server={target}", "--json", *extra_args], timeout)
     line = next((l for l in reversed(out.splitlines()) if l.startswith("{")), None)
     check(line is not None, f"stwam-loadgen printed no JSON (rc {rc}):\n{out}\n{err}")
     return rc, json.loads(line)

@@ -444,7 +444,7 @@ TEST_F(ServerIntegrationBasic, LoadgenReportsChunks) {
   if (LoadgenBinary().empty()) GTEST_SKIP() << "no stwam-loadgen in this build";
   TempDir dir;
   const std::string out = dir.File("loadgen.json");
-  const std::string cmd = LoadgenBinary() + " --target=" + server_->address() +
+  const std::string cmd = LoadgenBinary() + " --server=" + server_->address() +
                           " --sessions=2 --duration_s=2 --warmup_s=0.2 --json > " + out;
   ASSERT_EQ(std::system(cmd.c_str()), 0);
   std::ifstream in(out);
