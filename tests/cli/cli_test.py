@@ -19,7 +19,8 @@ import subprocess
 import sys
 import tempfile
 
-SKIP_CODE = 77
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "deploy"))
+from deploy_lib import check, skip  # noqa: E402  (the deployment tests' helpers, standard library only)
 
 # Flags each binary must list under --help: its own and, for the clients, the shared connection flags
 # (client/connection_flags.h).
@@ -45,16 +46,6 @@ def run(binary, *args, timeout=60):
     p = subprocess.run([binary, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=timeout,
                        stdin=subprocess.DEVNULL)
     return p.returncode, p.stdout, p.stderr
-
-
-def fail(why):
-    print(f"FAILED: {why}", flush=True)
-    sys.exit(1)
-
-
-def check(cond, why):
-    if not cond:
-        fail(why)
 
 
 def expect(binary, args, rc, text):
@@ -97,6 +88,15 @@ def bench_checks(binary):
     check(json.loads(spaced) == json.loads(joined), "--preset paper-libero and --preset=paper-libero differ")
     check(json.loads(spaced) != json.loads(tiny), "--preset paper-libero counted the tiny preset")
     print("ok: stwam-bench --preset paper-libero == --preset=paper-libero != tiny")
+    # A timed run of the tiny preset, every setting in the spaced form.
+    rc, out, err = run(binary, "--preset", "tiny", "--batch", "2", "--iters", "2", "--warmup", "0", "--threads", "1",
+                       "--no_static_cache", "--json")
+    check(rc == 0, f"timed tiny run: exit {rc}\n{err}")
+    report = json.loads(out)
+    check((report["model"], report["batch"], report["iters"], report["static_cache"], report["threads"]) ==
+          ("stwam-tiny", 2, 2, False, 1), f"timed tiny run reports {report}")
+    check(report["stages_ms"]["total"]["median"] > 0 and report["chunks_per_second"] > 0, f"no timings: {report}")
+    print("ok: stwam-bench --preset tiny --batch 2 --iters 2 --json times the tiny preset")
     expect(binary, ["--batch", "0"], 2, "--batch needs an integer >= 1, got '0'")
     expect(binary, ["--warmup=-1"], 2, "--warmup needs an integer >= 0, got '-1'")
     expect(binary, ["--iters", "x"], 2, "Illegal value 'x' specified for flag 'iters'")
@@ -176,11 +176,9 @@ def main():
     parser.add_argument("--binary", default="")
     a = parser.parse_args()
     if not a.binary:
-        print(f"SKIPPED: {a.name} is not part of this build configuration", flush=True)
-        sys.exit(SKIP_CODE)
+        skip(f"{a.name} is not part of this build configuration")
     if not os.access(a.binary, os.X_OK):
-        print(f"SKIPPED: {a.name} was not built ({a.binary} is missing)", flush=True)
-        sys.exit(SKIP_CODE)
+        skip(f"{a.name} was not built ({a.binary} is missing)")
     check_help(a.name, a.binary)
     check_common_errors(a.binary)
     CHECKS[a.name](a.binary)

@@ -25,8 +25,8 @@ def main():
     d.require_binary("STWAM_SERVER_BINARY")
     work = d.temp_dir("health")
 
-    d.check(probe("--timeout_ms=abc") == 2, "a bad flag value must exit 2")
-    d.check(probe("--no_such_flag") == 2 and probe("--quiet=1") == 2, "an unknown flag must exit 2")
+    d.check(probe("--timeout_ms=abc") == 2 and probe("--quiet=maybe") == 2, "a bad flag value must exit 2")
+    d.check(probe("--no_such_flag") == 2 and probe("stray") == 2, "an unknown flag or an argument must exit 2")
     # A port nobody listens on (bound, never listening, so nothing else can take it meanwhile).
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
