@@ -1,6 +1,7 @@
 // Writes the seed corpora of the fuzzers into <dir>/<target>/ (tests/fuzz/corpus). Run once by hand
 // after changing a fuzzer's input format (README.md); the output is deterministic.
 //   stwam_fuzz_make_seeds tests/fuzz/corpus
+// One positional argument and no flags, so it has no flag parsing (common/flags.h) and no --help.
 #include <caffe2/serialize/inline_container.h>
 #include <sys/stat.h>
 #include <unistd.h>

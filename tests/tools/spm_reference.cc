@@ -8,6 +8,9 @@
 //   spm_reference encode <model> <hexfile>  one hex-encoded UTF-8 string per line -> ids per line
 //   spm_reference info <model>              vocab size and special ids
 //   spm_reference libs                      the shared objects mapped into this process
+//
+// Subcommands, not abseil flags (common/flags.h): `train` hands its arguments, which look like flags,
+// to sentencepiece's own trainer, and the tests are its only callers.
 #include <sentencepiece_processor.h>
 #include <sentencepiece_trainer.h>
 
