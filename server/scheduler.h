@@ -1,4 +1,4 @@
-// The scheduler interface between the RPC layer and the model workers (Triton style): requests are
+// The scheduler interface between the RPC layer and the model backends (Triton style): requests are
 // enqueued with a completion callback; the scheduler decides when and with what they run.
 #pragma once
 
@@ -12,7 +12,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "server/frame_history.h"
-#include "server/model_worker.h"
+#include "server/model_backend.h"
 
 namespace stwam::server {
 
@@ -20,7 +20,7 @@ using Clock = std::chrono::steady_clock;
 
 struct QueryResult {
   std::vector<float> actions;  // [horizon, action_dim].
-  InferenceTimings timings;    // Of the model call this query was part of.
+  StageTimings timings;        // Of the model call this query was part of.
   double queue_ms = 0;         // Enqueue to the start of that model call.
   int batch_size = 0;
   std::vector<int64_t> history_steps;  // Step of the frame read per offset (the query's step = current).
@@ -53,7 +53,7 @@ class SchedulerObserver {
   virtual ~SchedulerObserver() = default;
   virtual void OnQueueDepth(size_t depth) = 0;
   virtual void OnQueueWait(double seconds) = 0;
-  virtual void OnBatch(int size, const InferenceTimings& timings) = 0;
+  virtual void OnBatch(int size, const StageTimings& timings) = 0;
   virtual void OnFramesEncoded(int count, double seconds) = 0;
 };
 
