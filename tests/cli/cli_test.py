@@ -35,7 +35,7 @@ OWN_FLAGS = {
     "stwam-sim": ["policy", "task", "episodes", "record", "shift", "expert_detour"] + CONNECTION_FLAGS,
     "stwam-piper": ["instruction", "can", "cameras", "servo_hz", "dry_run", "yes"] + CONNECTION_FLAGS,
     "stwam-bench": ["preset", "model_dir", "config", "device", "dtype", "batch", "iters", "warmup", "threads",
-                    "no_static_cache", "json", "count_params", "cair"],
+                    "no_static_cache", "json", "count_params", "print_config", "cair"],
     "stwam-train": ["data", "preset", "init", "resume", "out", "steps", "batch_size", "lr", "video_frames",
                     "train_dino", "keep_stats", "ema_decay", "plot_only"],
     "stwam-act": ["model_dir", "inputs", "out", "threads", "no_static_cache", "one_by_one"],
@@ -89,15 +89,20 @@ def bench_checks(binary):
     check(json.loads(spaced) != json.loads(tiny), "--preset paper-libero counted the tiny preset")
     print("ok: stwam-bench --preset paper-libero == --preset=paper-libero != tiny")
     # A timed run of the tiny preset, every setting in the spaced form.
-    rc, out, err = run(binary, "--preset", "tiny", "--batch", "2", "--iters", "2", "--warmup", "0", "--threads", "1",
+    rc, out, err = run(binary, "--preset", "tiny", "--batch", "1,2", "--iters", "2", "--warmup", "0", "--threads", "1",
                        "--no_static_cache", "--json")
     check(rc == 0, f"timed tiny run: exit {rc}\n{err}")
-    report = json.loads(out)
-    check((report["model"], report["batch"], report["iters"], report["static_cache"], report["threads"]) ==
-          ("stwam-tiny", 2, 2, False, 1), f"timed tiny run reports {report}")
-    check(report["stages_ms"]["total"]["median"] > 0 and report["chunks_per_second"] > 0, f"no timings: {report}")
-    print("ok: stwam-bench --preset tiny --batch 2 --iters 2 --json times the tiny preset")
-    expect(binary, ["--batch", "0"], 2, "--batch needs an integer >= 1, got '0'")
+    reports = json.loads(out)
+    check([(r["model"], r["batch"], r["iters"], r["static_cache"], r["threads"]) for r in reports] ==
+          [("stwam-tiny", 1, 2, False, 1), ("stwam-tiny", 2, 2, False, 1)], f"timed tiny run reports {reports}")
+    check(all(r["stages_ms"]["total"]["median"] > 0 and r["chunks_per_second"] > 0 for r in reports),
+          f"no timings: {reports}")
+    print("ok: stwam-bench --preset tiny --batch 1,2 --iters 2 --json times both sizes of the tiny preset")
+    rc, out, err = run(binary, "--preset", "demo", "--print_config")
+    check(rc == 0 and json.loads(out)["name"] == "stwam-demo", f"--preset demo --print_config: exit {rc}\n{out}{err}")
+    print("ok: stwam-bench --preset demo --print_config writes the demo config")
+    expect(binary, ["--batch", "0"], 2, "--batch needs integers >= 1 separated by commas, got '0'")
+    expect(binary, ["--batch", "1,,4"], 2, "--batch needs integers >= 1 separated by commas, got '1,,4'")
     expect(binary, ["--warmup=-1"], 2, "--warmup needs an integer >= 0, got '-1'")
     expect(binary, ["--iters", "x"], 2, "Illegal value 'x' specified for flag 'iters'")
     expect(binary, ["--dtype", "fp8"], 2, "--dtype must be float32, bfloat16 or float16")
