@@ -39,10 +39,15 @@ add_test(NAME tools.stwam_bench_batch_list
 set_tests_properties(tools.stwam_bench_batch_list PROPERTIES LABELS "unit"
                      PASS_REGULAR_EXPRESSION "^\\[.*\"batch\": 1,.*\"batch\": 2,.*\\]")
 
+# Python 3 (standard library; the deploy checks also PyYAML) for the script tests below, the system's first.
+find_program(STWAM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+if(NOT STWAM_PYTHON)
+  find_program(STWAM_PYTHON NAMES python3)
+endif()
+
 # scripts/gpu_check.py (env.json, summary.json, --stage_deps of scripts/gpu-check.sh) on synthetic inputs.
-find_program(STWAM_TOOLS_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
-if(STWAM_TOOLS_PYTHON)
-  add_test(NAME tools.gpu_check COMMAND ${STWAM_TOOLS_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/tools/gpu_check_test.py)
+if(STWAM_PYTHON)
+  add_test(NAME tools.gpu_check COMMAND ${STWAM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/tools/gpu_check_test.py)
   set_tests_properties(tools.gpu_check PROPERTIES LABELS "unit" ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
 endif()
 
@@ -68,12 +73,6 @@ add_executable(stwam_common_tests ${STWAM_COMMON_TEST_SOURCES})
 target_link_libraries(stwam_common_tests PRIVATE stwam_common stwam_flags GTest::gtest GTest::gtest_main)
 stwam_set_warnings(stwam_common_tests)
 gtest_discover_tests(stwam_common_tests PROPERTIES LABELS "unit" DISCOVERY_TIMEOUT 60)
-
-# Python 3 (standard library; the deploy checks also PyYAML) for the script tests below, the system's first.
-find_program(STWAM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
-if(NOT STWAM_PYTHON)
-  find_program(STWAM_PYTHON NAMES python3)
-endif()
 
 # Command lines of every binary (tests/cli/cli_test.py): --help lists the binary's own flags, --version,
 # the `--flag value` form and usage errors (exit 2). One test per binary; one this configuration does
