@@ -160,6 +160,66 @@ void RunSession(int index, client::PolicyClient* pc, const client::EncodeOptions
   if (absl::Status st = session->Close(); !st.ok()) record_error(st, "CloseSession");
 }
 
+// What the sessions measured: counts, rates, client latency percentiles, the server's own breakdown
+// and the errors by kind, over `measured_s` seconds of `sessions` sessions.
+nlohmann::json MeasuredJson(const Shared& shared, double measured_s, int sessions) {
+  std::vector<double> client, server, inference, queue, batch;
+  for (const auto& s : shared.samples) {
+    client.push_back(s.client_ms);
+    server.push_back(s.server_ms);
+    inference.push_back(s.inference_ms);
+    queue.push_back(s.queue_ms);
+    batch.push_back(s.batch_size);
+  }
+  int errors = 0;
+  for (const auto& [k, v] : shared.errors) errors += v;
+  nlohmann::json j;
+  j["duration_s"] = measured_s;
+  j["chunks"] = shared.samples.size();
+  j["chunks_per_s"] = shared.samples.size() / measured_s;
+  j["frames_per_s"] = shared.frames / measured_s;
+  j["steps_per_s_per_session"] = shared.steps / measured_s / sessions;
+  j["latency_ms"] = {{"p50", Percentile(client, 50)},
+                     {"p90", Percentile(client, 90)},
+                     {"p99", Percentile(client, 99)},
+                     {"mean", Mean(client)},
+                     {"max", client.empty() ? 0.0 : *std::max_element(client.begin(), client.end())}};
+  j["server_ms_mean"] = Mean(server);
+  j["inference_ms_mean"] = Mean(inference);
+  j["queue_ms_mean"] = Mean(queue);
+  j["batch_size_mean"] = Mean(batch);
+  // What the server adds over the bare model call, and what the network/client adds on top.
+  j["server_overhead_ms_mean"] = Mean(server) - Mean(inference);
+  j["client_overhead_ms_mean"] = Mean(client) - Mean(server);
+  j["errors"] = errors;
+  j["sessions_created"] = shared.sessions_created;
+  j["sessions_failed"] = shared.sessions_failed;
+  j["error_kinds"] = shared.errors;
+  return j;
+}
+
+// The text report of the JSON summary `j`.
+void PrintText(const nlohmann::json& j) {
+  const double measured_s = j["duration_s"].get<double>();
+  std::printf("stwam-loadgen: %d session(s), %.1f s, %.1f Hz, replan every %d, %s images, model %s on %s\n",
+              j["sessions"].get<int>(), measured_s, j["control_hz"].get<double>(), j["replan_steps"].get<int>(),
+              j["encoding"].get<std::string>().c_str(), j["model"].get<std::string>().c_str(),
+              j["device"].get<std::string>().c_str());
+  std::printf("  chunks: %zu (%.2f/s), frames %.1f/s, control steps %.1f/s per session\n", j["chunks"].get<size_t>(),
+              j["chunks_per_s"].get<double>(), j["frames_per_s"].get<double>(),
+              j["steps_per_s_per_session"].get<double>());
+  const nlohmann::json& latency = j["latency_ms"];
+  std::printf("  Act latency ms: p50 %.2f  p90 %.2f  p99 %.2f  mean %.2f\n", latency["p50"].get<double>(),
+              latency["p90"].get<double>(), latency["p99"].get<double>(), latency["mean"].get<double>());
+  const double server = j["server_ms_mean"].get<double>(), inference = j["inference_ms_mean"].get<double>(),
+               queue = j["queue_ms_mean"].get<double>();
+  std::printf("  server ms: total %.2f = inference %.2f + queue %.2f + other %.2f; mean batch %.2f\n", server,
+              inference, queue, server - inference - queue, j["batch_size_mean"].get<double>());
+  std::printf("  sessions: %d created, %d with errors; errors: %d\n", j["sessions_created"].get<int>(),
+              j["sessions_failed"].get<int>(), j["errors"].get<int>());
+  for (const auto& [k, v] : j["error_kinds"].items()) std::printf("    %dx %s\n", v.get<int>(), k.c_str());
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -213,60 +273,19 @@ int main(int argc, char** argv) {
   for (auto& t : threads) t.join();
   const double measured_s = std::chrono::duration<double>(Clock::now() - measure_from).count();
 
-  std::vector<double> client, server, inference, queue, batch;
-  for (const auto& s : shared.samples) {
-    client.push_back(s.client_ms);
-    server.push_back(s.server_ms);
-    inference.push_back(s.inference_ms);
-    queue.push_back(s.queue_ms);
-    batch.push_back(s.batch_size);
-  }
-  int errors = 0;
-  for (const auto& [k, v] : shared.errors) errors += v;
-  nlohmann::json j;
+  nlohmann::json j = MeasuredJson(shared, measured_s, n);
   j["target"] = o.target;
   j["model"] = info.model_name();
   j["device"] = info.device();
   j["sessions"] = n;
-  j["duration_s"] = measured_s;
   j["control_hz"] = hz;
   j["replan_steps"] = replan;
   j["encoding"] = encoding;
-  j["chunks"] = shared.samples.size();
-  j["chunks_per_s"] = shared.samples.size() / measured_s;
-  j["frames_per_s"] = shared.frames / measured_s;
-  j["steps_per_s_per_session"] = shared.steps / measured_s / n;
-  j["latency_ms"] = {{"p50", Percentile(client, 50)},
-                     {"p90", Percentile(client, 90)},
-                     {"p99", Percentile(client, 99)},
-                     {"mean", Mean(client)},
-                     {"max", client.empty() ? 0.0 : *std::max_element(client.begin(), client.end())}};
-  j["server_ms_mean"] = Mean(server);
-  j["inference_ms_mean"] = Mean(inference);
-  j["queue_ms_mean"] = Mean(queue);
-  j["batch_size_mean"] = Mean(batch);
-  // What the server adds over the bare model call, and what the network/client adds on top.
-  j["server_overhead_ms_mean"] = Mean(server) - Mean(inference);
-  j["client_overhead_ms_mean"] = Mean(client) - Mean(server);
-  j["errors"] = errors;
-  j["sessions_created"] = shared.sessions_created;
-  j["sessions_failed"] = shared.sessions_failed;
   j["affinity_header"] = o.affinity_header;
-  j["error_kinds"] = shared.errors;
   if (absl::GetFlag(FLAGS_json)) {
     std::printf("%s\n", j.dump().c_str());
   } else {
-    std::printf("stwam-loadgen: %d session(s), %.1f s, %.1f Hz, replan every %d, %s images, model %s on %s\n", n,
-                measured_s, hz, replan, encoding.c_str(), info.model_name().c_str(), info.device().c_str());
-    std::printf("  chunks: %zu (%.2f/s), frames %.1f/s, control steps %.1f/s per session\n", shared.samples.size(),
-                shared.samples.size() / measured_s, shared.frames / measured_s, shared.steps / measured_s / n);
-    std::printf("  Act latency ms: p50 %.2f  p90 %.2f  p99 %.2f  mean %.2f\n", Percentile(client, 50),
-                Percentile(client, 90), Percentile(client, 99), Mean(client));
-    std::printf("  server ms: total %.2f = inference %.2f + queue %.2f + other %.2f; mean batch %.2f\n", Mean(server),
-                Mean(inference), Mean(queue), Mean(server) - Mean(inference) - Mean(queue), Mean(batch));
-    std::printf("  sessions: %d created, %d with errors; errors: %d\n", shared.sessions_created, shared.sessions_failed,
-                errors);
-    for (const auto& [k, v] : shared.errors) std::printf("    %dx %s\n", v, k.c_str());
+    PrintText(j);
   }
-  return errors == 0 ? 0 : 1;
+  return j["errors"].get<int>() == 0 ? 0 : 1;
 }
