@@ -12,14 +12,38 @@
 #include <iostream>
 #include <map>
 #include <nlohmann/json.hpp>
-#include <sstream>
 #include <string>
 #include <vector>
 
+#include "absl/flags/flag.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
+#include "common/flags.h"
 #include "model/config.h"
 #include "model/cpu_threads.h"
 #include "model/param_count.h"
 #include "model/policy.h"
+
+ABSL_FLAG(std::string, preset, "",
+          "preset with random weights: paper-libero, paper-robotwin, tiny, demo (tiny when neither --model_dir nor "
+          "--config is given)");
+ABSL_FLAG(std::string, model_dir, "", "model directory to load (config.json, dataset stats, weights)");
+ABSL_FLAG(std::string, config, "", "config.json to run with random weights (any size, no weight files)");
+ABSL_FLAG(std::string, device, "cpu", "torch device: cpu, cuda or cuda:N");
+ABSL_FLAG(std::string, dtype, "fp32", "compute dtype: fp32, bf16 or fp16 (or float32, bfloat16, float16)");
+ABSL_FLAG(std::string, batch, "1",
+          "queries per Act call, or a list such as 1,4,8: each size on the one loaded model (--json then prints "
+          "an array)");
+ABSL_FLAG(int, iters, 20, "timed Act calls (>= 1)");
+ABSL_FLAG(int, warmup, 3, "untimed Act calls before them (>= 0)");
+ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0: the CPUs this process may use)");
+ABSL_FLAG(bool, no_static_cache, false, "recompute the prefix K/V at every denoising step");
+ABSL_FLAG(bool, json, false, "print one JSON report instead of the table");
+ABSL_FLAG(bool, count_params, false, "print the parameter counts of the config (nothing allocated) and exit");
+ABSL_FLAG(bool, print_config, false,
+          "write the resolved config.json to stdout and exit (what another implementation needs to build the same "
+          "model; scripts/bench-official.py --config)");
+ABSL_FLAG(bool, cair, false, "turn CAIR (and its Qwen3-VL) on for a preset or --config that has it off (tiny, demo)");
 
 namespace {
 
@@ -27,9 +51,9 @@ struct Flags {
   std::string preset;  // Default: tiny.
   std::string model_dir;
   std::string config;
-  std::string device = "cpu";
-  std::string dtype = "fp32";
-  std::vector<int> batches = {1};  // --batch=1,4,8: each size on the one loaded model.
+  std::string device;
+  std::string dtype;
+  std::vector<int> batches;  // --batch=1,4,8: each size on the one loaded model.
   int iters = 20;
   int warmup = 3;
   int threads = 0;
@@ -40,96 +64,50 @@ struct Flags {
   bool cair = false;
 };
 
-[[noreturn]] void Usage(const std::string& error) {
-  if (!error.empty()) std::cerr << "stwam-bench: " << error << "\n\n";
-  std::cerr
-      << "usage: stwam-bench [--preset=NAME | --model_dir=DIR | --config=FILE] [--device=cpu|cuda[:N]] "
-         "[--dtype=fp32|bf16|fp16]\n"
-         "                   [--batch=N[,N...]] [--iters=N] [--warmup=N] [--threads=N] [--no_static_cache] [--json]\n"
-         "                   [--count_params] [--print_config] [--cair]\n"
-         "--config runs a config.json with random weights (any size, no weight files)\n"
-         "--cair turns CAIR (and its Qwen3-VL) on for a preset that has it off (tiny, demo)\n"
-         "--batch=1,4,8 times each size on one loaded model; --json then prints an array\n"
-         "--print_config writes the resolved config.json to stdout and exits (what another\n"
-         "implementation needs to build the same model; scripts/bench-official.py --config)\n"
-         "presets: paper-libero, paper-robotwin, tiny, demo\n";
-  std::exit(error.empty() ? 0 : 2);
-}
+constexpr char kUsage[] =
+    "Per-stage latency of the ST-WAM action path, and parameter counts.\n"
+    "  stwam-bench --preset=demo --batch=4 --iters=20\n"
+    "  stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json\n"
+    "  stwam-bench --preset=paper-libero --count_params\n"
+    "  stwam-bench --preset=paper-libero --print_config > paper-libero.json";
 
+// The sizes of --batch (a comma list); exits 2 unless each is an integer >= 1.
 std::vector<int> ParseBatches(const std::string& value) {
   std::vector<int> out;
-  std::stringstream list(value);
-  for (std::string item; std::getline(list, item, ',');) {
-    try {
-      size_t used = 0;
-      const int v = std::stoi(item, &used);
-      if (v < 1 || used != item.size()) throw std::out_of_range("");
-      out.push_back(v);
-    } catch (const std::exception&) {
-      Usage("--batch needs integers >= 1 separated by commas, got '" + value + "'");
+  for (absl::string_view item : absl::StrSplit(value, ',')) {
+    int v = 0;
+    if (!absl::SimpleAtoi(item, &v) || v < 1) {
+      stwam::FlagError("--batch needs integers >= 1 separated by commas, got '" + value + "'");
     }
+    out.push_back(v);
   }
-  if (out.empty()) Usage("--batch needs at least one size");
   return out;
 }
 
-Flags ParseFlags(int argc, char** argv) {
+// The flags, each checked on its own; exits 2 naming the first bad one.
+Flags FlagsFromCommandLine(int argc, char** argv) {
+  stwam::ParseFlags(argc, argv, kUsage);
   Flags f;
-  for (int i = 1; i < argc; ++i) {
-    std::string arg = argv[i];
-    if (arg == "--help" || arg == "-h") Usage("");
-    if (arg.rfind("--", 0) != 0) Usage("unexpected argument " + arg);
-    auto eq = arg.find('=');
-    std::string key = arg.substr(2, eq == std::string::npos ? std::string::npos : eq - 2);
-    std::string value = eq == std::string::npos ? "" : arg.substr(eq + 1);
-    auto as_int = [&](int min) {
-      try {
-        int v = std::stoi(value);
-        if (v < min) throw std::out_of_range("");
-        return v;
-      } catch (const std::exception&) {
-        Usage("--" + key + " needs an integer >= " + std::to_string(min) + ", got '" + value + "'");
-      }
-    };
-    if (key == "preset")
-      f.preset = value;
-    else if (key == "model_dir")
-      f.model_dir = value;
-    else if (key == "config")
-      f.config = value;
-    else if (key == "device")
-      f.device = value;
-    else if (key == "dtype")
-      f.dtype = value;
-    else if (key == "batch")
-      f.batches = ParseBatches(value);
-    else if (key == "iters")
-      f.iters = as_int(1);
-    else if (key == "warmup")
-      f.warmup = as_int(0);
-    else if (key == "threads")
-      f.threads = as_int(0);
-    else if (key == "no_static_cache")
-      f.no_static_cache = true;
-    else if (key == "json")
-      f.json = true;
-    else if (key == "count_params")
-      f.count_params = true;
-    else if (key == "print_config")
-      f.print_config = true;
-    else if (key == "cair")
-      f.cair = true;
-    else
-      Usage("unknown flag --" + key);
+  f.preset = absl::GetFlag(FLAGS_preset);
+  f.model_dir = absl::GetFlag(FLAGS_model_dir);
+  f.config = absl::GetFlag(FLAGS_config);
+  f.device = absl::GetFlag(FLAGS_device);
+  f.dtype = absl::GetFlag(FLAGS_dtype);
+  f.batches = ParseBatches(absl::GetFlag(FLAGS_batch));
+  f.iters = stwam::GetFlagAtLeast(FLAGS_iters, 1);
+  f.warmup = stwam::GetFlagAtLeast(FLAGS_warmup, 0);
+  f.threads = stwam::GetFlagAtLeast(FLAGS_threads, 0);
+  f.no_static_cache = absl::GetFlag(FLAGS_no_static_cache);
+  f.json = absl::GetFlag(FLAGS_json);
+  f.count_params = absl::GetFlag(FLAGS_count_params);
+  f.print_config = absl::GetFlag(FLAGS_print_config);
+  f.cair = absl::GetFlag(FLAGS_cair);
+  try {
+    stwam::ParseDtype(f.dtype);
+  } catch (const std::invalid_argument& e) {
+    stwam::FlagError(std::string("--") + e.what());
   }
   return f;
-}
-
-torch::ScalarType ParseDtype(const std::string& s) {
-  if (s == "fp32" || s == "float32") return torch::kFloat32;
-  if (s == "bf16" || s == "bfloat16") return torch::kBFloat16;
-  if (s == "fp16" || s == "float16") return torch::kFloat16;
-  Usage("unknown --dtype " + s);
 }
 
 struct Summary {
@@ -261,13 +239,13 @@ void PrintReport(const nlohmann::json& report, const stwam::ModelConfig& config,
 // The model config of --model_dir, --config or --preset (default tiny), with --cair applied.
 stwam::ModelConfig ResolveConfig(const Flags& flags) {
   if (!flags.model_dir.empty() + !flags.config.empty() + !flags.preset.empty() > 1)
-    Usage("give one of --preset, --model_dir and --config");
+    stwam::FlagError("give one of --preset, --model_dir and --config");
   stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
                               : !flags.config.empty()
                                   ? stwam::LoadConfigFile(flags.config)
                                   : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
   if (flags.cair) {
-    if (!flags.model_dir.empty()) Usage("--cair applies to presets and --config only");
+    if (!flags.model_dir.empty()) stwam::FlagError("--cair applies to presets and --config only");
     config.cair.enabled = true;
     config.Validate();
   }
@@ -277,7 +255,7 @@ stwam::ModelConfig ResolveConfig(const Flags& flags) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  Flags flags = ParseFlags(argc, argv);
+  const Flags flags = FlagsFromCommandLine(argc, argv);
   try {
     const stwam::ModelConfig config = ResolveConfig(flags);
     if (flags.count_params) return CountParams(config, flags.json);
@@ -288,7 +266,7 @@ int main(int argc, char** argv) {
 
     stwam::PolicyOptions options;
     options.device = torch::Device(flags.device);
-    options.dtype = ParseDtype(flags.dtype);
+    options.dtype = stwam::ParseDtype(flags.dtype);
     options.static_cache = !flags.no_static_cache;
     const stwam::CpuThreads cpu_threads = stwam::ConfigureCpuThreads(flags.threads);
     if (!flags.json)

@@ -16,13 +16,12 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/status/status.h"
+#include "client/connection_flags.h"
 #include "client/image_encoding.h"
 #include "client/policy_client.h"
+#include "common/flags.h"
 
-ABSL_FLAG(std::string, target, "127.0.0.1:50051", "Server address.");
 ABSL_FLAG(int32_t, sessions, 1, "Concurrent sessions (one thread each).");
 ABSL_FLAG(double, duration_s, 10.0, "Measured duration.");
 ABSL_FLAG(double, warmup_s, 1.0, "Run this long before measuring.");
@@ -31,15 +30,7 @@ ABSL_FLAG(int32_t, replan_steps, 0, "Query every this many steps; 0 = the server
 ABSL_FLAG(bool, push_frames, true, "Push a history frame at every non-query step.");
 ABSL_FLAG(std::string, encoding, "raw", "Image encoding: raw, jpeg or png.");
 ABSL_FLAG(std::string, instruction, "put the red block in the bowl", "Instruction for every session.");
-ABSL_FLAG(double, deadline_ms, 0, "Per-Act deadline (0 = none).");
-ABSL_FLAG(std::string, auth_token_file, "", "Bearer token file.");
-ABSL_FLAG(std::string, tls_ca, "", "PEM CA of the server certificate (enables TLS).");
-ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate (mutual TLS).");
-ABSL_FLAG(std::string, tls_key, "", "PEM client key (mutual TLS).");
 ABSL_FLAG(bool, json, false, "Print one JSON object instead of text.");
-ABSL_FLAG(std::string, affinity_header, "x-stwam-session",
-          "Metadata key of the session-affinity routing key sent on CreateSession and every later call of "
-          "the session (a fresh random key per session; see proto/stwam/v1/policy.proto). Empty = send none.");
 
 namespace {
 
@@ -169,11 +160,70 @@ void RunSession(int index, client::PolicyClient* pc, const client::EncodeOptions
   if (absl::Status st = session->Close(); !st.ok()) record_error(st, "CloseSession");
 }
 
+// What the sessions measured: counts, rates, client latency percentiles, the server's own breakdown
+// and the errors by kind, over `measured_s` seconds of `sessions` sessions.
+nlohmann::json MeasuredJson(const Shared& shared, double measured_s, int sessions) {
+  std::vector<double> client, server, inference, queue, batch;
+  for (const auto& s : shared.samples) {
+    client.push_back(s.client_ms);
+    server.push_back(s.server_ms);
+    inference.push_back(s.inference_ms);
+    queue.push_back(s.queue_ms);
+    batch.push_back(s.batch_size);
+  }
+  int errors = 0;
+  for (const auto& [k, v] : shared.errors) errors += v;
+  nlohmann::json j;
+  j["duration_s"] = measured_s;
+  j["chunks"] = shared.samples.size();
+  j["chunks_per_s"] = shared.samples.size() / measured_s;
+  j["frames_per_s"] = shared.frames / measured_s;
+  j["steps_per_s_per_session"] = shared.steps / measured_s / sessions;
+  j["latency_ms"] = {{"p50", Percentile(client, 50)},
+                     {"p90", Percentile(client, 90)},
+                     {"p99", Percentile(client, 99)},
+                     {"mean", Mean(client)},
+                     {"max", client.empty() ? 0.0 : *std::max_element(client.begin(), client.end())}};
+  j["server_ms_mean"] = Mean(server);
+  j["inference_ms_mean"] = Mean(inference);
+  j["queue_ms_mean"] = Mean(queue);
+  j["batch_size_mean"] = Mean(batch);
+  // What the server adds over the bare model call, and what the network/client adds on top.
+  j["server_overhead_ms_mean"] = Mean(server) - Mean(inference);
+  j["client_overhead_ms_mean"] = Mean(client) - Mean(server);
+  j["errors"] = errors;
+  j["sessions_created"] = shared.sessions_created;
+  j["sessions_failed"] = shared.sessions_failed;
+  j["error_kinds"] = shared.errors;
+  return j;
+}
+
+// The text report of the JSON summary `j`.
+void PrintText(const nlohmann::json& j) {
+  const double measured_s = j["duration_s"].get<double>();
+  std::printf("stwam-loadgen: %d session(s), %.1f s, %.1f Hz, replan every %d, %s images, model %s on %s\n",
+              j["sessions"].get<int>(), measured_s, j["control_hz"].get<double>(), j["replan_steps"].get<int>(),
+              j["encoding"].get<std::string>().c_str(), j["model"].get<std::string>().c_str(),
+              j["device"].get<std::string>().c_str());
+  std::printf("  chunks: %zu (%.2f/s), frames %.1f/s, control steps %.1f/s per session\n", j["chunks"].get<size_t>(),
+              j["chunks_per_s"].get<double>(), j["frames_per_s"].get<double>(),
+              j["steps_per_s_per_session"].get<double>());
+  const nlohmann::json& latency = j["latency_ms"];
+  std::printf("  Act latency ms: p50 %.2f  p90 %.2f  p99 %.2f  mean %.2f\n", latency["p50"].get<double>(),
+              latency["p90"].get<double>(), latency["p99"].get<double>(), latency["mean"].get<double>());
+  const double server = j["server_ms_mean"].get<double>(), inference = j["inference_ms_mean"].get<double>(),
+               queue = j["queue_ms_mean"].get<double>();
+  std::printf("  server ms: total %.2f = inference %.2f + queue %.2f + other %.2f; mean batch %.2f\n", server,
+              inference, queue, server - inference - queue, j["batch_size_mean"].get<double>());
+  std::printf("  sessions: %d created, %d with errors; errors: %d\n", j["sessions_created"].get<int>(),
+              j["sessions_failed"].get<int>(), j["errors"].get<int>());
+  for (const auto& [k, v] : j["error_kinds"].items()) std::printf("    %dx %s\n", v.get<int>(), k.c_str());
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("Load generator for stwam-server. Example: stwam-loadgen --sessions 8 --duration_s 20");
-  absl::ParseCommandLine(argc, argv);
+  stwam::ParseFlags(argc, argv, "Load generator for stwam-server. Example: stwam-loadgen --sessions 8 --duration_s 20");
   const int n = absl::GetFlag(FLAGS_sessions);
   const std::string encoding = absl::GetFlag(FLAGS_encoding);
   if (n < 1 || (encoding != "raw" && encoding != "jpeg" && encoding != "png")) {
@@ -188,33 +238,17 @@ int main(int argc, char** argv) {
   client::EncodeOptions encode;
   encode.encoding = *enc;
 
-  client::ClientOptions o;
-  o.target = absl::GetFlag(FLAGS_target);
-  o.client_name = "stwam-loadgen";
-  o.affinity_header = absl::GetFlag(FLAGS_affinity_header);
-  if (const auto path = absl::GetFlag(FLAGS_auth_token_file); !path.empty()) {
-    auto token = client::ReadTokenFile(path);
-    if (!token.ok()) {
-      std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(token.status().message()).c_str());
-      return 2;
-    }
-    o.auth_token = *token;
+  // No Act deadline unless --act_timeout_ms sets one.
+  absl::StatusOr<client::ClientOptions> options =
+      client::ClientOptionsFromFlags({"stwam-loadgen", std::chrono::hours(1)});
+  if (!options.ok()) {
+    std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(options.status().message()).c_str());
+    return 2;
   }
-  if (const auto ca = absl::GetFlag(FLAGS_tls_ca); !ca.empty()) {
-    o.use_tls = true;
-    o.tls_root_certs_file = ca;
-    o.tls_client_cert_file = absl::GetFlag(FLAGS_tls_cert);
-    o.tls_client_key_file = absl::GetFlag(FLAGS_tls_key);
-  }
+  client::ClientOptions& o = *options;
   // A load generator measures the server: one attempt per call, no re-created sessions.
   o.max_attempts = 1;
   o.reopen_lost_sessions = false;
-  if (const double d = absl::GetFlag(FLAGS_deadline_ms); d > 0) {
-    o.act_timeout = std::chrono::milliseconds(std::max<int64_t>(1, static_cast<int64_t>(d)));
-  } else {
-    o.act_timeout = std::chrono::hours(1);
-  }
-  o.connect_timeout = std::chrono::seconds(30);
   auto connected = client::PolicyClient::Connect(o);
   if (!connected.ok()) {
     std::fprintf(stderr, "stwam-loadgen: %s\n", connected.status().ToString().c_str());
@@ -239,60 +273,19 @@ int main(int argc, char** argv) {
   for (auto& t : threads) t.join();
   const double measured_s = std::chrono::duration<double>(Clock::now() - measure_from).count();
 
-  std::vector<double> client, server, inference, queue, batch;
-  for (const auto& s : shared.samples) {
-    client.push_back(s.client_ms);
-    server.push_back(s.server_ms);
-    inference.push_back(s.inference_ms);
-    queue.push_back(s.queue_ms);
-    batch.push_back(s.batch_size);
-  }
-  int errors = 0;
-  for (const auto& [k, v] : shared.errors) errors += v;
-  nlohmann::json j;
-  j["target"] = absl::GetFlag(FLAGS_target);
+  nlohmann::json j = MeasuredJson(shared, measured_s, n);
+  j["target"] = o.target;
   j["model"] = info.model_name();
   j["device"] = info.device();
   j["sessions"] = n;
-  j["duration_s"] = measured_s;
   j["control_hz"] = hz;
   j["replan_steps"] = replan;
   j["encoding"] = encoding;
-  j["chunks"] = shared.samples.size();
-  j["chunks_per_s"] = shared.samples.size() / measured_s;
-  j["frames_per_s"] = shared.frames / measured_s;
-  j["steps_per_s_per_session"] = shared.steps / measured_s / n;
-  j["latency_ms"] = {{"p50", Percentile(client, 50)},
-                     {"p90", Percentile(client, 90)},
-                     {"p99", Percentile(client, 99)},
-                     {"mean", Mean(client)},
-                     {"max", client.empty() ? 0.0 : *std::max_element(client.begin(), client.end())}};
-  j["server_ms_mean"] = Mean(server);
-  j["inference_ms_mean"] = Mean(inference);
-  j["queue_ms_mean"] = Mean(queue);
-  j["batch_size_mean"] = Mean(batch);
-  // What the server adds over the bare model call, and what the network/client adds on top.
-  j["server_overhead_ms_mean"] = Mean(server) - Mean(inference);
-  j["client_overhead_ms_mean"] = Mean(client) - Mean(server);
-  j["errors"] = errors;
-  j["sessions_created"] = shared.sessions_created;
-  j["sessions_failed"] = shared.sessions_failed;
-  j["affinity_header"] = absl::GetFlag(FLAGS_affinity_header);
-  j["error_kinds"] = shared.errors;
+  j["affinity_header"] = o.affinity_header;
   if (absl::GetFlag(FLAGS_json)) {
     std::printf("%s\n", j.dump().c_str());
   } else {
-    std::printf("stwam-loadgen: %d session(s), %.1f s, %.1f Hz, replan every %d, %s images, model %s on %s\n", n,
-                measured_s, hz, replan, encoding.c_str(), info.model_name().c_str(), info.device().c_str());
-    std::printf("  chunks: %zu (%.2f/s), frames %.1f/s, control steps %.1f/s per session\n", shared.samples.size(),
-                shared.samples.size() / measured_s, shared.frames / measured_s, shared.steps / measured_s / n);
-    std::printf("  Act latency ms: p50 %.2f  p90 %.2f  p99 %.2f  mean %.2f\n", Percentile(client, 50),
-                Percentile(client, 90), Percentile(client, 99), Mean(client));
-    std::printf("  server ms: total %.2f = inference %.2f + queue %.2f + other %.2f; mean batch %.2f\n", Mean(server),
-                Mean(inference), Mean(queue), Mean(server) - Mean(inference) - Mean(queue), Mean(batch));
-    std::printf("  sessions: %d created, %d with errors; errors: %d\n", shared.sessions_created, shared.sessions_failed,
-                errors);
-    for (const auto& [k, v] : shared.errors) std::printf("    %dx %s\n", v, k.c_str());
+    PrintText(j);
   }
-  return errors == 0 ? 0 : 1;
+  return j["errors"].get<int>() == 0 ? 0 : 1;
 }
