@@ -3,6 +3,7 @@
 //   stwam-bench --preset=demo --batch=4 --iters=20
 //   stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json
 //   stwam-bench --preset=paper-libero --count_params
+//   stwam-bench --preset=paper-libero --print_config > paper-libero.json
 #include <torch/torch.h>
 
 #include <algorithm>
@@ -14,10 +15,35 @@
 #include <string>
 #include <vector>
 
+#include "absl/flags/flag.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
+#include "common/flags.h"
 #include "model/config.h"
 #include "model/cpu_threads.h"
 #include "model/param_count.h"
 #include "model/policy.h"
+
+ABSL_FLAG(std::string, preset, "",
+          "preset with random weights: paper-libero, paper-robotwin, tiny, demo (tiny when neither --model_dir nor "
+          "--config is given)");
+ABSL_FLAG(std::string, model_dir, "", "model directory to load (config.json, dataset stats, weights)");
+ABSL_FLAG(std::string, config, "", "config.json to run with random weights (any size, no weight files)");
+ABSL_FLAG(std::string, device, "cpu", "torch device: cpu, cuda or cuda:N");
+ABSL_FLAG(std::string, dtype, "fp32", "compute dtype: fp32, bf16 or fp16 (or float32, bfloat16, float16)");
+ABSL_FLAG(std::string, batch, "1",
+          "queries per Act call, or a list such as 1,4,8: each size on the one loaded model (--json then prints "
+          "an array)");
+ABSL_FLAG(int, iters, 20, "timed Act calls (>= 1)");
+ABSL_FLAG(int, warmup, 3, "untimed Act calls before them (>= 0)");
+ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0: the CPUs this process may use)");
+ABSL_FLAG(bool, no_static_cache, false, "recompute the prefix K/V at every denoising step");
+ABSL_FLAG(bool, json, false, "print one JSON report instead of the table");
+ABSL_FLAG(bool, count_params, false, "print the parameter counts of the config (nothing allocated) and exit");
+ABSL_FLAG(bool, print_config, false,
+          "write the resolved config.json to stdout and exit (what another implementation needs to build the same "
+          "model; scripts/bench-official.py --config)");
+ABSL_FLAG(bool, cair, false, "turn CAIR (and its Qwen3-VL) on for a preset or --config that has it off (tiny, demo)");
 
 namespace {
 
@@ -25,85 +51,63 @@ struct Flags {
   std::string preset;  // Default: tiny.
   std::string model_dir;
   std::string config;
-  std::string device = "cpu";
-  std::string dtype = "fp32";
-  int batch = 1;
+  std::string device;
+  std::string dtype;
+  std::vector<int> batches;  // --batch=1,4,8: each size on the one loaded model.
   int iters = 20;
   int warmup = 3;
   int threads = 0;
   bool no_static_cache = false;
   bool json = false;
   bool count_params = false;
+  bool print_config = false;
   bool cair = false;
 };
 
-[[noreturn]] void Usage(const std::string& error) {
-  if (!error.empty()) std::cerr << "stwam-bench: " << error << "\n\n";
-  std::cerr << "usage: stwam-bench [--preset=NAME | --model_dir=DIR | --config=FILE] [--device=cpu|cuda[:N]] "
-               "[--dtype=fp32|bf16|fp16]\n"
-               "                   [--batch=N] [--iters=N] [--warmup=N] [--threads=N] [--no_static_cache] [--json]\n"
-               "                   [--count_params] [--cair]\n"
-               "--config runs a config.json with random weights (any size, no weight files)\n"
-               "--cair turns CAIR (and its Qwen3-VL) on for a preset that has it off (tiny, demo)\n"
-               "presets: paper-libero, paper-robotwin, tiny, demo\n";
-  std::exit(error.empty() ? 0 : 2);
+constexpr char kUsage[] =
+    "Per-stage latency of the ST-WAM action path, and parameter counts.\n"
+    "  stwam-bench --preset=demo --batch=4 --iters=20\n"
+    "  stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json\n"
+    "  stwam-bench --preset=paper-libero --count_params\n"
+    "  stwam-bench --preset=paper-libero --print_config > paper-libero.json";
+
+// The sizes of --batch (a comma list); exits 2 unless each is an integer >= 1.
+std::vector<int> ParseBatches(const std::string& value) {
+  std::vector<int> out;
+  for (absl::string_view item : absl::StrSplit(value, ',')) {
+    int v = 0;
+    if (!absl::SimpleAtoi(item, &v) || v < 1) {
+      stwam::FlagError("--batch needs integers >= 1 separated by commas, got '" + value + "'");
+    }
+    out.push_back(v);
+  }
+  return out;
 }
 
-Flags ParseFlags(int argc, char** argv) {
+// The flags, each checked on its own; exits 2 naming the first bad one.
+Flags FlagsFromCommandLine(int argc, char** argv) {
+  stwam::ParseFlags(argc, argv, kUsage);
   Flags f;
-  for (int i = 1; i < argc; ++i) {
-    std::string arg = argv[i];
-    if (arg == "--help" || arg == "-h") Usage("");
-    if (arg.rfind("--", 0) != 0) Usage("unexpected argument " + arg);
-    auto eq = arg.find('=');
-    std::string key = arg.substr(2, eq == std::string::npos ? std::string::npos : eq - 2);
-    std::string value = eq == std::string::npos ? "" : arg.substr(eq + 1);
-    auto as_int = [&](int min) {
-      try {
-        int v = std::stoi(value);
-        if (v < min) throw std::out_of_range("");
-        return v;
-      } catch (const std::exception&) {
-        Usage("--" + key + " needs an integer >= " + std::to_string(min) + ", got '" + value + "'");
-      }
-    };
-    if (key == "preset")
-      f.preset = value;
-    else if (key == "model_dir")
-      f.model_dir = value;
-    else if (key == "config")
-      f.config = value;
-    else if (key == "device")
-      f.device = value;
-    else if (key == "dtype")
-      f.dtype = value;
-    else if (key == "batch")
-      f.batch = as_int(1);
-    else if (key == "iters")
-      f.iters = as_int(1);
-    else if (key == "warmup")
-      f.warmup = as_int(0);
-    else if (key == "threads")
-      f.threads = as_int(0);
-    else if (key == "no_static_cache")
-      f.no_static_cache = true;
-    else if (key == "json")
-      f.json = true;
-    else if (key == "count_params")
-      f.count_params = true;
-    else if (key == "cair")
-      f.cair = true;
-    else
-      Usage("unknown flag --" + key);
+  f.preset = absl::GetFlag(FLAGS_preset);
+  f.model_dir = absl::GetFlag(FLAGS_model_dir);
+  f.config = absl::GetFlag(FLAGS_config);
+  f.device = absl::GetFlag(FLAGS_device);
+  f.dtype = absl::GetFlag(FLAGS_dtype);
+  f.batches = ParseBatches(absl::GetFlag(FLAGS_batch));
+  f.iters = stwam::GetFlagAtLeast(FLAGS_iters, 1);
+  f.warmup = stwam::GetFlagAtLeast(FLAGS_warmup, 0);
+  f.threads = stwam::GetFlagAtLeast(FLAGS_threads, 0);
+  f.no_static_cache = absl::GetFlag(FLAGS_no_static_cache);
+  f.json = absl::GetFlag(FLAGS_json);
+  f.count_params = absl::GetFlag(FLAGS_count_params);
+  f.print_config = absl::GetFlag(FLAGS_print_config);
+  f.cair = absl::GetFlag(FLAGS_cair);
+  try {
+    stwam::ParseDtype(f.dtype);
+  } catch (const std::invalid_argument& e) {
+    stwam::FlagError(std::string("--") + e.what());
   }
   return f;
-}
-
-torch::ScalarType ParseDtype(const std::string& s) {
-  if (s == "fp32" || s == "float32") return torch::kFloat32;
-  if (s == "bf16" || s == "bfloat16") return torch::kBFloat16;
-  if (s == "fp16" || s == "float16") return torch::kFloat16;
-  Usage("unknown --dtype " + s);
 }
 
 struct Summary {
@@ -151,27 +155,118 @@ int CountParams(const stwam::ModelConfig& config, bool json) {
   return 0;
 }
 
+// The queries stwam-bench times: random images, states and DINO histories, one instruction.
+std::vector<stwam::PolicyQuery> MakeBatch(const stwam::ModelConfig& config, int size,
+                                          const std::shared_ptr<const stwam::TextContext>& text) {
+  torch::manual_seed(1);
+  std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(size));
+  for (size_t i = 0; i < batch.size(); ++i) {
+    auto& q = batch[i];
+    q.image = torch::rand({3, config.image_height, config.image_width}) * 2 - 1;
+    q.state = torch::randn({config.state_dim}) * 0.1;
+    q.history_dino =
+        torch::randn({config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
+    q.text = text;
+    q.noise_seed = i;
+    // With CAIR the policy runs its Qwen3-VL on the image and instruction (the `vlm` stage).
+  }
+  return batch;
+}
+
+const std::vector<std::string> kStageOrder = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
+
+// Times --iters chunks of `batch_size` queries after --warmup; the report of one batch size
+// (stages_ms: mean/median/p90 per stage; `text` is the instruction encoding, timed apart).
+nlohmann::json BenchBatch(stwam::Policy& policy, const stwam::ModelConfig& config, const Flags& flags,
+                          const stwam::CpuThreads& cpu_threads, int batch_size,
+                          const std::shared_ptr<const stwam::TextContext>& text, const std::vector<double>& text_ms) {
+  const auto batch = MakeBatch(config, batch_size, text);
+  std::map<std::string, std::vector<double>> stages;
+  const int total = flags.warmup + flags.iters;
+  for (int it = 0; it < total; ++it) {
+    auto out = policy.Act(batch);
+    if (it < flags.warmup) continue;
+    const auto& t = out.timings;
+    stages["vae"].push_back(t.vae);
+    stages["dino"].push_back(t.dino);
+    stages["vlm"].push_back(t.vlm);
+    stages["cair"].push_back(t.cair);
+    stages["prefill"].push_back(t.prefill);
+    stages["denoise"].push_back(t.denoise);
+    stages["total"].push_back(t.total);
+    if (!flags.json)
+      std::fprintf(stderr, "\r  batch %d iteration %d/%d: %.1f ms", batch_size, it - flags.warmup + 1, flags.iters,
+                   t.total);
+  }
+  if (!flags.json) std::fprintf(stderr, "\n");
+  stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());
+
+  nlohmann::json report = {
+      {"model", config.name},
+      {"device", flags.device},
+      {"dtype", flags.dtype},
+      {"batch", batch_size},
+      {"iters", flags.iters},
+      {"static_cache", !flags.no_static_cache},
+      {"threads", cpu_threads.intra_op},
+      {"blas",
+       {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
+  for (const auto& name : kStageOrder) {
+    auto s = Summarize(stages[name]);
+    report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
+  }
+  const double total_median = Summarize(stages["total"]).median;
+  report["chunks_per_second"] = total_median > 0 ? 1000.0 * batch_size / total_median : 0.0;
+  return report;
+}
+
+void PrintReport(const nlohmann::json& report, const stwam::ModelConfig& config, const Flags& flags,
+                 const stwam::CpuThreads& cpu_threads) {
+  std::printf("%s  device=%s dtype=%s batch=%d static_cache=%s threads=%d iters=%d (after %d warm-up)\n",
+              config.name.c_str(), flags.device.c_str(), flags.dtype.c_str(), report["batch"].get<int>(),
+              flags.no_static_cache ? "off" : "on", cpu_threads.intra_op, flags.iters, flags.warmup);
+  std::printf("  CPU threads: %s\n", stwam::Describe(cpu_threads).c_str());
+  std::printf("  %-8s %10s %10s %10s\n", "stage", "mean ms", "median ms", "p90 ms");
+  for (const auto& name : kStageOrder) {
+    const auto& s = report["stages_ms"][name];
+    std::printf("  %-8s %10.2f %10.2f %10.2f\n", name.c_str(), s["mean"].get<double>(), s["median"].get<double>(),
+                s["p90"].get<double>());
+  }
+  std::printf("  throughput: %.2f chunks/s (text encoded once per instruction, not in total)\n",
+              report["chunks_per_second"].get<double>());
+}
+
+// The model config of --model_dir, --config or --preset (default tiny), with --cair applied.
+stwam::ModelConfig ResolveConfig(const Flags& flags) {
+  if (!flags.model_dir.empty() + !flags.config.empty() + !flags.preset.empty() > 1)
+    stwam::FlagError("give one of --preset, --model_dir and --config");
+  stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
+                              : !flags.config.empty()
+                                  ? stwam::LoadConfigFile(flags.config)
+                                  : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
+  if (flags.cair) {
+    if (!flags.model_dir.empty()) stwam::FlagError("--cair applies to presets and --config only");
+    config.cair.enabled = true;
+    config.Validate();
+  }
+  return config;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
-  Flags flags = ParseFlags(argc, argv);
+  const Flags flags = FlagsFromCommandLine(argc, argv);
   try {
-    if (!flags.model_dir.empty() + !flags.config.empty() + !flags.preset.empty() > 1)
-      Usage("give one of --preset, --model_dir and --config");
-    stwam::ModelConfig config = !flags.model_dir.empty() ? stwam::LoadConfigFile(flags.model_dir + "/config.json")
-                                : !flags.config.empty()
-                                    ? stwam::LoadConfigFile(flags.config)
-                                    : stwam::PresetConfig(flags.preset.empty() ? "tiny" : flags.preset);
-    if (flags.cair) {
-      if (!flags.model_dir.empty()) Usage("--cair applies to presets and --config only");
-      config.cair.enabled = true;
-      config.Validate();
-    }
+    const stwam::ModelConfig config = ResolveConfig(flags);
     if (flags.count_params) return CountParams(config, flags.json);
+    if (flags.print_config) {
+      std::cout << stwam::ConfigToJson(config) << "\n";
+      return 0;
+    }
 
     stwam::PolicyOptions options;
     options.device = torch::Device(flags.device);
-    options.dtype = ParseDtype(flags.dtype);
+    options.dtype = stwam::ParseDtype(flags.dtype);
     options.static_cache = !flags.no_static_cache;
     const stwam::CpuThreads cpu_threads = stwam::ConfigureCpuThreads(flags.threads);
     if (!flags.json)
@@ -189,70 +284,14 @@ int main(int argc, char** argv) {
       text_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     }
 
-    torch::manual_seed(1);
-    std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(flags.batch));
-    for (size_t i = 0; i < batch.size(); ++i) {
-      auto& q = batch[i];
-      q.image = torch::rand({3, config.image_height, config.image_width}) * 2 - 1;
-      q.state = torch::randn({config.state_dim}) * 0.1;
-      q.history_dino = torch::randn(
-          {config.dino.embed_dim, config.HistoryFrames(), config.DinoGridHeight(), config.DinoGridWidth()});
-      q.text = text;
-      q.noise_seed = i;
-      // With CAIR the policy runs its Qwen3-VL on the image and instruction (the `vlm` stage).
+    nlohmann::json reports = nlohmann::json::array();
+    for (int batch_size : flags.batches) {
+      auto report = BenchBatch(*policy, config, flags, cpu_threads, batch_size, text, text_ms);
+      if (!flags.json) PrintReport(report, config, flags, cpu_threads);
+      reports.push_back(std::move(report));
     }
-
-    std::map<std::string, std::vector<double>> stages;
-    const int total = flags.warmup + flags.iters;
-    for (int it = 0; it < total; ++it) {
-      auto out = policy->Act(batch);
-      if (it < flags.warmup) continue;
-      const auto& t = out.timings;
-      stages["vae"].push_back(t.vae);
-      stages["dino"].push_back(t.dino);
-      stages["vlm"].push_back(t.vlm);
-      stages["cair"].push_back(t.cair);
-      stages["prefill"].push_back(t.prefill);
-      stages["denoise"].push_back(t.denoise);
-      stages["total"].push_back(t.total);
-      if (!flags.json)
-        std::fprintf(stderr, "\r  iteration %d/%d: %.1f ms", it - flags.warmup + 1, flags.iters, t.total);
-    }
-    if (!flags.json) std::fprintf(stderr, "\n");
-    stages["text"] = std::vector<double>(text_ms.begin() + 1, text_ms.end());
-
-    const std::vector<std::string> order = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
-    nlohmann::json report = {
-        {"model", config.name},
-        {"device", flags.device},
-        {"dtype", flags.dtype},
-        {"batch", flags.batch},
-        {"iters", flags.iters},
-        {"static_cache", !flags.no_static_cache},
-        {"threads", cpu_threads.intra_op},
-        {"blas",
-         {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
-    for (const auto& name : order) {
-      auto s = Summarize(stages[name]);
-      report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
-    }
-    const double total_median = Summarize(stages["total"]).median;
-    report["chunks_per_second"] = total_median > 0 ? 1000.0 * flags.batch / total_median : 0.0;
-    if (flags.json) {
-      std::cout << report.dump(2) << "\n";
-      return 0;
-    }
-    std::printf("%s  device=%s dtype=%s batch=%d static_cache=%s threads=%d iters=%d (after %d warm-up)\n",
-                config.name.c_str(), flags.device.c_str(), flags.dtype.c_str(), flags.batch,
-                flags.no_static_cache ? "off" : "on", cpu_threads.intra_op, flags.iters, flags.warmup);
-    std::printf("  CPU threads: %s\n", stwam::Describe(cpu_threads).c_str());
-    std::printf("  %-8s %10s %10s %10s\n", "stage", "mean ms", "median ms", "p90 ms");
-    for (const auto& name : order) {
-      auto s = Summarize(stages[name]);
-      std::printf("  %-8s %10.2f %10.2f %10.2f\n", name.c_str(), s.mean, s.median, s.p90);
-    }
-    std::printf("  throughput: %.2f chunks/s (text encoded once per instruction, not in total)\n",
-                report["chunks_per_second"].get<double>());
+    // One batch size: its report object; several: an array of the reports, in --batch order.
+    if (flags.json) std::cout << (reports.size() == 1 ? reports[0] : reports).dump(2) << "\n";
     return 0;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "stwam-bench: %s\n", e.what());

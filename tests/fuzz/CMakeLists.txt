@@ -41,8 +41,10 @@ function(stwam_add_fuzzer name)
 endfunction()
 
 # ---- LibTorch readers: only the io/ translation units they need, not the whole stwam_model. ----
-add_library(stwam_fuzz_model_io STATIC ${PROJECT_SOURCE_DIR}/model/io/safetensors.cc
-                                       ${PROJECT_SOURCE_DIR}/model/io/checkpoint.cc)
+set(STWAM_FUZZ_MODEL_IO_SOURCES safetensors.cc checkpoint.cc checkpoint_internal.cc pickle_value.cc unpickler.cc
+    pickler.cc zip_guard.cc)
+list(TRANSFORM STWAM_FUZZ_MODEL_IO_SOURCES PREPEND ${PROJECT_SOURCE_DIR}/model/io/)
+add_library(stwam_fuzz_model_io STATIC ${STWAM_FUZZ_MODEL_IO_SOURCES})
 target_include_directories(stwam_fuzz_model_io PUBLIC ${PROJECT_SOURCE_DIR})
 target_include_directories(stwam_fuzz_model_io SYSTEM PUBLIC ${TORCH_INCLUDE_DIRS})
 target_link_libraries(stwam_fuzz_model_io PUBLIC ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
@@ -77,6 +79,6 @@ if(STWAM_BUILD_SERVER)
                  ${PROJECT_SOURCE_DIR}/client/piper/piper_protocol.cc)
   target_include_directories(stwam_fuzz_make_seeds PRIVATE ${PROJECT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/tests)
   target_link_libraries(stwam_fuzz_make_seeds PRIVATE stwam_fuzz_model_io stwam_server_core stwam_config opencv_core
-                        opencv_imgproc opencv_imgcodecs absl::str_format)
+                        opencv_imgproc opencv_imgcodecs absl::str_format stwam_common)
   stwam_set_warnings(stwam_fuzz_make_seeds)
 endif()
