@@ -17,6 +17,12 @@ add_library(stwam_connection_flags STATIC connection_flags.cc)
 target_link_libraries(stwam_connection_flags PUBLIC stwam_client absl::flags)
 stwam_set_warnings(stwam_connection_flags)
 
+# The chunk-execution flags of the robot-driving clients (--replan_steps, --prefetch*, --aggregation,
+# --average_decay, --rtc, --track_delay) and the ExecutorOptions they make (executor_flags.h).
+add_library(stwam_executor_flags STATIC executor_flags.cc)
+target_link_libraries(stwam_executor_flags PUBLIC stwam_client absl::flags)
+stwam_set_warnings(stwam_executor_flags)
+
 if(NOT STWAM_BUILD_CLIENTS)
   return()
 endif()
@@ -45,7 +51,7 @@ if(TARGET mujoco::mujoco AND TARGET PkgConfig::OSMESA)
   stwam_set_warnings(stwam_sim)
 
   add_executable(stwam-sim sim/sim_main.cc)
-  target_link_libraries(stwam-sim PRIVATE stwam_sim stwam_client stwam_connection_flags stwam_flags
+  target_link_libraries(stwam-sim PRIVATE stwam_sim stwam_client stwam_connection_flags stwam_executor_flags stwam_flags
                         nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_videoio absl::strings)
   stwam_set_warnings(stwam-sim)
 else()

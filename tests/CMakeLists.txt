@@ -38,6 +38,14 @@ add_test(NAME tools.stwam_bench_batch_list
          COMMAND stwam-bench --preset=tiny --batch=1,2 --iters=1 --warmup=0 --threads=1 --json)
 set_tests_properties(tools.stwam_bench_batch_list PROPERTIES LABELS "unit"
                      PASS_REGULAR_EXPRESSION "^\\[.*\"batch\": 1,.*\"batch\": 2,.*\\]")
+# --rtc: guided real-time chunking timed beside plain sampling, with its d and s and the ratio.
+add_test(NAME tools.stwam_bench_rtc
+         COMMAND stwam-bench --preset=tiny --iters=1 --warmup=0 --threads=1 --json --rtc --rtc_delay=3)
+set_tests_properties(tools.stwam_bench_rtc PROPERTIES LABELS "unit"
+                     PASS_REGULAR_EXPRESSION "\"rtc\": {[^}]*\"delay\": 3,[^}]*\"execution_horizon\": 10,")
+add_test(NAME tools.stwam_bench_rtc_delay_limit COMMAND stwam-bench --preset=tiny --rtc --rtc_delay=17)
+set_tests_properties(tools.stwam_bench_rtc_delay_limit PROPERTIES LABELS "unit"
+                     PASS_REGULAR_EXPRESSION "--rtc_delay 17 must be <= action_horizon / 2")
 
 # Python 3 (standard library; the deploy checks also PyYAML) for the script tests below, the system's first.
 find_program(STWAM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
@@ -128,7 +136,7 @@ if(STWAM_BUILD_CLIENTS AND TARGET stwam_client)
     list(FILTER STWAM_CLIENT_TEST_SOURCES EXCLUDE REGEX "/sim_[^/]*_test\\.cc$")
   endif()
   add_executable(stwam_client_tests ${STWAM_CLIENT_TEST_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/server/server_process.cc)
-  target_link_libraries(stwam_client_tests PRIVATE stwam_client stwam_connection_flags stwam_health_proto
+  target_link_libraries(stwam_client_tests PRIVATE stwam_client stwam_connection_flags stwam_executor_flags stwam_health_proto
                         nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs GTest::gtest
                         GTest::gtest_main)
   if(TARGET stwam_sim)

@@ -19,6 +19,12 @@ std::string ParityDir();
 // Reads `<ParityDir()>/<file>`; call only after STWAM_REQUIRE_PARITY().
 SafetensorsFile LoadFixture(const std::string& file);
 
+// Zip archives (PyTorchStreamWriter's) edited byte by byte: the `n`-byte little-endian field at `at`,
+// and the offset of `name`'s central-directory header (a test failure when there is none).
+uint64_t GetLE(const std::string& bytes, size_t at, int n);
+void PutLE(std::string* bytes, size_t at, uint64_t value, int n);
+size_t CentralHeader(const std::string& zip, const std::string& name);
+
 // Fresh empty directory under the system temp dir, removed by the caller if wanted.
 std::string MakeTempDir(const std::string& tag);
 

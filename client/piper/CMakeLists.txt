@@ -8,5 +8,5 @@ target_link_libraries(stwam_piper PUBLIC stwam_client absl::status absl::statuso
 stwam_set_warnings(stwam_piper)
 
 add_executable(stwam-piper piper_main.cc)
-target_link_libraries(stwam-piper PRIVATE stwam_piper stwam_client stwam_connection_flags stwam_flags)
+target_link_libraries(stwam-piper PRIVATE stwam_piper stwam_client stwam_connection_flags stwam_executor_flags stwam_flags)
 stwam_set_warnings(stwam-piper)

@@ -20,6 +20,7 @@
 #include "absl/strings/str_split.h"
 #include "client/chunk_executor.h"
 #include "client/connection_flags.h"
+#include "client/executor_flags.h"
 #include "client/image_encoding.h"
 #include "client/piper/cameras.h"
 #include "client/piper/can_bus.h"
@@ -58,15 +59,6 @@ ABSL_FLAG(bool, yes, false, "skip the operator confirmation (tests, --can=sim)")
 ABSL_FLAG(bool, clear_estop, false,
           "when the arm starts in emergency stop: wait until it has come to rest, then, after you type 'reset', "
           "send 0x150 0x02 (the SDK's ResetPiper: the motors LOSE POWER and the arm FALLS) and continue");
-ABSL_FLAG(int, replan_steps, 0, "query every N control steps (0: the server's recommendation)");
-ABSL_FLAG(bool, prefetch, false, "query the next chunk before the current one runs out");
-ABSL_FLAG(int, prefetch_lead, 2, "with --prefetch: steps before the replan point the query is sent");
-ABSL_FLAG(bool, rtc, false,
-          "real-time chunking (with --prefetch): each prefetched query carries the executing chunk's remaining "
-          "actions, delay = the lead, execution horizon = replan steps");
-ABSL_FLAG(bool, track_delay, false,
-          "with --prefetch: the lead follows the observed delay, the largest round trip of the last 8 queries in "
-          "control steps");
 ABSL_FLAG(std::string, transport, "unary", "unary (Act/PushFrames) or stream (StreamSession)");
 ABSL_FLAG(std::string, encoding, "jpeg", "image encoding on the wire: raw, jpeg or png");
 ABSL_FLAG(int, jpeg_quality, 90, "JPEG quality 1..100");
@@ -122,11 +114,8 @@ piper::ControllerOptions ControllerOptionsFromFlags(std::string* transport_out) 
   o.clear_estop = absl::GetFlag(FLAGS_clear_estop);
   o.encode.encoding = OrDie(client::ParseEncoding(absl::GetFlag(FLAGS_encoding)));
   o.encode.jpeg_quality = absl::GetFlag(FLAGS_jpeg_quality);
-  o.executor.replan_steps = absl::GetFlag(FLAGS_replan_steps);
-  o.executor.prefetch = absl::GetFlag(FLAGS_prefetch);
-  o.executor.prefetch_lead = absl::GetFlag(FLAGS_prefetch_lead);
-  o.executor.rtc = absl::GetFlag(FLAGS_rtc);
-  o.executor.track_delay = absl::GetFlag(FLAGS_track_delay);
+  // The controller sets control_hz from PolicyInfo: its loop runs at the policy's rate.
+  o.executor = OrDie(client::ExecutorOptionsFromFlags(/*control_hz=*/0));
   if (absl::GetFlag(FLAGS_act_seed) >= 0) o.act_seed = static_cast<uint64_t>(absl::GetFlag(FLAGS_act_seed));
   *transport_out = absl::GetFlag(FLAGS_transport);
   if (*transport_out != "unary" && *transport_out != "stream") Die("--transport must be unary or stream");

@@ -27,6 +27,7 @@
 #include "absl/strings/str_split.h"
 #include "client/chunk_executor.h"
 #include "client/connection_flags.h"
+#include "client/executor_flags.h"
 #include "client/image_encoding.h"
 #include "client/policy_client.h"
 #include "client/sim/env.h"
@@ -43,17 +44,6 @@ ABSL_FLAG(int, jpeg_quality, 90, "JPEG quality 1..100");
 ABSL_FLAG(std::string, task, "all", "task name, comma-separated list, or all (pick_place, push, open_drawer)");
 ABSL_FLAG(int, episodes, 10, "episodes per task");
 ABSL_FLAG(uint64_t, seed, 0, "seed of the first episode; episode i uses seed + i");
-ABSL_FLAG(int, replan_steps, 0, "query every N control steps (0: the server's recommendation)");
-ABSL_FLAG(bool, prefetch, false, "query the next chunk before the current one runs out");
-ABSL_FLAG(int, prefetch_lead, 2, "with --prefetch: steps before the replan point the query is sent");
-ABSL_FLAG(std::string, aggregation, "latest", "overlapping chunks: latest or average (temporal ensembling)");
-ABSL_FLAG(double, average_decay, 0.0, "with --aggregation=average: weight exp(-decay * age)");
-ABSL_FLAG(bool, rtc, false,
-          "real-time chunking (with --prefetch, latest aggregation): each prefetched query carries the executing "
-          "chunk's remaining actions, delay = the lead, execution horizon = replan steps");
-ABSL_FLAG(bool, track_delay, false,
-          "with --prefetch: the lead follows the observed delay, the largest round trip of the last 8 queries in "
-          "control steps");
 ABSL_FLAG(int, latency_ms, 0, "extra delay per Act, in ms, before its chunk is used (emulates a remote GPU)");
 ABSL_FLAG(int, max_steps, 300, "control steps per episode before it counts as a failure");
 ABSL_FLAG(std::string, action_mode, "eef_delta", "eef_delta or joint_position");
@@ -338,21 +328,11 @@ int main(int argc, char** argv) {
   }
   if (video) std::filesystem::create_directories(absl::GetFlag(FLAGS_video));
 
-  client::ExecutorOptions xo;
-  xo.replan_steps = absl::GetFlag(FLAGS_replan_steps);
-  xo.prefetch = absl::GetFlag(FLAGS_prefetch);
-  xo.prefetch_lead = absl::GetFlag(FLAGS_prefetch_lead);
-  xo.average_decay = absl::GetFlag(FLAGS_average_decay);
-  xo.rtc = absl::GetFlag(FLAGS_rtc);
-  xo.track_delay = absl::GetFlag(FLAGS_track_delay);
-  xo.control_hz = sim::kControlHz;
+  const absl::StatusOr<client::ExecutorOptions> executor_options = client::ExecutorOptionsFromFlags(sim::kControlHz);
+  if (!executor_options.ok()) Die(std::string(executor_options.status().message()));
+  const client::ExecutorOptions& xo = *executor_options;
   const int latency_ms = absl::GetFlag(FLAGS_latency_ms);
   if (latency_ms < 0) Die("--latency_ms must be >= 0");
-  {
-    auto agg = client::ParseAggregation(absl::GetFlag(FLAGS_aggregation));
-    if (!agg.ok()) Die(std::string(agg.status().message()));
-    xo.aggregation = *agg;
-  }
   const std::string transport = absl::GetFlag(FLAGS_transport);
   if (transport != "unary" && transport != "stream") Die("--transport must be unary or stream");
 

@@ -13,14 +13,6 @@ namespace stwam {
 
 namespace {
 
-std::string ShapeString(c10::IntArrayRef sizes) {
-  std::ostringstream out;
-  out << "[";
-  for (size_t i = 0; i < sizes.size(); ++i) out << (i ? "," : "") << sizes[i];
-  out << "]";
-  return out.str();
-}
-
 constexpr double kPi = 3.14159265358979323846;
 
 void Require(bool ok, const std::string& message) {

@@ -5,8 +5,6 @@
 
 namespace stwam {
 
-namespace {
-
 std::string ShapeString(c10::IntArrayRef sizes) {
   std::ostringstream out;
   out << "[";
@@ -14,6 +12,8 @@ std::string ShapeString(c10::IntArrayRef sizes) {
   out << "]";
   return out.str();
 }
+
+namespace {
 
 // Lists at most `limit` names so a wholly wrong file still gives a readable error.
 void AppendList(std::ostringstream& out, const char* title, const std::vector<std::string>& names) {

@@ -20,6 +20,9 @@ class WeightError : public std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
+// "[2,3]": a tensor's sizes as weight-file errors write them.
+std::string ShapeString(c10::IntArrayRef sizes);
+
 // Returns the entries of `tensors` whose names start with `prefix`, with the prefix removed.
 TensorMap SubMap(const TensorMap& tensors, const std::string& prefix);
 

@@ -43,6 +43,10 @@ ABSL_FLAG(bool, count_params, false, "print the parameter counts of the config (
 ABSL_FLAG(bool, print_config, false,
           "write the resolved config.json to stdout and exit (what another implementation needs to build the same "
           "model; scripts/bench-official.py --config)");
+ABSL_FLAG(bool, rtc, false,
+          "also time every chunk with real-time chunking (guided, a prefix of the whole horizon, delay --rtc_delay, "
+          "execution horizon replan_steps), alternating with plain sampling; reports both and their ratio");
+ABSL_FLAG(int, rtc_delay, 4, "with --rtc: the delay d in control steps (>= 0)");
 ABSL_FLAG(bool, cair, false, "turn CAIR (and its Qwen3-VL) on for a preset or --config that has it off (tiny, demo)");
 
 namespace {
@@ -62,6 +66,8 @@ struct Flags {
   bool count_params = false;
   bool print_config = false;
   bool cair = false;
+  bool rtc = false;
+  int rtc_delay = 4;
 };
 
 constexpr char kUsage[] =
@@ -69,7 +75,8 @@ constexpr char kUsage[] =
     "  stwam-bench --preset=demo --batch=4 --iters=20\n"
     "  stwam-bench --model_dir=models/default --device=cuda --dtype=bf16 --json\n"
     "  stwam-bench --preset=paper-libero --count_params\n"
-    "  stwam-bench --preset=paper-libero --print_config > paper-libero.json";
+    "  stwam-bench --preset=paper-libero --print_config > paper-libero.json\n"
+    "  stwam-bench --model_dir=models/default --batch=1,4 --rtc";
 
 // The sizes of --batch (a comma list); exits 2 unless each is an integer >= 1.
 std::vector<int> ParseBatches(const std::string& value) {
@@ -102,6 +109,8 @@ Flags FlagsFromCommandLine(int argc, char** argv) {
   f.count_params = absl::GetFlag(FLAGS_count_params);
   f.print_config = absl::GetFlag(FLAGS_print_config);
   f.cair = absl::GetFlag(FLAGS_cair);
+  f.rtc = absl::GetFlag(FLAGS_rtc);
+  f.rtc_delay = stwam::GetFlagAtLeast(FLAGS_rtc_delay, 0);
   try {
     stwam::ParseDtype(f.dtype);
   } catch (const std::invalid_argument& e) {
@@ -175,25 +184,52 @@ std::vector<stwam::PolicyQuery> MakeBatch(const stwam::ModelConfig& config, int 
 
 const std::vector<std::string> kStageOrder = {"text", "vae", "dino", "vlm", "cair", "prefill", "denoise", "total"};
 
+// `batch` with a real-time-chunking request on every query: a random prefix over the whole horizon,
+// delay `delay` and the config's replan steps as the execution horizon (kept within d <= s <= H - d).
+std::vector<stwam::PolicyQuery> WithRtc(std::vector<stwam::PolicyQuery> batch, const stwam::ModelConfig& config,
+                                        int delay) {
+  const int64_t h = config.action_horizon;
+  if (delay > h / 2) stwam::FlagError("--rtc_delay " + std::to_string(delay) + " must be <= action_horizon / 2");
+  const int64_t s = std::clamp<int64_t>(config.replan_steps, delay, h - delay);
+  for (auto& q : batch) q.rtc = stwam::RtcRequest{torch::randn({h, config.action_dim}) * 0.1, delay, s};
+  return batch;
+}
+
+void Record(const stwam::StageTimings& t, std::map<std::string, std::vector<double>>* stages) {
+  (*stages)["vae"].push_back(t.vae);
+  (*stages)["dino"].push_back(t.dino);
+  (*stages)["vlm"].push_back(t.vlm);
+  (*stages)["cair"].push_back(t.cair);
+  (*stages)["prefill"].push_back(t.prefill);
+  (*stages)["denoise"].push_back(t.denoise);
+  (*stages)["total"].push_back(t.total);
+}
+
+nlohmann::json StageSummaries(std::map<std::string, std::vector<double>>& stages) {
+  nlohmann::json out = nlohmann::json::object();
+  for (const auto& name : kStageOrder) {
+    auto s = Summarize(stages[name]);
+    out[name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
+  }
+  return out;
+}
+
 // Times --iters chunks of `batch_size` queries after --warmup; the report of one batch size
 // (stages_ms: mean/median/p90 per stage; `text` is the instruction encoding, timed apart).
 nlohmann::json BenchBatch(stwam::Policy& policy, const stwam::ModelConfig& config, const Flags& flags,
                           const stwam::CpuThreads& cpu_threads, int batch_size,
                           const std::shared_ptr<const stwam::TextContext>& text, const std::vector<double>& text_ms) {
   const auto batch = MakeBatch(config, batch_size, text);
-  std::map<std::string, std::vector<double>> stages;
+  const auto rtc_batch = flags.rtc ? WithRtc(batch, config, flags.rtc_delay) : std::vector<stwam::PolicyQuery>{};
+  std::map<std::string, std::vector<double>> stages, rtc_stages;
   const int total = flags.warmup + flags.iters;
   for (int it = 0; it < total; ++it) {
     auto out = policy.Act(batch);
+    const auto rtc_out = flags.rtc ? policy.Act(rtc_batch) : stwam::PolicyOutput{};
     if (it < flags.warmup) continue;
     const auto& t = out.timings;
-    stages["vae"].push_back(t.vae);
-    stages["dino"].push_back(t.dino);
-    stages["vlm"].push_back(t.vlm);
-    stages["cair"].push_back(t.cair);
-    stages["prefill"].push_back(t.prefill);
-    stages["denoise"].push_back(t.denoise);
-    stages["total"].push_back(t.total);
+    Record(t, &stages);
+    if (flags.rtc) Record(rtc_out.timings, &rtc_stages);
     if (!flags.json)
       std::fprintf(stderr, "\r  batch %d iteration %d/%d: %.1f ms", batch_size, it - flags.warmup + 1, flags.iters,
                    t.total);
@@ -211,12 +247,21 @@ nlohmann::json BenchBatch(stwam::Policy& policy, const stwam::ModelConfig& confi
       {"threads", cpu_threads.intra_op},
       {"blas",
        {{"kind", cpu_threads.blas_kind}, {"threads", cpu_threads.blas}, {"library", cpu_threads.blas_library}}}};
-  for (const auto& name : kStageOrder) {
-    auto s = Summarize(stages[name]);
-    report["stages_ms"][name] = {{"mean", s.mean}, {"median", s.median}, {"p90", s.p90}};
-  }
+  report["stages_ms"] = StageSummaries(stages);
   const double total_median = Summarize(stages["total"]).median;
   report["chunks_per_second"] = total_median > 0 ? 1000.0 * batch_size / total_median : 0.0;
+  if (flags.rtc) {
+    rtc_stages["text"] = stages["text"];
+    const auto& q = *rtc_batch[0].rtc;
+    const double plain_denoise = Summarize(stages["denoise"]).median;
+    const double rtc_total = Summarize(rtc_stages["total"]).median,
+                 rtc_denoise = Summarize(rtc_stages["denoise"]).median;
+    report["rtc"] = {{"delay", q.delay},
+                     {"execution_horizon", q.execution_horizon},
+                     {"stages_ms", StageSummaries(rtc_stages)},
+                     {"total_ratio", total_median > 0 ? rtc_total / total_median : 0.0},
+                     {"denoise_ratio", plain_denoise > 0 ? rtc_denoise / plain_denoise : 0.0}};
+  }
   return report;
 }
 
@@ -234,6 +279,15 @@ void PrintReport(const nlohmann::json& report, const stwam::ModelConfig& config,
   }
   std::printf("  throughput: %.2f chunks/s (text encoded once per instruction, not in total)\n",
               report["chunks_per_second"].get<double>());
+  if (report.contains("rtc")) {
+    const auto& r = report["rtc"];
+    std::printf(
+        "  guided RTC (d=%d, s=%d), alternating with plain sampling: total %.2f ms median (%.2fx plain), "
+        "denoise %.2f ms (%.2fx)\n",
+        r["delay"].get<int>(), r["execution_horizon"].get<int>(), r["stages_ms"]["total"]["median"].get<double>(),
+        r["total_ratio"].get<double>(), r["stages_ms"]["denoise"]["median"].get<double>(),
+        r["denoise_ratio"].get<double>());
+  }
 }
 
 // The model config of --model_dir, --config or --preset (default tiny), with --cair applied.

@@ -424,27 +424,9 @@ TEST(Checkpoint, StorageRecordProblemsAreClearErrors) {
   EXPECT_EQ(empty.root.Find("w")->AsTensor().numel(), 0);
 }
 
-uint64_t GetLE(const std::string& b, size_t at, int n) {
-  uint64_t v = 0;
-  for (int i = n; i-- > 0;) v = (v << 8) | static_cast<uint8_t>(b[at + static_cast<size_t>(i)]);
-  return v;
-}
-void PutLE(std::string* b, size_t at, uint64_t v, int n) {
-  for (int i = 0; i < n; ++i) (*b)[at + static_cast<size_t>(i)] = static_cast<char>((v >> (8 * i)) & 0xff);
-}
-
-// The offset of `name`'s central directory header in a PyTorchStreamWriter archive.
-size_t CentralHeader(const std::string& zip, const std::string& name) {
-  const size_t eocd = zip.rfind(std::string("PK\x05\x06", 4));
-  size_t p = GetLE(zip, eocd + 16, 4);
-  while (zip.compare(p, 4, std::string("PK\x01\x02", 4)) == 0) {
-    const size_t name_len = GetLE(zip, p + 28, 2);
-    if (zip.compare(p + 46, name_len, name) == 0) return p;
-    p += 46 + name_len + GetLE(zip, p + 30, 2) + GetLE(zip, p + 32, 2);
-  }
-  ADD_FAILURE() << "no central directory entry " << name;
-  return 0;
-}
+using testing::CentralHeader;
+using testing::GetLE;
+using testing::PutLE;
 
 // Moves `name`'s sizes into a zip64 extra field (both 32-bit fields saturated), as zip writers do for large
 // records, and fixes up the directory sizes and the zip64 end-record locator (the writer always emits them).

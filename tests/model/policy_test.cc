@@ -62,7 +62,8 @@ TEST(Policy, BatchedEqualsOneByOneAndSeedsAreDeterministic) {
   auto policy = Policy::Random(PresetConfig("tiny"), 42);
   auto a = policy->EncodeInstruction("open the drawer");
   auto b = policy->EncodeInstruction("push the cube to the green target");
-  std::vector<PolicyQuery> batch = {testing::RandomQuery(*policy, a, 1), testing::RandomQuery(*policy, b, 2), testing::RandomQuery(*policy, a, 3)};
+  std::vector<PolicyQuery> batch = {testing::RandomQuery(*policy, a, 1), testing::RandomQuery(*policy, b, 2),
+                                    testing::RandomQuery(*policy, a, 3)};
   auto batched = policy->Act(batch);
   ASSERT_EQ(batched.actions.sizes(), (std::vector<int64_t>{3, 32, 7}));
   for (size_t i = 0; i < batch.size(); ++i) {

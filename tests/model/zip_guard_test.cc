@@ -8,6 +8,7 @@
 #include <string>
 
 #include "model/io/tensor_map.h"
+#include "test_util.h"
 
 namespace stwam {
 namespace {
@@ -26,28 +27,9 @@ std::string SmallArchive() {
   return out;
 }
 
-uint64_t GetLE(const std::string& b, size_t at, int n) {
-  uint64_t v = 0;
-  for (int i = n; i-- > 0;) v = (v << 8) | static_cast<uint8_t>(b[at + static_cast<size_t>(i)]);
-  return v;
-}
-
-void PutLE(std::string* b, size_t at, uint64_t v, int n) {
-  for (int i = 0; i < n; ++i) (*b)[at + static_cast<size_t>(i)] = static_cast<char>((v >> (8 * i)) & 0xff);
-}
-
-// The offset of `name`'s central directory header.
-size_t CentralHeader(const std::string& zip, const std::string& name) {
-  const size_t eocd = zip.rfind(std::string("PK\x05\x06", 4));
-  size_t p = GetLE(zip, eocd + 16, 4);
-  while (zip.compare(p, 4, std::string("PK\x01\x02", 4)) == 0) {
-    const size_t name_len = GetLE(zip, p + 28, 2);
-    if (zip.compare(p + 46, name_len, name) == 0) return p;
-    p += 46 + name_len + GetLE(zip, p + 30, 2) + GetLE(zip, p + 32, 2);
-  }
-  ADD_FAILURE() << "no central directory entry " << name;
-  return 0;
-}
+using testing::CentralHeader;
+using testing::GetLE;
+using testing::PutLE;
 
 // The zip guard's message for `zip`, or "" when it accepts it.
 std::string GuardError(const std::string& zip) {

@@ -34,7 +34,7 @@ TEST(DecodeRtc, CopiesAValidRequest) {
   EXPECT_EQ(out.execution_horizon, 8);
   ASSERT_EQ(out.prefix.size(), 24u * 7u);
   EXPECT_FLOAT_EQ(out.prefix[100], 1.0f);
-  EXPECT_EQ(Error(Rtc(0, 0, 0)), "");    // d = 0: nothing frozen, plain guidance towards nothing.
+  EXPECT_EQ(Error(Rtc(0, 0, 0)), "");     // d = 0: nothing frozen, plain guidance towards nothing.
   EXPECT_EQ(Error(Rtc(32, 16, 16)), "");  // The edge d = s = H - d.
 }
 
