@@ -253,58 +253,58 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   if (!restored.empty()) std::cerr << "from " << path.string() << ": " << restored << "\n";
 }
 
-int Run(const Flags& f) {
-  std::cerr << "CPU threads: " << stwam::Describe(stwam::ConfigureCpuThreads(f.threads)) << "\n";
-  const bool tty = isatty(fileno(stderr));
-  stwam::TrainerOptions options = f.trainer;
-  options.out_dir = f.out;
-  options.device = torch::Device(f.device);
-
+stwam::EpisodeDataset LoadEpisodes(const Flags& f) {
   std::cerr << "loading episodes from " << f.data << " ...\n";
   stwam::EpisodeDatasetOptions data_options;
   data_options.successful_only = !f.all_episodes;
   data_options.max_episodes = f.max_episodes;
-  const auto data = stwam::EpisodeDataset::Load(f.data, data_options);
+  auto data = stwam::EpisodeDataset::Load(f.data, data_options);
   std::cerr << "  " << data.episodes().size() << " episodes, " << data.total_steps() << " steps"
             << (data.skipped() ? " (" + std::to_string(data.skipped()) + " failed episodes skipped)" : "") << "\n";
+  return data;
+}
 
+// The model to train: the --resume or --init directory's, else random weights of --preset drawn with `seed`.
+std::unique_ptr<stwam::StwamModel> LoadModel(const Flags& f, uint64_t seed) {
   std::unique_ptr<stwam::StwamModel> model;
   const std::string source = !f.resume.empty() ? f.resume : f.init;
   if (!source.empty()) {
     model = stwam::StwamModel::Load(source);
   } else {
-    model = stwam::StwamModel::Random(stwam::PresetConfig(f.preset), options.seed);
+    model = stwam::StwamModel::Random(stwam::PresetConfig(f.preset), seed);
   }
   int64_t trainable = 0;
   for (const auto& c : stwam::CountParameters(model->config())) trainable += c.trainable ? c.count : 0;
   std::cerr << "model " << model->config().name << " (" << (source.empty() ? "preset " + f.preset : source)
             << "), trainable parameters: " << trainable << "\n";
+  return model;
+}
 
-  if (!f.resume.empty()) ResumeSettings(f, &options);
-  if (options.train_dino) {
-    int64_t dino = 0;
-    for (const auto& p : model->dino()->parameters()) dino += p.numel();
-    std::cerr << "the DINO encoder is trained too: " << dino << " more parameters\n";
-  }
-  stwam::Trainer trainer(std::move(model), data, options);
-  if (!f.resume.empty()) {
-    trainer.RestoreOptimizer(f.resume);
-    std::cerr << "resuming at step " << trainer.step() << "\n";
-  }
+// Encodes the episodes with the frozen encoders, with a progress line; returns the seconds it took.
+double PrepareTrainer(const Flags& f, bool tty, stwam::Trainer* trainer) {
   const auto prep_start = std::chrono::steady_clock::now();
-  trainer.Prepare(/*keep_stats=*/!f.resume.empty() || f.keep_stats,
-                  [&](const std::string& stage, int64_t done, int64_t total) {
-                    std::fprintf(stderr, "%sencoding episodes with the frozen encoders: %lld/%lld", tty ? "\r" : "",
-                                 static_cast<long long>(done), static_cast<long long>(total));
-                    if (!tty || done == total) std::fprintf(stderr, "\n");
-                  });
+  trainer->Prepare(/*keep_stats=*/!f.resume.empty() || f.keep_stats,
+                   [&](const std::string& stage, int64_t done, int64_t total) {
+                     std::fprintf(stderr, "%sencoding episodes with the frozen encoders: %lld/%lld", tty ? "\r" : "",
+                                  static_cast<long long>(done), static_cast<long long>(total));
+                     if (!tty || done == total) std::fprintf(stderr, "\n");
+                   });
   const double prep_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - prep_start).count();
   std::cerr << "  encoded in " << Duration(prep_s) << "\n";
+  return prep_s;
+}
 
-  const int64_t first = trainer.step();
+struct TrainOutcome {
+  std::vector<stwam::TrainStepLog> logs;
+  double seconds = 0;
+};
+
+// Trains from the trainer's current step (`first`) to options.steps, with a progress line every
+// --log_every steps, then draws loss_curve.png. Every step goes to losses.csv as it happens
+// (appended on resume), so an interrupted run keeps its history.
+TrainOutcome TrainAndLog(const Flags& f, const stwam::TrainerOptions& options, bool tty, int64_t first,
+                         stwam::Trainer* trainer) {
   const auto start = std::chrono::steady_clock::now();
-  // Every step goes to losses.csv as it happens (appended on resume), so an interrupted run keeps its
-  // history; loss_curve.png is drawn from it at the end (or with --plot_only).
   fs::create_directories(f.out);
   const fs::path csv_path = fs::path(f.out) / "losses.csv";
   const bool fresh_csv = !fs::exists(csv_path) || first == 0;
@@ -312,7 +312,8 @@ int Run(const Flags& f) {
   if (fresh_csv) csv << "step,total,video,dino,action,lr,grad_norm,seconds\n";
   double window = 0;
   int window_n = 0;
-  auto logs = trainer.Train([&](const stwam::TrainStepLog& l) {
+  TrainOutcome outcome;
+  outcome.logs = trainer->Train([&](const stwam::TrainStepLog& l) {
     csv << l.step << ',' << l.total << ',' << l.video << ',' << l.dino << ',' << l.action << ',' << l.lr << ','
         << l.grad_norm << ',' << l.seconds << '\n';
     if (l.step % f.log_every == 0) csv.flush();
@@ -335,14 +336,19 @@ int Run(const Flags& f) {
     window_n = 0;
   });
   if (tty) std::fprintf(stderr, "\n");
-  const double train_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  outcome.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
   csv.close();
   WriteCurves(f.out);
+  return outcome;
+}
 
+void PrintSummary(const Flags& f, const stwam::TrainerOptions& options, int64_t first, int64_t last,
+                  const TrainOutcome& trained, double prep_s) {
+  const auto& logs = trained.logs;
   const size_t n = logs.size(), k = std::min<size_t>(50, n);
   std::cerr << "\n== summary ==\n"
-            << "steps           " << first << " -> " << trainer.step() << " (batch " << options.batch_size << ")\n"
-            << "time            " << Duration(train_s) << " training, " << Duration(prep_s) << " encoding\n";
+            << "steps           " << first << " -> " << last << " (batch " << options.batch_size << ")\n"
+            << "time            " << Duration(trained.seconds) << " training, " << Duration(prep_s) << " encoding\n";
   if (options.ema_decay > 0) {
     std::fprintf(stderr, "weights saved   moving average, decay %g (about the last %.0f steps)\n", options.ema_decay,
                  1.0 / (1.0 - options.ema_decay));
@@ -354,6 +360,32 @@ int Run(const Flags& f) {
   std::cerr << "model directory " << f.out << "\n"
             << "loss curve      " << (fs::path(f.out) / "loss_curve.png").string() << "  (every step: losses.csv)\n"
             << "serve it with   stwam-server --model_dir=" << f.out << "\n";
+}
+
+int Run(const Flags& f) {
+  std::cerr << "CPU threads: " << stwam::Describe(stwam::ConfigureCpuThreads(f.threads)) << "\n";
+  const bool tty = isatty(fileno(stderr));
+  stwam::TrainerOptions options = f.trainer;
+  options.out_dir = f.out;
+  options.device = torch::Device(f.device);
+
+  const stwam::EpisodeDataset data = LoadEpisodes(f);  // Outlives the trainer, which refers to it.
+  std::unique_ptr<stwam::StwamModel> model = LoadModel(f, options.seed);
+  if (!f.resume.empty()) ResumeSettings(f, &options);
+  if (options.train_dino) {
+    int64_t dino = 0;
+    for (const auto& p : model->dino()->parameters()) dino += p.numel();
+    std::cerr << "the DINO encoder is trained too: " << dino << " more parameters\n";
+  }
+  stwam::Trainer trainer(std::move(model), data, options);
+  if (!f.resume.empty()) {
+    trainer.RestoreOptimizer(f.resume);
+    std::cerr << "resuming at step " << trainer.step() << "\n";
+  }
+  const double prep_s = PrepareTrainer(f, tty, &trainer);
+  const int64_t first = trainer.step();
+  const TrainOutcome trained = TrainAndLog(f, options, tty, first, &trainer);
+  PrintSummary(f, options, first, trainer.step(), trained, prep_s);
   return 0;
 }
 
