@@ -7,7 +7,9 @@
 #include <atomic>
 #include <chrono>
 #include <cstdio>
+#include <cstdlib>
 #include <map>
+#include <memory>
 #include <mutex>
 #include <nlohmann/json.hpp>
 #include <random>
@@ -220,67 +222,101 @@ void PrintText(const nlohmann::json& j) {
   for (const auto& [k, v] : j["error_kinds"].items()) std::printf("    %dx %s\n", v.get<int>(), k.c_str());
 }
 
+[[noreturn]] void Exit(int status, const std::string& msg) {
+  std::fprintf(stderr, "stwam-loadgen: %s\n", msg.c_str());
+  std::exit(status);
+}
+
+struct LoadOptions {
+  int sessions = 1;
+  std::string encoding;  // As given: raw, jpeg or png.
+  client::EncodeOptions encode;
+};
+
+// --sessions and --encoding, checked; exits with status 2 on a bad value.
+LoadOptions ParseLoadOptions() {
+  LoadOptions l;
+  l.sessions = absl::GetFlag(FLAGS_sessions);
+  l.encoding = absl::GetFlag(FLAGS_encoding);
+  if (l.sessions < 1 || (l.encoding != "raw" && l.encoding != "jpeg" && l.encoding != "png")) {
+    Exit(2, "--sessions must be >= 1 and --encoding raw, jpeg or png");
+  }
+  auto enc = client::ParseEncoding(l.encoding);
+  if (!enc.ok()) Exit(2, std::string(enc.status().message()));
+  l.encode.encoding = *enc;
+  return l;
+}
+
+// Connects with the connection flags, stored into `*options`. Exits with status 2 on a bad flag or an
+// INVALID_ARGUMENT from Connect, 1 on any other failure to connect.
+std::unique_ptr<client::PolicyClient> ConnectToServer(client::ClientOptions* options) {
+  // No Act deadline unless --act_timeout_ms sets one.
+  absl::StatusOr<client::ClientOptions> from_flags =
+      client::ClientOptionsFromFlags({"stwam-loadgen", std::chrono::hours(1)});
+  if (!from_flags.ok()) Exit(2, std::string(from_flags.status().message()));
+  *options = *std::move(from_flags);
+  // A load generator measures the server: one attempt per call, no re-created sessions.
+  options->max_attempts = 1;
+  options->reopen_lost_sessions = false;
+  auto connected = client::PolicyClient::Connect(*options);
+  if (!connected.ok()) {
+    Exit(connected.status().code() == absl::StatusCode::kInvalidArgument ? 2 : 1, connected.status().ToString());
+  }
+  return std::move(*connected);
+}
+
+// When and how fast the sessions run: the control rate, the replan interval (the flags, else the
+// server's PolicyInfo), and the start and end of the measured window after the warm-up.
+struct Schedule {
+  double hz = 0;
+  int replan = 0;
+  Clock::time_point measure_from, end;
+};
+
+Schedule MakeSchedule(const v1::PolicyInfo& info) {
+  Schedule s;
+  s.hz = absl::GetFlag(FLAGS_control_hz) > 0 ? absl::GetFlag(FLAGS_control_hz) : info.control_hz();
+  s.replan = absl::GetFlag(FLAGS_replan_steps) > 0 ? absl::GetFlag(FLAGS_replan_steps) : info.replan_steps();
+  const double duration = absl::GetFlag(FLAGS_duration_s);
+  const auto start = Clock::now();
+  s.measure_from =
+      start + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(absl::GetFlag(FLAGS_warmup_s)));
+  s.end = s.measure_from + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(duration));
+  return s;
+}
+
+// Runs `sessions` sessions, one thread each, to the end of the schedule; returns the seconds measured.
+double RunSessions(client::PolicyClient* pc, const LoadOptions& load, const Schedule& schedule, Shared* shared) {
+  std::vector<std::thread> threads;
+  for (int i = 0; i < load.sessions; ++i) {
+    threads.emplace_back(RunSession, i, pc, std::cref(load.encode), schedule.hz, std::max(1, schedule.replan),
+                         schedule.measure_from, schedule.end, shared);
+  }
+  for (auto& t : threads) t.join();
+  return std::chrono::duration<double>(Clock::now() - schedule.measure_from).count();
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   stwam::ParseFlags(argc, argv, "Load generator for stwam-server. Example: stwam-loadgen --sessions 8 --duration_s 20");
-  const int n = absl::GetFlag(FLAGS_sessions);
-  const std::string encoding = absl::GetFlag(FLAGS_encoding);
-  if (n < 1 || (encoding != "raw" && encoding != "jpeg" && encoding != "png")) {
-    std::fprintf(stderr, "stwam-loadgen: --sessions must be >= 1 and --encoding raw, jpeg or png\n");
-    return 2;
-  }
-  auto enc = client::ParseEncoding(encoding);
-  if (!enc.ok()) {
-    std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(enc.status().message()).c_str());
-    return 2;
-  }
-  client::EncodeOptions encode;
-  encode.encoding = *enc;
-
-  // No Act deadline unless --act_timeout_ms sets one.
-  absl::StatusOr<client::ClientOptions> options =
-      client::ClientOptionsFromFlags({"stwam-loadgen", std::chrono::hours(1)});
-  if (!options.ok()) {
-    std::fprintf(stderr, "stwam-loadgen: %s\n", std::string(options.status().message()).c_str());
-    return 2;
-  }
-  client::ClientOptions& o = *options;
-  // A load generator measures the server: one attempt per call, no re-created sessions.
-  o.max_attempts = 1;
-  o.reopen_lost_sessions = false;
-  auto connected = client::PolicyClient::Connect(o);
-  if (!connected.ok()) {
-    std::fprintf(stderr, "stwam-loadgen: %s\n", connected.status().ToString().c_str());
-    return connected.status().code() == absl::StatusCode::kInvalidArgument ? 2 : 1;
-  }
-  std::unique_ptr<client::PolicyClient> pc = std::move(*connected);
+  const LoadOptions load = ParseLoadOptions();
+  client::ClientOptions o;
+  std::unique_ptr<client::PolicyClient> pc = ConnectToServer(&o);
   const v1::PolicyInfo& info = pc->info();
-  const double hz = absl::GetFlag(FLAGS_control_hz) > 0 ? absl::GetFlag(FLAGS_control_hz) : info.control_hz();
-  const int replan = absl::GetFlag(FLAGS_replan_steps) > 0 ? absl::GetFlag(FLAGS_replan_steps) : info.replan_steps();
-  const double duration = absl::GetFlag(FLAGS_duration_s);
-  const auto start = Clock::now();
-  const auto measure_from =
-      start + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(absl::GetFlag(FLAGS_warmup_s)));
-  const auto end = measure_from + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(duration));
+  const Schedule schedule = MakeSchedule(info);
 
   Shared shared;
-  std::vector<std::thread> threads;
-  for (int i = 0; i < n; ++i) {
-    threads.emplace_back(RunSession, i, pc.get(), std::cref(encode), hz, std::max(1, replan), measure_from, end,
-                         &shared);
-  }
-  for (auto& t : threads) t.join();
-  const double measured_s = std::chrono::duration<double>(Clock::now() - measure_from).count();
+  const double measured_s = RunSessions(pc.get(), load, schedule, &shared);
 
-  nlohmann::json j = MeasuredJson(shared, measured_s, n);
+  nlohmann::json j = MeasuredJson(shared, measured_s, load.sessions);
   j["target"] = o.target;
   j["model"] = info.model_name();
   j["device"] = info.device();
-  j["sessions"] = n;
-  j["control_hz"] = hz;
-  j["replan_steps"] = replan;
-  j["encoding"] = encoding;
+  j["sessions"] = load.sessions;
+  j["control_hz"] = schedule.hz;
+  j["replan_steps"] = schedule.replan;
+  j["encoding"] = load.encoding;
   j["affinity_header"] = o.affinity_header;
   if (absl::GetFlag(FLAGS_json)) {
     std::printf("%s\n", j.dump().c_str());
