@@ -214,297 +214,525 @@ struct ExpertDetour {
   bool Active(int64_t t) const { return t >= start && t < end; }
 };
 
+// The run settings of the command line, checked: a bad value exits with status 2 (Die). The
+// connection, camera, output and executor flags are checked later, in the order main sets them up.
+struct RunOptions {
+  std::string policy;  // server or expert.
+  std::vector<std::string> tasks;
+  sim::ActionMode action_mode = sim::ActionMode::kEefDelta;
+  sim::ShiftOptions shift;
+  sim::GlBackend gl = sim::GlBackend::kOsmesa;
+  int episodes = 0, max_steps = 0;
+  double expert_noise = 0, expert_detour = 0;
+  int64_t detour_first = 0, detour_end = 0;  // --expert_detour_start FIRST:END.
+  std::string record_labels;                 // executed or expert.
+  bool expert_labels = false;                // --record_labels=expert.
+};
+
+// --policy, --task (each a known task), --action_mode, --shift, --shift_strength, --shift_seed and --gl.
+void ParseTaskOptions(RunOptions* o) {
+  o->policy = absl::GetFlag(FLAGS_policy);
+  if (o->policy != "server" && o->policy != "expert") Die("--policy must be server or expert");
+  if (absl::GetFlag(FLAGS_task) == "all") {
+    o->tasks = sim::TaskNames();
+  } else {
+    o->tasks = absl::StrSplit(absl::GetFlag(FLAGS_task), ',', absl::SkipEmpty());
+  }
+  if (o->tasks.empty()) Die("--task is empty");
+  try {
+    for (const auto& t : o->tasks) sim::MakeTask(t);
+    o->action_mode = sim::ParseActionMode(absl::GetFlag(FLAGS_action_mode));
+    o->shift.type = sim::ParseShift(absl::GetFlag(FLAGS_shift));
+    o->gl = sim::ParseGlBackend(absl::GetFlag(FLAGS_gl));
+  } catch (const std::exception& e) {
+    Die(e.what());
+  }
+  o->shift.strength = absl::GetFlag(FLAGS_shift_strength);
+  o->shift.seed = absl::GetFlag(FLAGS_shift_seed);
+}
+
+// --expert_noise, --expert_detour, --expert_detour_start and --record_labels, against the policy and
+// action mode they need.
+void ParseExpertOptions(RunOptions* o) {
+  const bool expert_eef = o->policy == "expert" && o->action_mode == sim::ActionMode::kEefDelta;
+  o->expert_noise = absl::GetFlag(FLAGS_expert_noise);
+  if (!(o->expert_noise >= 0 && o->expert_noise <= sim::kMaxDeltaPos)) {
+    Die("--expert_noise must be in [0, " + std::to_string(sim::kMaxDeltaPos) + "] m");
+  }
+  if (o->expert_noise > 0 && !expert_eef) Die("--expert_noise needs --policy=expert and --action_mode=eef_delta");
+  o->expert_detour = absl::GetFlag(FLAGS_expert_detour);
+  if (!(o->expert_detour >= 0 && o->expert_detour <= 0.2)) Die("--expert_detour must be in [0, 0.2] m");
+  if (o->expert_detour > 0 && !expert_eef) Die("--expert_detour needs --policy=expert and --action_mode=eef_delta");
+  o->record_labels = absl::GetFlag(FLAGS_record_labels);
+  if (o->record_labels != "executed" && o->record_labels != "expert") {
+    Die("--record_labels must be executed or expert, got \"" + o->record_labels + "\"");
+  }
+  o->expert_labels = o->record_labels == "expert";
+  if (o->expert_labels &&
+      (o->policy != "server" || absl::GetFlag(FLAGS_record).empty() || o->action_mode != sim::ActionMode::kEefDelta)) {
+    Die("--record_labels=expert needs --policy=server, --record and --action_mode=eef_delta");
+  }
+  const std::vector<std::string> w = absl::StrSplit(absl::GetFlag(FLAGS_expert_detour_start), ':');
+  if (w.size() != 2 || !absl::SimpleAtoi(w[0], &o->detour_first) || !absl::SimpleAtoi(w[1], &o->detour_end) ||
+      o->detour_first < 0 || o->detour_end <= o->detour_first || o->detour_end > 100000) {
+    Die("--expert_detour_start must be FIRST:END with 0 <= FIRST < END <= 100000, got \"" +
+        absl::GetFlag(FLAGS_expert_detour_start) + "\"");
+  }
+}
+
+RunOptions ParseRunOptions() {
+  RunOptions o;
+  ParseTaskOptions(&o);
+  o.episodes = absl::GetFlag(FLAGS_episodes);
+  o.max_steps = absl::GetFlag(FLAGS_max_steps);
+  if (o.episodes < 1 || o.max_steps < 1) Die("--episodes and --max_steps must be >= 1");
+  ParseExpertOptions(&o);
+  return o;
+}
+
+// With --policy=server: the connected client, the server's PolicyInfo and the image encoding. Empty
+// with --policy=expert.
+struct ServerConnection {
+  std::unique_ptr<client::PolicyClient> pc;
+  std::optional<v1::PolicyInfo> info;
+  client::EncodeOptions enc;
+};
+
+ServerConnection ConnectToServer(const RunOptions& run) {
+  ServerConnection c;
+  if (run.policy != "server") return c;
+  auto options = client::ClientOptionsFromFlags({"stwam-sim", std::chrono::milliseconds(60000)});
+  if (!options.ok()) Die(std::string(options.status().message()));
+  const client::ClientOptions& o = *options;
+  auto connected = client::PolicyClient::Connect(o);
+  if (!connected.ok()) Die(connected.status().ToString());
+  c.pc = std::move(*connected);
+  c.info = c.pc->info();
+  const v1::PolicyInfo& info = *c.info;
+  if (info.state_dim() != sim::kStateDim || info.action_dim() != sim::kActionDim) {
+    Die("the server's model has state_dim " + std::to_string(info.state_dim()) + " and action_dim " +
+        std::to_string(info.action_dim()) + "; the simulator provides 8 and consumes 7");
+  }
+  auto e = client::ParseEncoding(absl::GetFlag(FLAGS_encoding));
+  if (!e.ok()) Die(std::string(e.status().message()));
+  c.enc.encoding = *e;
+  c.enc.jpeg_quality = absl::GetFlag(FLAGS_jpeg_quality);
+  std::printf("server %s: model %s %s, cameras %d, horizon %d, replan %d, %.0f Hz\n", o.target.c_str(),
+              info.model_name().c_str(), info.model_version().c_str(), info.cameras_size(), info.action_horizon(),
+              info.replan_steps(), info.control_hz());
+  return c;
+}
+
+// The cameras and what is made of them: the offscreen buffer size, rendering, the episode recorder
+// (--record) and the video directory (--video, created here).
+struct Outputs {
+  CameraPlan cams;
+  int offw = 64, offh = 64, max_h = 0;
+  bool video = false, render = false;
+  int video_scale = 0;
+  std::unique_ptr<sim::EpisodeWriter> writer;
+};
+
+Outputs OpenOutputs(const RunOptions& run, const std::optional<v1::PolicyInfo>& info) {
+  Outputs out;
+  out.cams = PlanCameras(info, absl::GetFlag(FLAGS_camera_size));
+  for (const auto& l : out.cams.layouts) {
+    out.offw = std::max(out.offw, l.width);
+    out.offh = std::max(out.offh, l.height);
+    out.max_h = std::max(out.max_h, l.height);
+  }
+  const bool record = !absl::GetFlag(FLAGS_record).empty();
+  out.video = !absl::GetFlag(FLAGS_video).empty();
+  out.render = run.policy == "server" || record || out.video;
+  out.video_scale = absl::GetFlag(FLAGS_video_scale);
+  if (out.video_scale <= 0) out.video_scale = std::max(1, (240 + out.max_h - 1) / out.max_h);
+  if (record) {
+    try {
+      out.writer = std::make_unique<sim::EpisodeWriter>(absl::GetFlag(FLAGS_record), out.cams.layouts,
+                                                        sim::ActionModeName(run.action_mode), sim::kStateDim,
+                                                        sim::kActionDim, sim::kControlHz);
+    } catch (const std::exception& e) {
+      Die(e.what());
+    }
+  }
+  if (out.video) std::filesystem::create_directories(absl::GetFlag(FLAGS_video));
+  return out;
+}
+
+// How the policy's chunks are fetched and executed, and the seeds of the episodes and of Act.
+struct ExecutionOptions {
+  client::ExecutorOptions xo;
+  int latency_ms = 0;
+  std::string transport;  // unary or stream.
+  uint64_t seed0 = 0;
+  int64_t act_seed = -1;
+};
+
+ExecutionOptions ParseExecutionOptions() {
+  ExecutionOptions x;
+  const absl::StatusOr<client::ExecutorOptions> executor_options = client::ExecutorOptionsFromFlags(sim::kControlHz);
+  if (!executor_options.ok()) Die(std::string(executor_options.status().message()));
+  x.xo = *executor_options;
+  x.latency_ms = absl::GetFlag(FLAGS_latency_ms);
+  if (x.latency_ms < 0) Die("--latency_ms must be >= 0");
+  x.transport = absl::GetFlag(FLAGS_transport);
+  if (x.transport != "unary" && x.transport != "stream") Die("--transport must be unary or stream");
+  x.seed0 = absl::GetFlag(FLAGS_seed);
+  x.act_seed = absl::GetFlag(FLAGS_act_seed);
+  return x;
+}
+
+// Everything set up before the first episode. The members are destroyed in reverse order: the
+// recorder before the client.
+struct Setup {
+  RunOptions run;
+  ServerConnection server;
+  Outputs out;
+  ExecutionOptions exec;
+};
+
+// One task's simulator, renderer and visual shift, shared by its episodes.
+struct TaskScene {
+  std::string name;
+  std::unique_ptr<sim::SimEnv> env;
+  std::unique_ptr<sim::Renderer> renderer;
+  std::vector<int> cam_ids;  // The simulator's camera of each entry of CameraPlan::layouts.
+  std::unique_ptr<sim::VisualShifter> shifter;
+};
+
+TaskScene MakeTaskScene(const Setup& s, const std::string& task_name) {
+  TaskScene scene;
+  scene.name = task_name;
+  try {
+    scene.env = std::make_unique<sim::SimEnv>(sim::EnvOptions{task_name, s.run.action_mode, s.out.offw, s.out.offh});
+    if (s.out.render) scene.renderer = std::make_unique<sim::Renderer>(scene.env->model(), s.run.gl);
+    for (const auto& n : s.out.cams.sim_names) {
+      scene.cam_ids.push_back(mj_name2id(scene.env->model(), mjOBJ_CAMERA, n.c_str()));
+    }
+  } catch (const std::exception& e) {
+    Die(e.what());
+  }
+  scene.shifter = std::make_unique<sim::VisualShifter>(scene.env->model(),
+                                                       scene.env->task().ObjectGeoms(scene.env->model()), s.run.shift);
+  return scene;
+}
+
+// What moves the arm in one episode: the scripted expert (with its noise and detour), or the server's
+// chunks through a ChunkExecutor; and, with --record_labels=expert, the expert that labels the states
+// the policy reaches (not executed). The members are destroyed in reverse order: the executor first.
+struct EpisodeDriver {
+  std::unique_ptr<sim::Expert> expert;
+  std::unique_ptr<sim::Expert> labeler;
+  std::mt19937_64 noise_rng;  // Per episode: recordings are reproducible.
+  std::normal_distribution<double> noise;
+  ExpertDetour detour;
+  std::unique_ptr<client::SessionStream> stream;
+  std::unique_ptr<client::ChunkSource> source, delayed;
+  std::unique_ptr<client::ChunkExecutor> executor;
+};
+
+// The server side of an episode: the session (created by the first episode, reset by the next ones
+// to the scene's instruction), the transport's chunk source, the --latency_ms delay and the executor.
+void ConnectPolicy(const Setup& s, const TaskScene& scene, std::unique_ptr<client::Session>* session,
+                   EpisodeDriver* d) {
+  if (!*session) {
+    auto created = s.server.pc->CreateSession(scene.env->instruction());
+    if (!created.ok()) Die(created.status().ToString());
+    *session = std::move(*created);
+  } else if (absl::Status st = (*session)->Reset(scene.env->instruction()); !st.ok()) {
+    Die(st.ToString());
+  }
+  if (s.exec.transport == "stream") {
+    auto opened = (*session)->OpenStream();
+    if (!opened.ok()) Die(opened.status().ToString());
+    d->stream = std::move(*opened);
+    d->source = client::MakeStreamSource(d->stream.get());
+  } else {
+    d->source = client::MakeUnarySource(session->get());
+  }
+  if (s.exec.latency_ms > 0) d->delayed = client::MakeDelayedSource(d->source.get(), s.exec.latency_ms);
+  const v1::PolicyInfo& info = *s.server.info;
+  try {
+    d->executor =
+        std::make_unique<client::ChunkExecutor>(d->delayed ? d->delayed.get() : d->source.get(), info.action_dim(),
+                                                info.action_horizon(), info.replan_steps(), s.exec.xo);
+  } catch (const std::exception& e) {
+    Die(e.what());
+  }
+}
+
+// Opens the episode's MP4 into `*vw`; a failure to open is reported and the episode runs without video.
+void OpenVideo(const Setup& s, const std::string& task_name, int global_episode, uint64_t seed, cv::VideoWriter* vw) {
+  char name[96];
+  std::snprintf(name, sizeof(name), "/%s_ep%04d_seed%llu.mp4", task_name.c_str(), global_episode,
+                static_cast<unsigned long long>(seed));
+  int w = 0;
+  for (const auto& l : s.out.cams.layouts) w += l.width;
+  const std::string path = absl::GetFlag(FLAGS_video) + name;
+  vw->open(path, cv::VideoWriter::fourcc('m', 'p', '4', 'v'), sim::kControlHz,
+           cv::Size(w * s.out.video_scale, s.out.max_h * s.out.video_scale));
+  if (!vw->isOpened()) std::fprintf(stderr, "stwam-sim: cannot open video %s (OpenCV without FFmpeg?)\n", path.c_str());
+}
+
+// The action for step `t`: the expert's, or the server's from the executor (dies on a failed step).
+std::vector<float> ChooseAction(const Setup& s, const TaskScene& scene, EpisodeDriver* d, int global_episode, int64_t t,
+                                const std::vector<std::vector<uint8_t>>& images, const std::vector<float>& state) {
+  if (d->expert) {
+    const auto a = d->expert->Act(*scene.env);
+    return s.run.action_mode == sim::ActionMode::kEefDelta ? std::vector<float>(a.begin(), a.end())
+                                                           : ToJointAction(*scene.env, a);
+  }
+  const auto& layouts = s.out.cams.layouts;
+  std::vector<client::RgbView> views;
+  for (size_t i = 0; i < images.size(); ++i) views.push_back({images[i].data(), layouts[i].width, layouts[i].height});
+  std::optional<uint64_t> ns;
+  if (s.exec.act_seed >= 0) ns = static_cast<uint64_t>(s.exec.act_seed) + static_cast<uint64_t>(t);
+  auto obs = client::BuildObservation(*s.server.info, t, views, state, s.server.enc, ns);
+  if (!obs.ok()) Die(obs.status().ToString());
+  auto a = d->executor->Step(*obs);
+  if (!a.ok()) {
+    Die("episode " + std::to_string(global_episode) + " step " + std::to_string(t) + ": " + a.status().ToString());
+  }
+  return std::move(*a);
+}
+
+// Runs `action` in the simulator; an expert's position delta is replaced by the detour's step while
+// the detour is active and gets the expert noise added (the recorded label stays the expert's action).
+void ExecuteAction(const Setup& s, TaskScene& scene, EpisodeDriver* d, int64_t t, const std::vector<float>& action) {
+  const bool detouring = d->expert && d->detour.Active(t);
+  if (d->expert && (s.run.expert_noise > 0 || detouring)) {
+    std::vector<float> executed = action;
+    if (detouring) {
+      for (int i = 0; i < 3; ++i) executed[i] = static_cast<float>(d->detour.step[i]);
+    }
+    if (s.run.expert_noise > 0) {
+      for (int i = 0; i < 3; ++i) executed[i] += static_cast<float>(d->noise(d->noise_rng));
+    }
+    scene.env->Step(executed);
+  } else {
+    scene.env->Step(action);
+  }
+}
+
+// One control step: render the cameras into `images`, choose the action, record the step and the
+// video frame, execute the action. Returns whether the task now succeeds.
+bool RunStep(const Setup& s, TaskScene& scene, EpisodeDriver* d, int global_episode, int64_t t,
+             std::vector<std::vector<uint8_t>>* images, cv::VideoWriter* vw, EpisodeResult* r) {
+  const auto& layouts = s.out.cams.layouts;
+  const auto st = scene.env->State();
+  std::vector<float> state(st.begin(), st.end());
+  if (scene.renderer) {
+    for (size_t i = 0; i < images->size(); ++i) {
+      scene.renderer->Render(scene.env->model(), scene.env->mutable_data(), scene.cam_ids[i], layouts[i].width,
+                             layouts[i].height, &(*images)[i]);
+      scene.shifter->ApplyImageNoise(t, static_cast<int>(i), &(*images)[i]);
+    }
+  }
+  const auto t_policy = Clock::now();
+  const std::vector<float> action = ChooseAction(s, scene, d, global_episode, t, *images, state);
+  r->policy_s += Since(t_policy);
+  if (s.out.writer) {
+    std::vector<const std::vector<uint8_t>*> ptrs;
+    for (const auto& im : *images) ptrs.push_back(&im);
+    if (d->labeler) {
+      const auto label = d->labeler->Act(*scene.env);
+      s.out.writer->AddStep(state, std::vector<float>(label.begin(), label.end()), ptrs);
+    } else {
+      s.out.writer->AddStep(state, action, ptrs);
+    }
+  }
+  if (vw->isOpened()) vw->write(VideoFrame(s.out.cams, *images, s.out.video_scale));
+  ExecuteAction(s, scene, d, t, action);
+  return scene.env->Success();
+}
+
+// Copies the executor's counters into `r`, after waiting for a prefetch still in flight.
+void CollectExecutorStats(client::ChunkExecutor* executor, EpisodeResult* r) {
+  executor->Reset();
+  const auto& st = executor->stats();
+  r->queries = st.queries;
+  r->chunks_executed = st.chunks_executed;
+  r->frames_pushed = st.frames_pushed;
+  r->late_prefetches = st.late_prefetches;
+  r->wait_s = st.wait_s;
+  r->boundary_jerk_sum = st.boundary_jerk_sum;
+  r->within_jerk_sum = st.within_jerk_sum;
+  r->boundary_jerk_steps = st.boundary_jerk_steps;
+  r->within_jerk_steps = st.within_jerk_steps;
+}
+
+// Episode `ep` of the scene's task (seed --seed + ep; `global_episode` counts over all tasks), recorded
+// and filmed as the flags say; prints its result line.
+EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_episode,
+                         std::unique_ptr<client::Session>* session) {
+  EpisodeResult r;
+  r.task = scene.name;
+  r.seed = s.exec.seed0 + static_cast<uint64_t>(ep);
+  const auto t_ep = Clock::now();
+  const double physics0 = scene.env->physics_seconds(), render0 = scene.renderer ? scene.renderer->seconds() : 0;
+  scene.env->Reset(r.seed);
+  scene.shifter->Apply(r.seed, scene.env->mutable_model(), scene.env->mutable_data());
+  EpisodeDriver d;
+  d.labeler = s.run.expert_labels ? scene.env->task().MakeExpert() : nullptr;
+  d.noise_rng.seed(r.seed ^ 0x9e3779b97f4a7c15ULL);
+  d.noise = std::normal_distribution<double>(0.0, s.run.expert_noise > 0 ? s.run.expert_noise : 1.0);
+  d.detour = ExpertDetour::Draw(r.seed, s.run.expert_detour, s.run.detour_first, s.run.detour_end);
+  if (s.run.policy == "expert") {
+    d.expert = scene.env->task().MakeExpert();
+  } else {
+    ConnectPolicy(s, scene, session, &d);
+  }
+  if (s.out.writer) {
+    s.out.writer->BeginEpisode(
+        {scene.name, scene.env->instruction(), r.seed, sim::ShiftName(s.run.shift.type), s.run.record_labels});
+  }
+  cv::VideoWriter vw;
+  if (s.out.video) OpenVideo(s, scene.name, global_episode, r.seed, &vw);
+
+  std::vector<std::vector<uint8_t>> images(s.out.cams.layouts.size());
+  for (int64_t t = 0; t < s.run.max_steps; ++t) {
+    const bool success = RunStep(s, scene, &d, global_episode, t, &images, &vw, &r);
+    r.steps = t + 1;
+    if (success) {
+      r.success = true;
+      break;
+    }
+  }
+  if (d.executor) CollectExecutorStats(d.executor.get(), &r);
+  if (d.stream) {
+    if (absl::Status st = d.stream->Finish(); !st.ok()) Die(st.ToString());
+  }
+  if (s.out.writer) s.out.writer->EndEpisode(r.success);
+  r.wall_s = Since(t_ep);
+  r.physics_s = scene.env->physics_seconds() - physics0;
+  r.render_s = scene.renderer ? scene.renderer->seconds() - render0 : 0;
+  std::printf(
+      "[%s %d/%d] seed=%llu success=%d steps=%lld queries=%lld chunks=%lld frames_pushed=%lld wall=%.2fs "
+      "(physics %.2fs, render %.2fs, policy %.2fs)\n",
+      scene.name.c_str(), ep + 1, s.run.episodes, static_cast<unsigned long long>(r.seed), r.success ? 1 : 0,
+      static_cast<long long>(r.steps), static_cast<long long>(r.queries), static_cast<long long>(r.chunks_executed),
+      static_cast<long long>(r.frames_pushed), r.wall_s, r.physics_s, r.render_s, r.policy_s);
+  std::fflush(stdout);
+  return r;
+}
+
+// Episodes and successes per task and over all.
+struct SuccessTally {
+  std::map<std::string, std::pair<int, int>> per_task;  // Task -> (episodes, successes).
+  int total = 0, ok = 0;
+};
+
+SuccessTally CountSuccesses(const std::vector<EpisodeResult>& results) {
+  SuccessTally t;
+  for (const auto& r : results) {
+    t.per_task[r.task].first++;
+    t.per_task[r.task].second += r.success;
+    t.total++;
+    t.ok += r.success;
+  }
+  return t;
+}
+
+// The success-rate table, the run's shift and policy, and (with a server) the execution totals.
+void PrintSummary(const RunOptions& run, const SuccessTally& tally, const ExecutionTotals& exec) {
+  std::printf("\n%-14s %9s %9s %8s\n", "task", "episodes", "success", "rate");
+  for (const auto& t : run.tasks) {
+    const auto& [n, s] = tally.per_task.at(t);  // Every task ran at least one episode.
+    std::printf("%-14s %9d %9d %7.1f%%\n", t.c_str(), n, s, n ? 100.0 * s / n : 0.0);
+  }
+  std::printf("%-14s %9d %9d %7.1f%%\n", "all", tally.total, tally.ok,
+              tally.total ? 100.0 * tally.ok / tally.total : 0.0);
+  std::printf("shift=%s strength=%.2f policy=%s\n", sim::ShiftName(run.shift.type).c_str(), run.shift.strength,
+              run.policy.c_str());
+  if (exec.jerk_steps > 0) {
+    std::printf("stood still %.2f s; jerk |a[t]-2a[t-1]+a[t-2]| at chunk switches %.5f, within chunks %.5f (%.2fx)\n",
+                exec.wait_s, exec.boundary_jerk, exec.within_jerk,
+                exec.within_jerk > 0 ? exec.boundary_jerk / exec.within_jerk : 0.0);
+  }
+}
+
+nlohmann::json EpisodeJson(const EpisodeResult& r) {
+  return {{"task", r.task},
+          {"seed", r.seed},
+          {"success", r.success},
+          {"steps", r.steps},
+          {"queries", r.queries},
+          {"chunks_executed", r.chunks_executed},
+          {"frames_pushed", r.frames_pushed},
+          {"late_prefetches", r.late_prefetches},
+          {"wait_s", r.wait_s},
+          {"boundary_jerk", r.boundary_jerk_steps ? r.boundary_jerk_sum / r.boundary_jerk_steps : 0.0},
+          {"within_jerk", r.within_jerk_steps ? r.within_jerk_sum / r.within_jerk_steps : 0.0},
+          {"wall_s", r.wall_s},
+          {"physics_s", r.physics_s},
+          {"render_s", r.render_s},
+          {"policy_s", r.policy_s}};
+}
+
+// --summary_json: the run's settings, every episode, the per-task counts and the totals.
+void WriteSummaryJson(const Setup& s, const std::vector<EpisodeResult>& results, const SuccessTally& tally,
+                      const ExecutionTotals& exec, int sessions_reopened) {
+  nlohmann::json j;
+  j["policy"] = s.run.policy;
+  j["shift"] = sim::ShiftName(s.run.shift.type);
+  j["shift_strength"] = s.run.shift.strength;
+  j["shift_seed"] = s.run.shift.seed;
+  j["action_mode"] = sim::ActionModeName(s.run.action_mode);
+  if (const auto& info = s.server.info) {
+    j["server"] = {{"model_name", info->model_name()},
+                   {"action_horizon", info->action_horizon()},
+                   {"replan_steps", s.exec.xo.replan_steps > 0 ? s.exec.xo.replan_steps : info->replan_steps()}};
+  }
+  nlohmann::json eps = nlohmann::json::array();
+  int64_t steps = 0, queries = 0, frames = 0, chunks = 0;
+  for (const auto& r : results) {
+    eps.push_back(EpisodeJson(r));
+    steps += r.steps;
+    queries += r.queries;
+    frames += r.frames_pushed;
+    chunks += r.chunks_executed;
+  }
+  j["episodes"] = eps;
+  nlohmann::json tj = nlohmann::json::object();
+  for (const auto& [t, ns] : tally.per_task) tj[t] = {{"episodes", ns.first}, {"successes", ns.second}};
+  j["tasks"] = tj;
+  j["totals"] = {{"episodes", tally.total},
+                 {"successes", tally.ok},
+                 {"steps", steps},
+                 {"queries", queries},
+                 {"frames_pushed", frames},
+                 {"chunks_executed", chunks},
+                 {"sessions_reopened", sessions_reopened},
+                 {"wait_s", exec.wait_s},
+                 {"boundary_jerk", exec.boundary_jerk},
+                 {"within_jerk", exec.within_jerk}};
+  std::ofstream out(absl::GetFlag(FLAGS_summary_json));
+  out << j.dump(2) << "\n";
+  if (!out) Die("cannot write " + absl::GetFlag(FLAGS_summary_json));
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   stwam::ParseFlags(argc, argv, "MuJoCo simulator client of stwam-server (see client/sim/README.md)");
-
-  const std::string policy = absl::GetFlag(FLAGS_policy);
-  if (policy != "server" && policy != "expert") Die("--policy must be server or expert");
-  std::vector<std::string> tasks;
-  if (absl::GetFlag(FLAGS_task) == "all") {
-    tasks = sim::TaskNames();
-  } else {
-    tasks = absl::StrSplit(absl::GetFlag(FLAGS_task), ',', absl::SkipEmpty());
-  }
-  if (tasks.empty()) Die("--task is empty");
-  sim::ActionMode action_mode;
-  sim::ShiftOptions shift;
-  sim::GlBackend gl;
-  try {
-    for (const auto& t : tasks) sim::MakeTask(t);
-    action_mode = sim::ParseActionMode(absl::GetFlag(FLAGS_action_mode));
-    shift.type = sim::ParseShift(absl::GetFlag(FLAGS_shift));
-    gl = sim::ParseGlBackend(absl::GetFlag(FLAGS_gl));
-  } catch (const std::exception& e) {
-    Die(e.what());
-  }
-  shift.strength = absl::GetFlag(FLAGS_shift_strength);
-  shift.seed = absl::GetFlag(FLAGS_shift_seed);
-  const int episodes = absl::GetFlag(FLAGS_episodes), max_steps = absl::GetFlag(FLAGS_max_steps);
-  if (episodes < 1 || max_steps < 1) Die("--episodes and --max_steps must be >= 1");
-  const double expert_noise = absl::GetFlag(FLAGS_expert_noise);
-  if (!(expert_noise >= 0 && expert_noise <= sim::kMaxDeltaPos)) {
-    Die("--expert_noise must be in [0, " + std::to_string(sim::kMaxDeltaPos) + "] m");
-  }
-  if (expert_noise > 0 && (policy != "expert" || action_mode != sim::ActionMode::kEefDelta)) {
-    Die("--expert_noise needs --policy=expert and --action_mode=eef_delta");
-  }
-  const double expert_detour = absl::GetFlag(FLAGS_expert_detour);
-  if (!(expert_detour >= 0 && expert_detour <= 0.2)) Die("--expert_detour must be in [0, 0.2] m");
-  if (expert_detour > 0 && (policy != "expert" || action_mode != sim::ActionMode::kEefDelta)) {
-    Die("--expert_detour needs --policy=expert and --action_mode=eef_delta");
-  }
-  const std::string record_labels = absl::GetFlag(FLAGS_record_labels);
-  if (record_labels != "executed" && record_labels != "expert") {
-    Die("--record_labels must be executed or expert, got \"" + record_labels + "\"");
-  }
-  const bool expert_labels = record_labels == "expert";
-  if (expert_labels &&
-      (policy != "server" || absl::GetFlag(FLAGS_record).empty() || action_mode != sim::ActionMode::kEefDelta)) {
-    Die("--record_labels=expert needs --policy=server, --record and --action_mode=eef_delta");
-  }
-  int64_t detour_first = 0, detour_end = 0;
-  {
-    const std::vector<std::string> w = absl::StrSplit(absl::GetFlag(FLAGS_expert_detour_start), ':');
-    if (w.size() != 2 || !absl::SimpleAtoi(w[0], &detour_first) || !absl::SimpleAtoi(w[1], &detour_end) ||
-        detour_first < 0 || detour_end <= detour_first || detour_end > 100000) {
-      Die("--expert_detour_start must be FIRST:END with 0 <= FIRST < END <= 100000, got \"" +
-          absl::GetFlag(FLAGS_expert_detour_start) + "\"");
-    }
-  }
-
+  Setup s;
+  s.run = ParseRunOptions();
   if (!absl::GetFlag(FLAGS_dump_xml).empty()) {
-    auto task = sim::MakeTask(tasks[0]);
+    auto task = sim::MakeTask(s.run.tasks[0]);
     std::ofstream(absl::GetFlag(FLAGS_dump_xml)) << sim::BuildSceneXml(task->ObjectsXml(), task->AssetsXml(), 320, 320);
     return 0;
   }
+  s.server = ConnectToServer(s.run);
+  s.out = OpenOutputs(s.run, s.server.info);
+  s.exec = ParseExecutionOptions();
 
-  // Server connection.
-  std::unique_ptr<client::PolicyClient> pc;
-  std::optional<v1::PolicyInfo> info;
-  client::EncodeOptions enc;
-  if (policy == "server") {
-    auto options = client::ClientOptionsFromFlags({"stwam-sim", std::chrono::milliseconds(60000)});
-    if (!options.ok()) Die(std::string(options.status().message()));
-    const client::ClientOptions& o = *options;
-    auto c = client::PolicyClient::Connect(o);
-    if (!c.ok()) Die(c.status().ToString());
-    pc = std::move(*c);
-    info = pc->info();
-    if (info->state_dim() != sim::kStateDim || info->action_dim() != sim::kActionDim) {
-      Die("the server's model has state_dim " + std::to_string(info->state_dim()) + " and action_dim " +
-          std::to_string(info->action_dim()) + "; the simulator provides 8 and consumes 7");
-    }
-    auto e = client::ParseEncoding(absl::GetFlag(FLAGS_encoding));
-    if (!e.ok()) Die(std::string(e.status().message()));
-    enc.encoding = *e;
-    enc.jpeg_quality = absl::GetFlag(FLAGS_jpeg_quality);
-    std::printf("server %s: model %s %s, cameras %d, horizon %d, replan %d, %.0f Hz\n", o.target.c_str(),
-                info->model_name().c_str(), info->model_version().c_str(), info->cameras_size(), info->action_horizon(),
-                info->replan_steps(), info->control_hz());
-  }
-  const CameraPlan cams = PlanCameras(info, absl::GetFlag(FLAGS_camera_size));
-  int offw = 64, offh = 64, max_h = 0;
-  for (const auto& l : cams.layouts) {
-    offw = std::max(offw, l.width);
-    offh = std::max(offh, l.height);
-    max_h = std::max(max_h, l.height);
-  }
-  const bool record = !absl::GetFlag(FLAGS_record).empty(), video = !absl::GetFlag(FLAGS_video).empty();
-  const bool render = policy == "server" || record || video;
-  int video_scale = absl::GetFlag(FLAGS_video_scale);
-  if (video_scale <= 0) video_scale = std::max(1, (240 + max_h - 1) / max_h);
-
-  std::unique_ptr<sim::EpisodeWriter> writer;
-  if (record) {
-    try {
-      writer = std::make_unique<sim::EpisodeWriter>(absl::GetFlag(FLAGS_record), cams.layouts,
-                                                    sim::ActionModeName(action_mode), sim::kStateDim, sim::kActionDim,
-                                                    sim::kControlHz);
-    } catch (const std::exception& e) {
-      Die(e.what());
-    }
-  }
-  if (video) std::filesystem::create_directories(absl::GetFlag(FLAGS_video));
-
-  const absl::StatusOr<client::ExecutorOptions> executor_options = client::ExecutorOptionsFromFlags(sim::kControlHz);
-  if (!executor_options.ok()) Die(std::string(executor_options.status().message()));
-  const client::ExecutorOptions& xo = *executor_options;
-  const int latency_ms = absl::GetFlag(FLAGS_latency_ms);
-  if (latency_ms < 0) Die("--latency_ms must be >= 0");
-  const std::string transport = absl::GetFlag(FLAGS_transport);
-  if (transport != "unary" && transport != "stream") Die("--transport must be unary or stream");
-
-  std::unique_ptr<client::Session> session;
+  std::unique_ptr<client::Session> session;  // Created by the first episode against the server.
   std::vector<EpisodeResult> results;
-  const uint64_t seed0 = absl::GetFlag(FLAGS_seed);
-  const int64_t act_seed = absl::GetFlag(FLAGS_act_seed);
   int global_episode = 0;
-
-  for (const std::string& task_name : tasks) {
-    std::unique_ptr<sim::SimEnv> env;
-    std::unique_ptr<sim::Renderer> renderer;
-    std::vector<int> cam_ids;
-    try {
-      env = std::make_unique<sim::SimEnv>(sim::EnvOptions{task_name, action_mode, offw, offh});
-      if (render) renderer = std::make_unique<sim::Renderer>(env->model(), gl);
-      for (const auto& n : cams.sim_names) cam_ids.push_back(mj_name2id(env->model(), mjOBJ_CAMERA, n.c_str()));
-    } catch (const std::exception& e) {
-      Die(e.what());
-    }
-    sim::VisualShifter shifter(env->model(), env->task().ObjectGeoms(env->model()), shift);
-
-    for (int ep = 0; ep < episodes; ++ep, ++global_episode) {
-      EpisodeResult r;
-      r.task = task_name;
-      r.seed = seed0 + static_cast<uint64_t>(ep);
-      const auto t_ep = Clock::now();
-      const double physics0 = env->physics_seconds(), render0 = renderer ? renderer->seconds() : 0;
-      env->Reset(r.seed);
-      shifter.Apply(r.seed, env->mutable_model(), env->mutable_data());
-      std::unique_ptr<sim::Expert> expert;
-      // With --record_labels=expert: the expert that labels the states the policy reaches (not executed).
-      std::unique_ptr<sim::Expert> labeler = expert_labels ? env->task().MakeExpert() : nullptr;
-      std::mt19937_64 noise_rng(r.seed ^ 0x9e3779b97f4a7c15ULL);  // Per episode: recordings are reproducible.
-      std::normal_distribution<double> noise(0.0, expert_noise > 0 ? expert_noise : 1.0);
-      const ExpertDetour detour = ExpertDetour::Draw(r.seed, expert_detour, detour_first, detour_end);
-      std::unique_ptr<client::SessionStream> stream;
-      std::unique_ptr<client::ChunkSource> source, delayed;
-      std::unique_ptr<client::ChunkExecutor> executor;
-      if (policy == "expert") {
-        expert = env->task().MakeExpert();
-      } else {
-        if (!session) {
-          auto s = pc->CreateSession(env->instruction());
-          if (!s.ok()) Die(s.status().ToString());
-          session = std::move(*s);
-        } else if (absl::Status st = session->Reset(env->instruction()); !st.ok()) {
-          Die(st.ToString());
-        }
-        if (transport == "stream") {
-          auto s = session->OpenStream();
-          if (!s.ok()) Die(s.status().ToString());
-          stream = std::move(*s);
-          source = client::MakeStreamSource(stream.get());
-        } else {
-          source = client::MakeUnarySource(session.get());
-        }
-        if (latency_ms > 0) delayed = client::MakeDelayedSource(source.get(), latency_ms);
-        try {
-          executor = std::make_unique<client::ChunkExecutor>(delayed ? delayed.get() : source.get(), info->action_dim(),
-                                                             info->action_horizon(), info->replan_steps(), xo);
-        } catch (const std::exception& e) {
-          Die(e.what());
-        }
-      }
-      if (writer)
-        writer->BeginEpisode({task_name, env->instruction(), r.seed, sim::ShiftName(shift.type), record_labels});
-      cv::VideoWriter vw;
-      if (video) {
-        char name[96];
-        std::snprintf(name, sizeof(name), "/%s_ep%04d_seed%llu.mp4", task_name.c_str(), global_episode,
-                      static_cast<unsigned long long>(r.seed));
-        int w = 0;
-        for (const auto& l : cams.layouts) w += l.width;
-        const std::string path = absl::GetFlag(FLAGS_video) + name;
-        vw.open(path, cv::VideoWriter::fourcc('m', 'p', '4', 'v'), sim::kControlHz,
-                cv::Size(w * video_scale, max_h * video_scale));
-        if (!vw.isOpened())
-          std::fprintf(stderr, "stwam-sim: cannot open video %s (OpenCV without FFmpeg?)\n", path.c_str());
-      }
-
-      std::vector<std::vector<uint8_t>> images(cams.layouts.size());
-      for (int64_t t = 0; t < max_steps; ++t) {
-        const auto s = env->State();
-        std::vector<float> state(s.begin(), s.end());
-        if (renderer) {
-          for (size_t i = 0; i < images.size(); ++i) {
-            renderer->Render(env->model(), env->mutable_data(), cam_ids[i], cams.layouts[i].width,
-                             cams.layouts[i].height, &images[i]);
-            shifter.ApplyImageNoise(t, static_cast<int>(i), &images[i]);
-          }
-        }
-        std::vector<float> action;
-        const auto t_policy = Clock::now();
-        if (expert) {
-          const auto a = expert->Act(*env);
-          action = action_mode == sim::ActionMode::kEefDelta ? std::vector<float>(a.begin(), a.end())
-                                                             : ToJointAction(*env, a);
-        } else {
-          std::vector<client::RgbView> views;
-          for (size_t i = 0; i < images.size(); ++i) {
-            views.push_back({images[i].data(), cams.layouts[i].width, cams.layouts[i].height});
-          }
-          std::optional<uint64_t> ns;
-          if (act_seed >= 0) ns = static_cast<uint64_t>(act_seed) + static_cast<uint64_t>(t);
-          auto obs = client::BuildObservation(*info, t, views, state, enc, ns);
-          if (!obs.ok()) Die(obs.status().ToString());
-          auto a = executor->Step(*obs);
-          if (!a.ok())
-            Die("episode " + std::to_string(global_episode) + " step " + std::to_string(t) + ": " +
-                a.status().ToString());
-          action = std::move(*a);
-        }
-        r.policy_s += Since(t_policy);
-        if (writer) {
-          std::vector<const std::vector<uint8_t>*> ptrs;
-          for (const auto& im : images) ptrs.push_back(&im);
-          if (labeler) {
-            const auto label = labeler->Act(*env);
-            writer->AddStep(state, std::vector<float>(label.begin(), label.end()), ptrs);
-          } else {
-            writer->AddStep(state, action, ptrs);
-          }
-        }
-        if (vw.isOpened()) vw.write(VideoFrame(cams, images, video_scale));
-        const bool detouring = expert && detour.Active(t);
-        if (expert && (expert_noise > 0 || detouring)) {
-          std::vector<float> executed = action;  // The recorded label stays the expert's action.
-          if (detouring) {
-            for (int i = 0; i < 3; ++i) executed[i] = static_cast<float>(detour.step[i]);
-          }
-          if (expert_noise > 0) {
-            for (int i = 0; i < 3; ++i) executed[i] += static_cast<float>(noise(noise_rng));
-          }
-          env->Step(executed);
-        } else {
-          env->Step(action);
-        }
-        r.steps = t + 1;
-        if (env->Success()) {
-          r.success = true;
-          break;
-        }
-      }
-      if (executor) {
-        executor->Reset();  // Waits for a prefetch still in flight.
-        const auto& st = executor->stats();
-        r.queries = st.queries;
-        r.chunks_executed = st.chunks_executed;
-        r.frames_pushed = st.frames_pushed;
-        r.late_prefetches = st.late_prefetches;
-        r.wait_s = st.wait_s;
-        r.boundary_jerk_sum = st.boundary_jerk_sum;
-        r.within_jerk_sum = st.within_jerk_sum;
-        r.boundary_jerk_steps = st.boundary_jerk_steps;
-        r.within_jerk_steps = st.within_jerk_steps;
-      }
-      if (stream) {
-        if (absl::Status st = stream->Finish(); !st.ok()) Die(st.ToString());
-      }
-      if (writer) writer->EndEpisode(r.success);
-      r.wall_s = Since(t_ep);
-      r.physics_s = env->physics_seconds() - physics0;
-      r.render_s = renderer ? renderer->seconds() - render0 : 0;
-      std::printf(
-          "[%s %d/%d] seed=%llu success=%d steps=%lld queries=%lld chunks=%lld frames_pushed=%lld wall=%.2fs "
-          "(physics %.2fs, render %.2fs, policy %.2fs)\n",
-          task_name.c_str(), ep + 1, episodes, static_cast<unsigned long long>(r.seed), r.success ? 1 : 0,
-          static_cast<long long>(r.steps), static_cast<long long>(r.queries), static_cast<long long>(r.chunks_executed),
-          static_cast<long long>(r.frames_pushed), r.wall_s, r.physics_s, r.render_s, r.policy_s);
-      std::fflush(stdout);
-      results.push_back(r);
+  for (const std::string& task_name : s.run.tasks) {
+    TaskScene scene = MakeTaskScene(s, task_name);
+    for (int ep = 0; ep < s.run.episodes; ++ep, ++global_episode) {
+      results.push_back(RunEpisode(s, scene, ep, global_episode, &session));
     }
   }
   // Sessions the server lost (NOT_FOUND) and the client re-created: behind a proxy, calls that
@@ -512,81 +740,9 @@ int main(int argc, char** argv) {
   const int sessions_reopened = session ? session->reopened() : 0;
   if (session) (void)session->Close();
 
-  // Success-rate table.
-  std::map<std::string, std::pair<int, int>> per_task;
-  int total = 0, ok = 0;
-  for (const auto& r : results) {
-    per_task[r.task].first++;
-    per_task[r.task].second += r.success;
-    total++;
-    ok += r.success;
-  }
-  std::printf("\n%-14s %9s %9s %8s\n", "task", "episodes", "success", "rate");
-  for (const auto& t : tasks) {
-    const auto& [n, s] = per_task[t];
-    std::printf("%-14s %9d %9d %7.1f%%\n", t.c_str(), n, s, n ? 100.0 * s / n : 0.0);
-  }
-  std::printf("%-14s %9d %9d %7.1f%%\n", "all", total, ok, total ? 100.0 * ok / total : 0.0);
-  std::printf("shift=%s strength=%.2f policy=%s\n", sim::ShiftName(shift.type).c_str(), shift.strength, policy.c_str());
+  const SuccessTally tally = CountSuccesses(results);
   const ExecutionTotals exec = SumExecution(results);
-  if (exec.jerk_steps > 0) {
-    std::printf("stood still %.2f s; jerk |a[t]-2a[t-1]+a[t-2]| at chunk switches %.5f, within chunks %.5f (%.2fx)\n",
-                exec.wait_s, exec.boundary_jerk, exec.within_jerk,
-                exec.within_jerk > 0 ? exec.boundary_jerk / exec.within_jerk : 0.0);
-  }
-
-  if (!absl::GetFlag(FLAGS_summary_json).empty()) {
-    nlohmann::json j;
-    j["policy"] = policy;
-    j["shift"] = sim::ShiftName(shift.type);
-    j["shift_strength"] = shift.strength;
-    j["shift_seed"] = shift.seed;
-    j["action_mode"] = sim::ActionModeName(action_mode);
-    if (info) {
-      j["server"] = {{"model_name", info->model_name()},
-                     {"action_horizon", info->action_horizon()},
-                     {"replan_steps", xo.replan_steps > 0 ? xo.replan_steps : info->replan_steps()}};
-    }
-    nlohmann::json eps = nlohmann::json::array();
-    int64_t steps = 0, queries = 0, frames = 0, chunks = 0;
-    for (const auto& r : results) {
-      eps.push_back({{"task", r.task},
-                     {"seed", r.seed},
-                     {"success", r.success},
-                     {"steps", r.steps},
-                     {"queries", r.queries},
-                     {"chunks_executed", r.chunks_executed},
-                     {"frames_pushed", r.frames_pushed},
-                     {"late_prefetches", r.late_prefetches},
-                     {"wait_s", r.wait_s},
-                     {"boundary_jerk", r.boundary_jerk_steps ? r.boundary_jerk_sum / r.boundary_jerk_steps : 0.0},
-                     {"within_jerk", r.within_jerk_steps ? r.within_jerk_sum / r.within_jerk_steps : 0.0},
-                     {"wall_s", r.wall_s},
-                     {"physics_s", r.physics_s},
-                     {"render_s", r.render_s},
-                     {"policy_s", r.policy_s}});
-      steps += r.steps;
-      queries += r.queries;
-      frames += r.frames_pushed;
-      chunks += r.chunks_executed;
-    }
-    j["episodes"] = eps;
-    nlohmann::json tj = nlohmann::json::object();
-    for (const auto& [t, ns] : per_task) tj[t] = {{"episodes", ns.first}, {"successes", ns.second}};
-    j["tasks"] = tj;
-    j["totals"] = {{"episodes", total},
-                   {"successes", ok},
-                   {"steps", steps},
-                   {"queries", queries},
-                   {"frames_pushed", frames},
-                   {"chunks_executed", chunks},
-                   {"sessions_reopened", sessions_reopened},
-                   {"wait_s", exec.wait_s},
-                   {"boundary_jerk", exec.boundary_jerk},
-                   {"within_jerk", exec.within_jerk}};
-    std::ofstream out(absl::GetFlag(FLAGS_summary_json));
-    out << j.dump(2) << "\n";
-    if (!out) Die("cannot write " + absl::GetFlag(FLAGS_summary_json));
-  }
+  PrintSummary(s.run, tally, exec);
+  if (!absl::GetFlag(FLAGS_summary_json).empty()) WriteSummaryJson(s, results, tally, exec, sessions_reopened);
   return 0;
 }
