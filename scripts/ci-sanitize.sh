@@ -90,7 +90,9 @@ run_stage() {
 start=$(date +%s)
 for stage in $STAGES; do
   case $stage in
-    asan) run_stage asan "$ASAN_BUILD_DIR" address,undefined '^(unit|integration)$' '^(deploy|soak)\.' \
+    # Only the server and client test binaries are built here: the deploy checks, the soak and the
+    # tests of stwam-bench (a model tool) run in the main stage.
+    asan) run_stage asan "$ASAN_BUILD_DIR" address,undefined '^(unit|integration)$' '^(deploy|soak)\.|^tools\.stwam_bench' \
             stwam_server_tests stwam_client_tests ;;
     tsan) run_stage tsan "$TSAN_BUILD_DIR" thread '^concurrency$' '' stwam_concurrency_tests ;;
     *) echo "[sanitize] unknown stage '$stage' (asan, tsan)" >&2; exit 2 ;;
