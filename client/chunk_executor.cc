@@ -258,9 +258,14 @@ absl::Status ChunkExecutor::Replan(const v1::Observation& observation, bool* que
   bool covered = false;
   for (const auto& c : chunks_) covered |= c.step + horizon_ > t;
   if (!ready && (options_.wait_for_prefetch || !covered)) {
-    const auto wait_start = Clock::now();
     pending_->wait();
-    stats_.wait_s += std::chrono::duration<double>(Clock::now() - wait_start).count();
+    // The robot stood still for the part of the round trip that the steps executed meanwhile did not
+    // cover at control_hz. A real-time loop measures that as its own wait; a simulation that runs
+    // those steps faster than real time would otherwise count the whole round trip.
+    const double round_trip = std::chrono::duration<double>(Clock::now() - pending_sent_).count();
+    const double covered_s =
+        options_.control_hz > 0 ? static_cast<double>(t - pending_step_) / options_.control_hz : 0.0;
+    stats_.wait_s += std::max(0.0, round_trip - covered_s);
     ready = true;
   }
   if (!ready) return absl::OkStatus();

@@ -95,8 +95,10 @@ struct ExecutorStats {
   int64_t frames_pushed = 0;    // History frames (non-query observations).
   int64_t late_prefetches = 0;  // Prefetched chunks not there at their replan point.
   int64_t frames_dropped = 0;   // Held-back frames dropped by Reset().
-  double wait_s = 0;            // Time Step blocked waiting for a chunk: the robot stood still.
-  int last_lead = 0;            // Lead of the latest prefetched query, in control steps.
+  // Time the robot stood still waiting for a chunk: a blocking query's round trip, and the part of
+  // a late prefetch's round trip not covered by the steps executed meanwhile (at control_hz).
+  double wait_s = 0;
+  int last_lead = 0;  // Lead of the latest prefetched query, in control steps.
   // Jerk: mean over action dimensions of |a[t] - 2 a[t-1] + a[t-2]|, summed over executed steps
   // whose three actions came from more than one chunk (boundary) or from one (within).
   double boundary_jerk_sum = 0, within_jerk_sum = 0;

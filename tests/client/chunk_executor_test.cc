@@ -63,6 +63,12 @@ class FakeSource : public ChunkSource {
     auto f = p.get_future();
     if (manual_) {
       waiting_[o.step()] = std::move(p);
+    } else if (async_latency_ms > 0) {
+      act_calls++;
+      return std::async(std::launch::async, [c = MakeChunk(o.step(), horizon_, dim), ms = async_latency_ms] {
+        std::this_thread::sleep_for(std::chrono::milliseconds(ms));
+        return absl::StatusOr<v1::ActionChunk>(c);
+      });
     } else {
       p.set_value(MakeChunk(o.step() + step_offset, horizon_, dim));
     }
@@ -78,7 +84,8 @@ class FakeSource : public ChunkSource {
   std::vector<int64_t> acts, pushed;
   std::vector<std::optional<v1::RealTimeChunking>> rtcs;  // What each query carried.
   int latency_ms = 0;                                     // Each query blocks this long.
-  std::atomic<int> act_calls{0};                          // Readable from a helper thread.
+  int async_latency_ms = 0;       // Each query's chunk arrives this long after the call returned.
+  std::atomic<int> act_calls{0};  // Readable from a helper thread.
   absl::Status push_error;
   int64_t step_offset = 0;  // Makes the source answer the wrong step.
   int dim = kDim;
@@ -326,6 +333,31 @@ TEST(ChunkExecutor, TrackDelaySetsTheLeadFromObservedRoundTrips) {
   for (int t = 0; t < 13; ++t) MustStep(ex2, t);
   EXPECT_EQ(slow.acts, (std::vector<int64_t>{0, 1}));
   EXPECT_EQ(ex2.stats().last_lead, 11);
+}
+
+// A late prefetch counts as standing still only for the part of its round trip that the steps executed
+// meanwhile (lead 2 at control_hz) did not cover; a blocking query counts whole.
+TEST(ChunkExecutor, StoodStillIsTheRoundTripBeyondTheStepsExecutedMeanwhile) {
+  for (const double hz : {1.0, 1000.0}) {
+    FakeSource src(16);
+    src.async_latency_ms = 100;
+    ExecutorOptions o;
+    o.replan_steps = 8;
+    o.prefetch = true;
+    o.prefetch_lead = 2;
+    o.control_hz = hz;
+    ChunkExecutor ex(&src, kDim, 16, 8, o);
+    MustStep(ex, 0);
+    const double first = ex.stats().wait_s;
+    EXPECT_GE(first, 0.1);
+    for (int t = 1; t < 9; ++t) MustStep(ex, t);
+    ASSERT_EQ(src.acts, (std::vector<int64_t>{0, 6}));
+    if (hz == 1.0) {
+      EXPECT_EQ(ex.stats().wait_s, first);  // 2 steps at 1 Hz cover the 0.1 s round trip.
+    } else {
+      EXPECT_GE(ex.stats().wait_s - first, 0.1 - 0.002);  // 2 ms covered of at least 100.
+    }
+  }
 }
 
 // Within a chunk the fake's actions are linear in the step (second difference 0); the switch from
