@@ -30,8 +30,8 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CameraConfig, name, width, heigh
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(ModelConfig, name, version, preset, image_height, image_width, cameras,
                                                 action_dim, state_dim, action_horizon, normalization, control_hz,
                                                 replan_steps, history_offsets, num_inference_steps, sigma_shift,
-                                                action_noise_scale, num_train_timesteps, rtc, mot, dino, vae, text, cair,
-                                                vlm, checkpoint, dataset_stats)
+                                                action_noise_scale, num_train_timesteps, rtc, mot, dino, vae, text,
+                                                cair, vlm, checkpoint, dataset_stats)
 
 namespace {
 
