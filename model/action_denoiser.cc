@@ -48,15 +48,29 @@ ActionDenoiser::Prepared ActionDenoiser::Prepare(const ActionConditioning& c, bo
   return p;
 }
 
-std::vector<std::vector<LayerModulation>> ActionDenoiser::StepModulations(const torch::Tensor& timesteps,
-                                                                          int64_t batch) {
+namespace {
+
+// `x` with the conditioning's frozen steps replaced by its target (`x` itself without conditioning).
+torch::Tensor Freeze(const torch::Tensor& x, const RtcConditioning* c) {
+  return c ? torch::where(c->frozen.unsqueeze(2), c->target, x) : x;
+}
+
+}  // namespace
+
+std::vector<std::vector<LayerModulation>> ActionDenoiser::StepModulations(const torch::Tensor& timesteps, int64_t batch,
+                                                                          const RtcConditioning* conditioning) {
   auto& action = mot_->action();
   const int64_t steps = timesteps.size(0);
   ExpertState all;
-  action.EmbedTimesteps(timesteps.view({steps, 1}).expand({steps, batch}).reshape({-1}), &all);
+  auto t = timesteps.view({steps, 1}).expand({steps, batch}).reshape({-1});  // [steps * B]
+  if (conditioning) {  // Per token [steps * B, H]: the frozen steps are clean.
+    auto frozen = conditioning->frozen.repeat({steps, 1});
+    t = torch::where(frozen, torch::zeros_like(t).unsqueeze(1), t.unsqueeze(1));
+  }
+  action.EmbedTimesteps(t, &all);
   std::vector<std::vector<LayerModulation>> out(static_cast<size_t>(steps));
   for (size_t layer = 0; layer < static_cast<size_t>(mot_->config().num_layers); ++layer) {
-    const LayerModulation m = action.block(layer).SplitModulation(all.t_mod);  // Each [steps * B, 1, D].
+    const LayerModulation m = action.block(layer).SplitModulation(all.t_mod);  // Each [steps * B, 1 or H, D].
     for (int64_t i = 0; i < steps; ++i) {
       auto rows = [&](const torch::Tensor& t) { return t.narrow(0, i * batch, batch); };
       out[static_cast<size_t>(i)].push_back({rows(m.shift_msa), rows(m.gain_msa), rows(m.gate_msa), rows(m.shift_mlp),
@@ -94,12 +108,13 @@ torch::Tensor ActionDenoiser::Velocity(const Prepared& p, const torch::Tensor& l
 }
 
 torch::Tensor ActionDenoiser::Denoise(const Prepared& p, const torch::Tensor& noise, const torch::Tensor& timesteps,
-                                      const torch::Tensor& deltas, DenoiseTrace* trace) {
-  auto x = noise;
-  auto step_mods = StepModulations(timesteps, noise.size(0));
+                                      const torch::Tensor& deltas, DenoiseTrace* trace,
+                                      const RtcConditioning* conditioning) {
+  auto x = Freeze(noise, conditioning);
+  auto step_mods = StepModulations(timesteps, noise.size(0), conditioning);
   for (int64_t i = 0; i < timesteps.size(0); ++i) {
     auto v = VelocityWith(p, x, std::move(step_mods[static_cast<size_t>(i)]));
-    auto next = x + v * deltas[i];
+    auto next = Freeze(x + v * deltas[i], conditioning);
     if (trace) {
       trace->latents_in.push_back(x);
       trace->velocity.push_back(v);
@@ -112,9 +127,9 @@ torch::Tensor ActionDenoiser::Denoise(const Prepared& p, const torch::Tensor& no
 
 torch::Tensor ActionDenoiser::DenoiseGuided(const Prepared& p, const torch::Tensor& noise,
                                             const torch::Tensor& timesteps, const torch::Tensor& deltas,
-                                            const RtcGuidance& g) {
-  auto x = noise;
-  auto step_mods = StepModulations(timesteps, noise.size(0));
+                                            const RtcGuidance& g, const RtcConditioning* conditioning) {
+  auto x = Freeze(noise, conditioning);
+  auto step_mods = StepModulations(timesteps, noise.size(0), conditioning);
   for (int64_t i = 0; i < timesteps.size(0); ++i) {
     const double sigma = g.sigmas.at(static_cast<size_t>(i));
     torch::Tensor v, correction;
@@ -129,7 +144,7 @@ torch::Tensor ActionDenoiser::DenoiseGuided(const Prepared& p, const torch::Tens
     // In this convention the flow runs towards sigma = 0 with negative deltas, so the correction that
     // moves the estimate towards the target enters the velocity with a minus sign.
     v = v.detach() - correction * RtcGuidanceWeight(sigma, g.beta);
-    x = x + v * deltas[i];
+    x = Freeze(x + v * deltas[i], conditioning);
   }
   return x;
 }

@@ -30,6 +30,13 @@ struct RtcGuidance {
   double beta = 5.0;           // Clip of the guidance weight (RtcGuidanceWeight).
 };
 
+// Training-time RTC for a batch (ModelConfig::rtc.training_max_delay): the frozen steps enter every flow
+// step clean, at flow time 0, with the target's values, as the model saw them in training. No backward pass.
+struct RtcConditioning {
+  torch::Tensor target;  // [B, H, A] normalised prefix actions, model device/dtype (only frozen steps are read).
+  torch::Tensor frozen;  // bool [B, H] on the model device: true for the prefix steps; a false row samples plainly.
+};
+
 // Per-step tensors, recorded only when asked for (parity tests, debugging).
 struct DenoiseTrace {
   std::vector<torch::Tensor> latents_in, velocity, latents_out;
@@ -56,21 +63,27 @@ class ActionDenoiser {
   torch::Tensor Velocity(const Prepared& prepared, const torch::Tensor& latents, const torch::Tensor& t);
 
   // Integrates from `noise` [B, H, A] over `timesteps`/`deltas` ([N] tensors on the model device,
-  // model dtype): x <- x + v(x, t_i) * delta_i. No host synchronisation inside the loop.
+  // model dtype): x <- x + v(x, t_i) * delta_i. No host synchronisation inside the loop. With
+  // `conditioning` (may be null) its frozen steps are held at the target throughout (training-time RTC).
   torch::Tensor Denoise(const Prepared& prepared, const torch::Tensor& noise, const torch::Tensor& timesteps,
-                        const torch::Tensor& deltas, DenoiseTrace* trace = nullptr);
+                        const torch::Tensor& deltas, DenoiseTrace* trace = nullptr,
+                        const RtcConditioning* conditioning = nullptr);
 
   // Denoise with guided RTC (Black et al. 2025, Algorithm 1): each step's velocity is corrected by the
   // vector-Jacobian product, through the action expert only (the prefix K/V are constants), of the
   // weighted error between the target and the one-step clean estimate x - sigma v. Queries whose weight
   // row is zero get exactly the plain sampler's result. Needs autograd (it enables grad mode itself).
+  // `conditioning` (may be null) serves the rows that use training-time RTC; their guidance rows must be zero.
   torch::Tensor DenoiseGuided(const Prepared& prepared, const torch::Tensor& noise, const torch::Tensor& timesteps,
-                              const torch::Tensor& deltas, const RtcGuidance& guidance);
+                              const torch::Tensor& deltas, const RtcGuidance& guidance,
+                              const RtcConditioning* conditioning = nullptr);
 
  private:
   // The action expert's per-layer modulation for each of the `timesteps` ([N]) at batch `batch`,
-  // from one batched timestep embedding: [step][layer].
-  std::vector<std::vector<LayerModulation>> StepModulations(const torch::Tensor& timesteps, int64_t batch);
+  // from one batched timestep embedding: [step][layer]. With `conditioning` the frozen steps get flow
+  // time 0 (per-token modulation).
+  std::vector<std::vector<LayerModulation>> StepModulations(const torch::Tensor& timesteps, int64_t batch,
+                                                            const RtcConditioning* conditioning = nullptr);
   torch::Tensor VelocityWith(const Prepared& prepared, const torch::Tensor& latents,
                              std::vector<LayerModulation> layer_mods);
 

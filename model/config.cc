@@ -25,7 +25,7 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VlmConfig, vocab_size, hidden_di
                                                 temporal_patch_size, spatial_merge_size, num_position_embeddings,
                                                 deepstack_layers, min_pixels, max_pixels, hidden_state, weights,
                                                 tokenizer, hf_dir)
-NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(RtcConfig, beta)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(RtcConfig, beta, training_max_delay)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(CameraConfig, name, width, height, x, y, rotate_180)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(ModelConfig, name, version, preset, image_height, image_width, cameras,
                                                 action_dim, state_dim, action_horizon, normalization, control_hz,
@@ -289,6 +289,8 @@ void ModelConfig::Validate() const {
   Require(num_inference_steps > 0 && sigma_shift > 0, "num_inference_steps and sigma_shift must be > 0");
   Require(action_noise_scale >= 0 && action_noise_scale <= 2, "action_noise_scale must be in [0, 2]");
   Require(rtc.beta >= 0 && rtc.beta <= 100, "rtc.beta must be in [0, 100]");
+  Require(rtc.training_max_delay >= 0 && 2 * rtc.training_max_delay <= action_horizon,
+          "rtc.training_max_delay must be in [0, action_horizon / 2]");
   Require(control_hz > 0 && replan_steps > 0 && replan_steps <= action_horizon,
           "control_hz > 0 and 0 < replan_steps <= action_horizon");
   for (const auto& cam : cameras) {

@@ -144,6 +144,11 @@ struct RtcConfig {
   // Guided RTC: the guidance weight min(beta, ((1-sigma)^2 + sigma^2) / ((1-sigma) sigma)) is clipped
   // at beta (the paper's 5). 0 turns guidance off: the plain sampler, the frozen prefix still returned.
   double beta = 5.0;
+  // Training-time RTC (Black et al. 2025, arXiv 2512.05964): 0 = not trained for it; D > 0 = trained
+  // with a random delay 0..D per sample, the first d actions given clean (flow time 0) and left out of
+  // the loss (stwam-train --rtc_max_delay). Such a model takes a prefix with delay <= D by conditioning
+  // alone, without the backward pass of guided RTC; larger delays fall back to guidance.
+  int training_max_delay = 0;
 };
 
 struct ModelConfig {

@@ -120,10 +120,13 @@ class StwamPolicy final : public Policy {
     SyncDevice(device);
     auto t6 = Clock::now();
     auto noise = torch::cat(noises).to(model);
+    const auto conditioning = Conditioning(batch, model);
+    const RtcConditioning* conditioned = conditioning.frozen.defined() ? &conditioning : nullptr;
     auto actions =
-        std::any_of(batch.begin(), batch.end(), [](const PolicyQuery& q) { return q.rtc.has_value(); })
-            ? denoiser_->DenoiseGuided(prepared, noise, schedule_.timesteps, schedule_.deltas, Guidance(batch, model))
-            : denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas);
+        std::any_of(batch.begin(), batch.end(), [&](const PolicyQuery& q) { return q.rtc && !Conditioned(*q.rtc); })
+            ? denoiser_->DenoiseGuided(prepared, noise, schedule_.timesteps, schedule_.deltas, Guidance(batch, model),
+                                       conditioned)
+            : denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas, nullptr, conditioned);
     out.actions = model_->normalizer().UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
     for (size_t i = 0; i < batch.size(); ++i) {
       if (const auto& rtc = batch[i].rtc) {
@@ -199,8 +202,42 @@ class StwamPolicy final : public Policy {
     }
   }
 
+  // Whether a request is served by training-time RTC (conditioning) rather than guidance: the model
+  // was trained for it, up to this delay.
+  bool Conditioned(const RtcRequest& rtc) const {
+    return config_.rtc.training_max_delay > 0 && rtc.delay <= config_.rtc.training_max_delay;
+  }
+
+  // The query's prefix, normalised, in a zero [H, A] float32 CPU tensor.
+  torch::Tensor NormalizedPrefix(const RtcRequest& rtc) const {
+    auto out = torch::zeros({config_.action_horizon, config_.action_dim}, torch::kFloat32);
+    auto normalized = model_->normalizer().NormalizeAction(rtc.prefix.to(options_.device, torch::kFloat32));
+    out.narrow(0, 0, rtc.prefix.size(0)).copy_(normalized.to(torch::kCPU));
+    return out;
+  }
+
+  // The training-time-RTC rows of a batch; undefined tensors when no query is Conditioned.
+  RtcConditioning Conditioning(const std::vector<PolicyQuery>& batch, const torch::TensorOptions& model) const {
+    const int64_t b = static_cast<int64_t>(batch.size()), h = config_.action_horizon;
+    RtcConditioning c;
+    if (std::none_of(batch.begin(), batch.end(), [&](const PolicyQuery& q) { return q.rtc && Conditioned(*q.rtc); })) {
+      return c;
+    }
+    auto target = torch::zeros({b, h, config_.action_dim}, torch::kFloat32);
+    auto frozen = torch::zeros({b, h}, torch::kBool);
+    for (int64_t i = 0; i < b; ++i) {
+      const auto& rtc = batch[static_cast<size_t>(i)].rtc;
+      if (!rtc || !Conditioned(*rtc)) continue;
+      target[i].copy_(NormalizedPrefix(*rtc));
+      frozen[i].narrow(0, 0, rtc->delay).fill_(true);
+    }
+    c.target = target.to(model);
+    c.frozen = frozen.to(options_.device);
+    return c;
+  }
+
   // The guided-RTC targets and soft masks of a batch, in the model's normalised action space; a query
-  // without rtc gets a zero mask row.
+  // without rtc, or Conditioned, gets a zero mask row.
   RtcGuidance Guidance(const std::vector<PolicyQuery>& batch, const torch::TensorOptions& model) const {
     const int64_t b = static_cast<int64_t>(batch.size()), h = config_.action_horizon;
     RtcGuidance g;
@@ -208,11 +245,9 @@ class StwamPolicy final : public Policy {
     auto weights = torch::zeros({b, h, 1}, torch::kFloat32);
     for (int64_t i = 0; i < b; ++i) {
       const auto& rtc = batch[static_cast<size_t>(i)].rtc;
-      if (!rtc) continue;
-      const int64_t n = rtc->prefix.size(0);
-      auto normalized = model_->normalizer().NormalizeAction(rtc->prefix.to(options_.device, torch::kFloat32));
-      target[i].narrow(0, 0, n).copy_(normalized.to(torch::kCPU));
-      weights[i].select(1, 0).copy_(RtcPrefixWeights(h, rtc->delay, rtc->execution_horizon, n));
+      if (!rtc || Conditioned(*rtc)) continue;
+      target[i].copy_(NormalizedPrefix(*rtc));
+      weights[i].select(1, 0).copy_(RtcPrefixWeights(h, rtc->delay, rtc->execution_horizon, rtc->prefix.size(0)));
     }
     g.target = target.to(model);
     g.weights = weights.to(model);

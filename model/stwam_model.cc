@@ -233,4 +233,11 @@ void StwamModel::SetNormalizer(ActionStateNormalizer n, const torch::Device& dev
   normalizer_ = std::make_unique<ActionStateNormalizer>(n.To(device));
 }
 
+void StwamModel::SetRtcTrainingMaxDelay(int max_delay) {
+  ModelConfig updated = config_;
+  updated.rtc.training_max_delay = max_delay;
+  updated.Validate();
+  config_ = updated;
+}
+
 }  // namespace stwam

@@ -58,6 +58,9 @@ class StwamModel {
   void SetNormalizer(ActionStateNormalizer normalizer, const torch::Device& device = torch::kCPU);
 
   const ModelConfig& config() const { return config_; }
+  // Records in config().rtc.training_max_delay how the weights were trained (training-time RTC up to
+  // that delay; 0 = not). Throws std::invalid_argument outside [0, action_horizon / 2].
+  void SetRtcTrainingMaxDelay(int max_delay);
 
   // The modules. Each accessor returns a LibTorch holder, a shared handle to the model's own module (not a
   // copy): calls through it see and change the model's weights. Thread safety as for the model.

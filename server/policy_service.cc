@@ -57,6 +57,7 @@ void FillPolicyInfo(const ModelConfig& c, v1::PolicyInfo* resp) {
   resp->set_control_hz(c.control_hz);
   resp->set_replan_steps(c.replan_steps);
   resp->set_rtc_beta(c.rtc.beta);
+  resp->set_rtc_training_max_delay(c.rtc.training_max_delay);
   for (int o : c.history_offsets) resp->add_history_offsets(o);
   for (auto e : {v1::RAW_RGB8, v1::JPEG, v1::PNG}) resp->add_encodings(e);
   resp->set_composite_width(c.image_width);

@@ -44,8 +44,9 @@ ABSL_FLAG(bool, print_config, false,
           "write the resolved config.json to stdout and exit (what another implementation needs to build the same "
           "model; scripts/bench-official.py --config)");
 ABSL_FLAG(bool, rtc, false,
-          "also time every chunk with real-time chunking (guided, a prefix of the whole horizon, delay --rtc_delay, "
-          "execution horizon replan_steps), alternating with plain sampling; reports both and their ratio");
+          "also time every chunk with real-time chunking (a prefix of the whole horizon, delay --rtc_delay, execution "
+          "horizon replan_steps; training-time for a model trained for that delay, else guided), alternating with "
+          "plain sampling; reports both and their ratio");
 ABSL_FLAG(int, rtc_delay, 4, "with --rtc: the delay d in control steps (>= 0)");
 ABSL_FLAG(bool, cair, false, "turn CAIR (and its Qwen3-VL) on for a preset or --config that has it off (tiny, demo)");
 
@@ -256,8 +257,10 @@ nlohmann::json BenchBatch(stwam::Policy& policy, const stwam::ModelConfig& confi
     const double plain_denoise = Summarize(stages["denoise"]).median;
     const double rtc_total = Summarize(rtc_stages["total"]).median,
                  rtc_denoise = Summarize(rtc_stages["denoise"]).median;
+    const int trained = policy.config().rtc.training_max_delay;
     report["rtc"] = {{"delay", q.delay},
                      {"execution_horizon", q.execution_horizon},
+                     {"method", trained > 0 && q.delay <= trained ? "training-time" : "guided"},
                      {"stages_ms", StageSummaries(rtc_stages)},
                      {"total_ratio", total_median > 0 ? rtc_total / total_median : 0.0},
                      {"denoise_ratio", plain_denoise > 0 ? rtc_denoise / plain_denoise : 0.0}};
@@ -282,11 +285,11 @@ void PrintReport(const nlohmann::json& report, const stwam::ModelConfig& config,
   if (report.contains("rtc")) {
     const auto& r = report["rtc"];
     std::printf(
-        "  guided RTC (d=%d, s=%d), alternating with plain sampling: total %.2f ms median (%.2fx plain), "
+        "  %s RTC (d=%d, s=%d), alternating with plain sampling: total %.2f ms median (%.2fx plain), "
         "denoise %.2f ms (%.2fx)\n",
-        r["delay"].get<int>(), r["execution_horizon"].get<int>(), r["stages_ms"]["total"]["median"].get<double>(),
-        r["total_ratio"].get<double>(), r["stages_ms"]["denoise"]["median"].get<double>(),
-        r["denoise_ratio"].get<double>());
+        r["method"].get<std::string>().c_str(), r["delay"].get<int>(), r["execution_horizon"].get<int>(),
+        r["stages_ms"]["total"]["median"].get<double>(), r["total_ratio"].get<double>(),
+        r["stages_ms"]["denoise"]["median"].get<double>(), r["denoise_ratio"].get<double>());
   }
 }
 

@@ -69,6 +69,9 @@ ABSL_FLAG(bool, train_dino, stwam::TrainerOptions().train_dino,
 ABSL_FLAG(double, ema_decay, stwam::TrainerOptions().ema_decay,
           "keep an exponential moving average of the weights with this decay (e.g. 0.998, below 1) and save the "
           "average as the model; 0 saves the last step's weights");
+ABSL_FLAG(int64_t, rtc_max_delay, 0,
+          "training-time real-time chunking: each sample's first d ~ U{0..N} actions are given clean and left out "
+          "of the loss; the model then takes RTC prefixes with delay <= N without a backward pass (0 = off)");
 ABSL_FLAG(bool, plot_only, false, "only redraw --out's loss_curve.png from its losses.csv");
 
 namespace {
@@ -105,6 +108,7 @@ stwam::TrainerOptions TrainerOptionsFromFlags() {
   t.video_stride = stwam::GetFlagAtLeast<int64_t>(FLAGS_video_stride, 1);
   t.train_dino = absl::GetFlag(FLAGS_train_dino);
   t.ema_decay = stwam::GetFlagAtLeast(FLAGS_ema_decay, 0.0);
+  t.rtc_max_delay = stwam::GetFlagAtLeast<int64_t>(FLAGS_rtc_max_delay, 0);
   if (t.ema_decay >= 1) {
     stwam::FlagError("--ema_decay must be below 1 (0 = off), got '" + absl::StrCat(t.ema_decay) + "'");
   }
@@ -250,6 +254,7 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   take("seed", &o->seed);
   take("train_dino", &o->train_dino);
   take("ema_decay", &o->ema_decay);
+  take("rtc_max_delay", &o->rtc_max_delay);
   if (!restored.empty()) std::cerr << "from " << path.string() << ": " << restored << "\n";
 }
 
@@ -352,6 +357,10 @@ void PrintSummary(const Flags& f, const stwam::TrainerOptions& options, int64_t 
   if (options.ema_decay > 0) {
     std::fprintf(stderr, "weights saved   moving average, decay %g (about the last %.0f steps)\n", options.ema_decay,
                  1.0 / (1.0 - options.ema_decay));
+  }
+  if (options.rtc_max_delay > 0) {
+    std::fprintf(stderr, "rtc             training-time, delays 0..%lld (config.json rtc.training_max_delay)\n",
+                 static_cast<long long>(options.rtc_max_delay));
   }
   if (n > 0) {
     std::fprintf(stderr, "loss            %.4f (mean of first %zu steps) -> %.4f (mean of last %zu)\n",

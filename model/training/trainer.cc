@@ -61,8 +61,10 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
       parameters_.push_back(p);
     }
   }
-  loss_ = std::make_unique<JointFlowLoss>(
-      model_->mot(), FlowMatchScheduler(config.num_train_timesteps, config.sigma_shift), options_.loss_weights);
+  model_->SetRtcTrainingMaxDelay(static_cast<int>(options_.rtc_max_delay));
+  loss_ =
+      std::make_unique<JointFlowLoss>(model_->mot(), FlowMatchScheduler(config.num_train_timesteps, config.sigma_shift),
+                                      options_.loss_weights, /*temporal_factor=*/4, options_.rtc_max_delay);
   optimizer_ = std::make_unique<torch::optim::AdamW>(
       parameters_, torch::optim::AdamWOptions(options_.lr).weight_decay(options_.weight_decay));
   if (options_.ema_decay < 0 || options_.ema_decay >= 1) {
@@ -279,6 +281,7 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
                                   {"checkpoint_every", options_.checkpoint_every},
                                   {"train_dino", options_.train_dino},
                                   {"ema_decay", options_.ema_decay},
+                                  {"rtc_max_delay", options_.rtc_max_delay},
                                   {"ema_updates", ema_ ? ema_->updates() : 0},
                                   {"seed", options_.seed}};
   std::ofstream(staging / "trainer_state.json") << state.dump(2) << "\n";

@@ -40,6 +40,9 @@ struct TrainerOptions {
   // directory holds the average (what gets served) and training_weights.pt the optimiser's own
   // weights, from which --resume continues.
   double ema_decay = 0.0;
+  // Training-time RTC: each sample's first d ~ U{0..rtc_max_delay} actions are given clean and left out
+  // of the loss, and the saved config records rtc.training_max_delay = rtc_max_delay (0 = off).
+  int64_t rtc_max_delay = 0;
   std::string out_dir;  // Model directory written by SaveCheckpoint.
   torch::Device device = torch::kCPU;
 };

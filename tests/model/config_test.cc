@@ -32,6 +32,9 @@ TEST(ModelConfig, RejectsUnknownFieldsAndBadValues) {
   EXPECT_THROW(ConfigFromJson(R"({"action_noise_scale": -0.1})"), std::invalid_argument);
   EXPECT_THROW(ConfigFromJson(R"({"action_noise_scale": 2.5})"), std::invalid_argument);
   EXPECT_EQ(ConfigFromJson(R"({"action_noise_scale": 0.5})").action_noise_scale, 0.5);
+  EXPECT_THROW(ConfigFromJson(R"({"rtc": {"training_max_delay": 17}})"), std::invalid_argument);
+  EXPECT_THROW(ConfigFromJson(R"({"rtc": {"training_max_delay": -1}})"), std::invalid_argument);
+  EXPECT_EQ(ConfigFromJson(R"({"rtc": {"training_max_delay": 16}})").rtc.training_max_delay, 16);
   EXPECT_THROW(ConfigFromJson("not json"), std::invalid_argument);
   EXPECT_THROW(PresetConfig("huge"), std::invalid_argument);
 }
@@ -41,7 +44,8 @@ TEST(ModelConfig, MissingFieldsKeepDefaults) {
   EXPECT_EQ(c.name, "x");
   EXPECT_EQ(c.action_horizon, 32);
   EXPECT_EQ(c.mot.num_layers, 30);
-  EXPECT_EQ(c.action_noise_scale, 1.0);  // The official sampler.
+  EXPECT_EQ(c.action_noise_scale, 1.0);    // The official sampler.
+  EXPECT_EQ(c.rtc.training_max_delay, 0);  // Models trained before training-time RTC existed.
 }
 
 }  // namespace

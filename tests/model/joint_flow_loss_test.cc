@@ -2,6 +2,8 @@
 
 #include <gtest/gtest.h>
 
+#include <set>
+
 #include "fixture_config.h"
 #include "model/config.h"
 #include "model/io/safetensors.h"
@@ -177,6 +179,80 @@ TEST(JointFlowLoss, PaddedFramesAndStepsDoNotCount) {
   EXPECT_EQ(c.video.item<double>(), 0.0);
   EXPECT_EQ(c.dino.item<double>(), 0.0);
   EXPECT_EQ(c.action.item<double>(), 0.0);
+}
+
+// Training-time RTC: a sample with delay d sees its first d actions clean (flow time 0) and is scored
+// only on steps d..H-1.
+FlowDraws FixedDraws(const TrainingBatch& batch, std::vector<float> t_action) {
+  FlowDraws draws;
+  const int64_t b = batch.actions.size(0);
+  draws.timestep_video = torch::full({b}, 500.0f);
+  draws.timestep_action = torch::tensor(t_action);
+  draws.noise_vae = torch::randn_like(batch.vae_latents);
+  draws.noise_dino = torch::randn_like(batch.dino_latents);
+  draws.noise_action = torch::randn_like(batch.actions);
+  return draws;
+}
+
+TEST(JointFlowLossRtc, ThePrefixIsLeftOutOfTheLoss) {
+  torch::NoGradGuard no_grad;
+  torch::manual_seed(4);
+  auto mot = TinyMoT();
+  JointFlowLoss loss_fn(mot, FlowMatchScheduler(1000, 5.0), {}, 4, /*rtc_max_delay=*/6);
+  auto batch = RandomBatch(2, 3);
+  auto draws = FixedDraws(batch, {400.0f, 700.0f});
+  draws.action_delay = torch::tensor({5, 0}, torch::kLong);
+  auto loss = loss_fn.Compute(batch, draws);
+  EXPECT_TRUE(torch::equal(loss.action_delay, draws.action_delay));
+  // The action term is the w(t)-weighted mean over the scored steps: 5..H-1 for sample 0, all for sample 1.
+  auto per_step = (loss.pred_action - (draws.noise_action - batch.actions)).pow(2).mean(2);  // [B, H]
+  auto expected =
+      (per_step[0].slice(0, 5).mean() * loss.weight_action[0] + per_step[1].mean() * loss.weight_action[1]) / 2;
+  EXPECT_NEAR(loss.action.item<double>(), expected.item<double>(), 1e-6);
+  auto unmasked = (per_step.mean(1) * loss.weight_action).mean();
+  EXPECT_GT(std::abs(loss.action.item<double>() - unmasked.item<double>()), 1e-4);
+  // The prefix steps' noise reaches neither the input (the prefix enters clean) nor the loss.
+  auto other = draws;
+  other.noise_action = draws.noise_action.clone();
+  other.noise_action[0].slice(0, 0, 5).normal_();
+  EXPECT_EQ(loss_fn.Compute(batch, other).action.item<double>(), loss.action.item<double>());
+  // Without the prefix (delay 0), that noise matters.
+  other.action_delay = torch::zeros({2}, torch::kLong);
+  draws.action_delay = other.action_delay;
+  EXPECT_NE(loss_fn.Compute(batch, other).action.item<double>(), loss_fn.Compute(batch, draws).action.item<double>());
+}
+
+TEST(JointFlowLossRtc, ZeroDelayIsThePlainLoss) {
+  torch::NoGradGuard no_grad;
+  torch::manual_seed(5);
+  auto mot = TinyMoT();
+  JointFlowLoss plain(mot, FlowMatchScheduler(1000, 5.0));
+  JointFlowLoss rtc(mot, FlowMatchScheduler(1000, 5.0), {}, 4, /*rtc_max_delay=*/8);
+  auto batch = RandomBatch(2, 3);
+  auto draws = FixedDraws(batch, {300.0f, 900.0f});
+  auto expected = plain.Compute(batch, draws);
+  draws.action_delay = torch::zeros({2}, torch::kLong);
+  auto got = rtc.Compute(batch, draws);
+  EXPECT_NEAR(got.total.item<double>(), expected.total.item<double>(), 1e-6);
+  EXPECT_TRUE(testing::AllClose(got.pred_action, expected.pred_action, 1e-5, 1e-6));
+}
+
+TEST(JointFlowLossRtc, DrawsDelaysUpToTheMaximum) {
+  torch::NoGradGuard no_grad;
+  auto mot = TinyMoT();
+  JointFlowLoss loss_fn(mot, FlowMatchScheduler(1000, 5.0), {}, 4, /*rtc_max_delay=*/3);
+  auto batch = RandomBatch(8, 3);
+  auto gen = at::detail::createCPUGenerator(11);
+  std::set<int64_t> seen;
+  for (int i = 0; i < 6; ++i) {
+    auto delays = loss_fn.Compute(batch, {}, gen).action_delay;
+    for (int64_t j = 0; j < delays.size(0); ++j) seen.insert(delays[j].item<int64_t>());
+  }
+  EXPECT_EQ(seen, (std::set<int64_t>{0, 1, 2, 3}));
+  FlowDraws bad;
+  bad.action_delay = torch::full({8}, 16, torch::kLong);
+  EXPECT_THROW(loss_fn.Compute(batch, bad), std::invalid_argument);
+  EXPECT_THROW(JointFlowLoss(mot, FlowMatchScheduler(1000, 5.0), {}, 4, -1), std::invalid_argument);
 }
 
 TEST(JointFlowLoss, RejectsMismatchedClipLengths) {

@@ -61,9 +61,10 @@ TEST(Rtc, RequestErrorsNameTheFieldAndTheLimit) {
 
 // The tiny preset with random weights, and a "previous chunk" to continue from.
 struct RtcRig {
-  explicit RtcRig(double beta = 5.0) {
+  explicit RtcRig(double beta = 5.0, int training_max_delay = 0) {
     ModelConfig c = PresetConfig("tiny");
     c.rtc.beta = beta;
+    c.rtc.training_max_delay = training_max_delay;
     policy = Policy::Random(c, 42);
     text = policy->EncodeInstruction("open the drawer");
     previous = policy->Act({testing::RandomQuery(*policy, text, 100)}).actions[0];
@@ -117,6 +118,59 @@ TEST(RtcPolicy, MixedBatchEqualsOneByOne) {
   for (size_t i = 0; i < batch.size(); ++i) {
     auto single = rig.policy->Act({batch[i]}).actions[0];
     EXPECT_TRUE(testing::AllClose(batched[static_cast<int64_t>(i)], single, 1e-5, 1e-5)) << "query " << i;
+  }
+}
+
+// Training-time RTC (config rtc.training_max_delay): delays up to the maximum are served by conditioning
+// on the clean prefix, without guidance; larger ones fall back to guided RTC.
+TEST(RtcPolicyTrained, PrefixConditionsTheChunkWithoutGuidance) {
+  RtcRig trained(/*beta=*/5.0, /*training_max_delay=*/8), trained_beta0(/*beta=*/0.0, 8), guided(/*beta=*/5.0);
+  auto q = trained.Query(1, 8, 6, 8);
+  auto conditioned = trained.policy->Act({q}).actions[0];
+  EXPECT_TRUE(testing::AllClose(conditioned.narrow(0, 0, 6), q.rtc->prefix.narrow(0, 0, 6), 1e-5, 0));
+  // Guidance plays no part: the same chunk whatever beta is.
+  EXPECT_TRUE(testing::AllClose(trained_beta0.policy->Act({q}).actions[0], conditioned, 1e-6, 1e-6));
+  // The prefix reaches the rest of the chunk through attention: it differs from the plain sample and
+  // from the guided one.
+  auto plain_query = q;
+  plain_query.rtc.reset();
+  auto plain = trained.policy->Act({plain_query}).actions[0];
+  auto tail = [](const torch::Tensor& t) { return t.narrow(0, 6, t.size(0) - 6); };
+  EXPECT_GT((tail(conditioned) - tail(plain)).abs().max().item<double>(), 1e-4);
+  EXPECT_GT((tail(conditioned) - tail(guided.policy->Act({q}).actions[0])).abs().max().item<double>(), 1e-4);
+  // Only the frozen steps condition: the prefix rows past d do not matter (the guided soft mask reads them).
+  auto other_tail = q;
+  other_tail.rtc->prefix = q.rtc->prefix.clone();
+  other_tail.rtc->prefix.narrow(0, 6, 10).add_(0.5);
+  EXPECT_TRUE(testing::AllClose(trained.policy->Act({other_tail}).actions[0], conditioned, 1e-6, 1e-6));
+  // Delay 0 freezes nothing: the plain sampler.
+  auto zero = trained.Query(1, 8, 0, 8);
+  EXPECT_TRUE(testing::AllClose(trained.policy->Act({zero}).actions[0], plain, 1e-5, 1e-5));
+}
+
+TEST(RtcPolicyTrained, DelaysBeyondTheTrainedMaximumAreGuided) {
+  RtcRig trained(/*beta=*/5.0, /*training_max_delay=*/4), guided(/*beta=*/5.0);
+  auto q = trained.Query(2, 8, 6, 10);
+  EXPECT_TRUE(testing::AllClose(trained.policy->Act({q}).actions[0], guided.policy->Act({q}).actions[0], 1e-5, 1e-5));
+}
+
+TEST(RtcPolicyTrained, MixedBatchEqualsOneByOne) {
+  RtcRig rig(/*beta=*/5.0, /*training_max_delay=*/4);
+  // Plain, conditioned (d 2 and 4), guided (d 6 > 4) and d = 0 in one batch.
+  std::vector<PolicyQuery> batch = {testing::RandomQuery(*rig.policy, rig.text, 7), rig.Query(8, 8, 2, 8),
+                                    rig.Query(9, 12, 6, 10), rig.Query(10, 4, 4, 12), rig.Query(11, 0, 0, 16)};
+  auto batched = rig.policy->Act(batch).actions;
+  for (size_t i = 0; i < batch.size(); ++i) {
+    auto single = rig.policy->Act({batch[i]}).actions[0];
+    EXPECT_TRUE(testing::AllClose(batched[static_cast<int64_t>(i)], single, 1e-5, 1e-5)) << "query " << i;
+  }
+  // Conditioned rows alone (no guided row: no backward pass) match too.
+  std::vector<PolicyQuery> conditioned = {batch[1], batch[3], batch[0]};
+  auto together = rig.policy->Act(conditioned).actions;
+  for (size_t i = 0; i < conditioned.size(); ++i) {
+    EXPECT_TRUE(
+        testing::AllClose(together[static_cast<int64_t>(i)], rig.policy->Act({conditioned[i]}).actions[0], 1e-5, 1e-5))
+        << "query " << i;
   }
 }
 

@@ -171,6 +171,27 @@ TEST(Trainer, CheckpointLoadsAsAModelAndResumes) {
   EXPECT_EQ(resumed.Train(nullptr).size(), 2u);
 }
 
+// Training-time RTC: the saved config records the delays the model was trained with, and a policy over
+// it serves such prefixes by conditioning.
+TEST(Trainer, RtcMaxDelayIsRecordedInTheSavedConfig) {
+  const auto dir = WriteDataset("episodes_rtc", 2, 16, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  const auto out = testing::MakeTempDir("trained_rtc_model");
+  auto options = SmallRun(2);
+  options.out_dir = out;
+  options.rtc_max_delay = 4;
+  Trainer trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options);
+  trainer.Prepare(false, nullptr);
+  for (const auto& l : trainer.Train(nullptr)) EXPECT_TRUE(std::isfinite(l.total));
+  auto loaded = StwamModel::Load(out);
+  EXPECT_EQ(loaded->config().rtc.training_max_delay, 4);
+  std::ifstream state(fs::path(out) / "trainer_state.json");
+  EXPECT_EQ(nlohmann::json::parse(state).at("rtc_max_delay").get<int64_t>(), 4);
+  // More than half the horizon cannot satisfy d <= s <= H - d.
+  options.rtc_max_delay = PresetConfig("tiny").action_horizon / 2 + 1;
+  EXPECT_THROW(Trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options), std::invalid_argument);
+}
+
 // --train_dino: the encoder learns from the current frame (its latent carries gradients, the future
 // targets do not), its weights change, and the checkpoint carries them; without it DINO stays frozen.
 TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {

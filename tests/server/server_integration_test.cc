@@ -64,6 +64,7 @@ TEST_F(ServerIntegrationBasic, PolicyInfoDescribesTheTinyModel) {
   EXPECT_EQ(info.max_message_bytes(), 1 << 20);
   EXPECT_EQ(info.max_sessions(), 64);
   EXPECT_DOUBLE_EQ(info.rtc_beta(), 5.0);
+  EXPECT_EQ(info.rtc_training_max_delay(), 0);
 }
 
 TEST_F(ServerIntegrationBasic, HealthAndReflection) {
