@@ -251,6 +251,8 @@ absl::Status ChunkExecutor::Replan(const v1::Observation& observation, bool* que
     pending_step_ = t;
     pending_active_ = next_replan_;
     stats_.last_lead = static_cast<int>(next_replan_ - t);
+    stats_.prefetches++;
+    stats_.lead_sum += stats_.last_lead;
   }
   if (!pending_ || t < pending_active_) return absl::OkStatus();
   bool ready = pending_->wait_for(std::chrono::seconds(0)) == std::future_status::ready;

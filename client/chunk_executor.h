@@ -99,6 +99,8 @@ struct ExecutorStats {
   // a late prefetch's round trip not covered by the steps executed meanwhile (at control_hz).
   double wait_s = 0;
   int last_lead = 0;  // Lead of the latest prefetched query, in control steps.
+  // Prefetched queries and the sum of their leads (with rtc, their delays d), in control steps.
+  int64_t prefetches = 0, lead_sum = 0;
   // Jerk: mean over action dimensions of |a[t] - 2 a[t-1] + a[t-2]|, summed over executed steps
   // whose three actions came from more than one chunk (boundary) or from one (within).
   double boundary_jerk_sum = 0, within_jerk_sum = 0;
@@ -106,6 +108,7 @@ struct ExecutorStats {
 
   double BoundaryJerk() const { return boundary_jerk_steps ? boundary_jerk_sum / boundary_jerk_steps : 0.0; }
   double WithinJerk() const { return within_jerk_steps ? within_jerk_sum / within_jerk_steps : 0.0; }
+  double MeanLead() const { return prefetches ? static_cast<double>(lead_sum) / static_cast<double>(prefetches) : 0.0; }
 };
 
 // Not thread-safe: one control loop drives it.

@@ -34,6 +34,13 @@ stwam_torch_pch(stwam_model)
 file(GLOB STWAM_TRAINING_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/training/*.cc)
 add_library(stwam_training STATIC ${STWAM_TRAINING_SOURCES})
 target_link_libraries(stwam_training PUBLIC stwam_model)
+# The encode cache keys its entries by SHA-256 (libcrypto; libssl-dev, which gRPC pulls in anyway).
+# Without it the cache is off and stwam-train says so.
+find_package(OpenSSL QUIET COMPONENTS Crypto)
+if(OpenSSL_FOUND)
+  target_link_libraries(stwam_training PRIVATE OpenSSL::Crypto)
+  target_compile_definitions(stwam_training PRIVATE STWAM_HAVE_OPENSSL)
+endif()
 target_precompile_headers(stwam_training REUSE_FROM stwam_model)
 stwam_set_warnings(stwam_training)
 

@@ -15,6 +15,7 @@
 #   OUT            output folder (default out/rtc-eval)
 #   BUILD_DIR      build folder holding stwam-server and stwam-sim (default build/release)
 #   SERVER_FLAGS   extra stwam-server flags (default --num_threads=2)
+#   PYTHON         interpreter for the table and chart (default python3; the chart needs python3-pil)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR=${BUILD_DIR:-build/release}
@@ -92,4 +93,4 @@ for cell in "${cells[@]}"; do
 done
 while [ "$running" -gt 0 ]; do wait -n || true; running=$((running - 1)); done
 echo "[rtc-eval] cells finished in $(( $(date +%s) - start )) s"
-python3 scripts/rtc_table.py "$OUT" "$TASK" "$REPLAN" "$DELAYS" "$MODES"
+"${PYTHON:-python3}" scripts/rtc_table.py "$OUT" "$TASK" "$REPLAN" "$DELAYS" "$MODES"

@@ -42,13 +42,14 @@ def load(out, modes, delays):
                 "episodes": n, "successes": k, "success_pct": 100.0 * k / n if n else 0.0,
                 "ci95_pct": wilson(k, n), "boundary_jerk": t["boundary_jerk"], "within_jerk": t["within_jerk"],
                 "jerk_ratio": jerk_ratio, "stood_still_s_per_episode": t["wait_s"] / n if n else 0.0,
+                "mean_lead_steps": t.get("mean_lead_steps", 0.0), "late_prefetches": t.get("late_prefetches", 0),
             }
     return cells
 
 
 def markdown(cells, task, replan, modes, delays):
     lines = [f"Task {task}, replan every {replan} steps; per cell: success (95% interval), boundary/within-chunk "
-             "jerk, seconds stood still per episode.", "",
+             "jerk, seconds stood still per episode, mean prefetch lead d (control steps; the RTC delay).", "",
              "| delay | " + " | ".join(NAMES[m] for m in modes) + " |",
              "|---|" + "---|" * len(modes)]
     for delay in delays:
@@ -60,7 +61,8 @@ def markdown(cells, task, replan, modes, delays):
                 continue
             lo, hi = c["ci95_pct"]
             row.append(f"{c['successes']}/{c['episodes']} ({lo:.0f}-{hi:.0f}%), jerk {c['jerk_ratio']:.2f}x, "
-                       f"still {c['stood_still_s_per_episode']:.1f} s")
+                       f"still {c['stood_still_s_per_episode']:.1f} s" +
+                       (f", d {c['mean_lead_steps']:.1f}" if c["mean_lead_steps"] > 0 else ""))
         lines.append(f"| {delay} ms | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -71,7 +73,8 @@ def chart(cells, modes, delays, path):
     except ImportError:
         print("(python3-pil not installed: no chart; the table is complete)")
         return
-    colours = [(90, 90, 90), (66, 133, 244), (251, 188, 5), (234, 67, 53), (52, 168, 83)]
+    colours = {"sync": (90, 90, 90), "latest": (66, 133, 244), "average": (251, 188, 5), "guided": (234, 67, 53),
+               "trained": (52, 168, 83)}
     w, h, left, bottom, top = 760, 360, 50, 60, 30
     img = Image.new("RGB", (w, h), "white")
     d = ImageDraw.Draw(img)
@@ -90,16 +93,17 @@ def chart(cells, modes, delays, path):
                 continue
             x = x0 + mi * bar_w
             y = top + plot_h * (1 - c["success_pct"] / 100)
-            d.rectangle([x, y, x + bar_w - 3, top + plot_h], fill=colours[mi % len(colours)])
+            d.rectangle([x, y, x + bar_w - 3, top + plot_h], fill=colours[mode])
+            d.text((x + 2, min(y, top + plot_h - 12) - 12), f"{c['jerk_ratio']:.2f}", fill="black")
             lo, hi = c["ci95_pct"]
             xm = x + (bar_w - 3) / 2
             d.line([(xm, top + plot_h * (1 - hi / 100)), (xm, top + plot_h * (1 - lo / 100))], fill="black")
         d.text((x0 + group_w * 0.3, top + plot_h + 8), f"{delay} ms", fill="black")
     for mi, mode in enumerate(modes):
         x = left + mi * 140
-        d.rectangle([x, h - 22, x + 12, h - 10], fill=colours[mi % len(colours)])
+        d.rectangle([x, h - 22, x + 12, h - 10], fill=colours[mode])
         d.text((x + 16, h - 22), NAMES[mode], fill="black")
-    d.text((left, 8), "success per execution mode and injected delay (bars: 95% interval)", fill="black")
+    d.text((left, 8), "success per execution mode and injected delay (lines: 95% interval; numbers: boundary/within jerk)", fill="black")
     img.save(path)
     print(f"chart  {path}")
 

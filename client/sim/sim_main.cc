@@ -91,6 +91,7 @@ struct EpisodeResult {
   bool success = false;
   int64_t steps = 0;
   int64_t queries = 0, chunks_executed = 0, frames_pushed = 0, late_prefetches = 0;
+  int64_t prefetches = 0, lead_sum = 0;  // Prefetched queries and the sum of their leads (control steps).
   double wall_s = 0, physics_s = 0, render_s = 0, policy_s = 0;
   double wait_s = 0;  // Control-loop time blocked on a chunk: the robot stood still.
   double boundary_jerk_sum = 0, within_jerk_sum = 0;
@@ -554,6 +555,8 @@ void CollectExecutorStats(client::ChunkExecutor* executor, EpisodeResult* r) {
   r->chunks_executed = st.chunks_executed;
   r->frames_pushed = st.frames_pushed;
   r->late_prefetches = st.late_prefetches;
+  r->prefetches = st.prefetches;
+  r->lead_sum = st.lead_sum;
   r->wait_s = st.wait_s;
   r->boundary_jerk_sum = st.boundary_jerk_sum;
   r->within_jerk_sum = st.within_jerk_sum;
@@ -660,6 +663,7 @@ nlohmann::json EpisodeJson(const EpisodeResult& r) {
           {"chunks_executed", r.chunks_executed},
           {"frames_pushed", r.frames_pushed},
           {"late_prefetches", r.late_prefetches},
+          {"mean_lead_steps", r.prefetches ? static_cast<double>(r.lead_sum) / static_cast<double>(r.prefetches) : 0.0},
           {"wait_s", r.wait_s},
           {"boundary_jerk", r.boundary_jerk_steps ? r.boundary_jerk_sum / r.boundary_jerk_steps : 0.0},
           {"within_jerk", r.within_jerk_steps ? r.within_jerk_sum / r.within_jerk_steps : 0.0},
@@ -684,9 +688,12 @@ void WriteSummaryJson(const Setup& s, const std::vector<EpisodeResult>& results,
                    {"replan_steps", s.exec.xo.replan_steps > 0 ? s.exec.xo.replan_steps : info->replan_steps()}};
   }
   nlohmann::json eps = nlohmann::json::array();
-  int64_t steps = 0, queries = 0, frames = 0, chunks = 0;
+  int64_t steps = 0, queries = 0, frames = 0, chunks = 0, late = 0, prefetches = 0, lead_sum = 0;
   for (const auto& r : results) {
     eps.push_back(EpisodeJson(r));
+    late += r.late_prefetches;
+    prefetches += r.prefetches;
+    lead_sum += r.lead_sum;
     steps += r.steps;
     queries += r.queries;
     frames += r.frames_pushed;
@@ -696,16 +703,19 @@ void WriteSummaryJson(const Setup& s, const std::vector<EpisodeResult>& results,
   nlohmann::json tj = nlohmann::json::object();
   for (const auto& [t, ns] : tally.per_task) tj[t] = {{"episodes", ns.first}, {"successes", ns.second}};
   j["tasks"] = tj;
-  j["totals"] = {{"episodes", tally.total},
-                 {"successes", tally.ok},
-                 {"steps", steps},
-                 {"queries", queries},
-                 {"frames_pushed", frames},
-                 {"chunks_executed", chunks},
-                 {"sessions_reopened", sessions_reopened},
-                 {"wait_s", exec.wait_s},
-                 {"boundary_jerk", exec.boundary_jerk},
-                 {"within_jerk", exec.within_jerk}};
+  j["totals"] = {
+      {"episodes", tally.total},
+      {"successes", tally.ok},
+      {"steps", steps},
+      {"queries", queries},
+      {"frames_pushed", frames},
+      {"chunks_executed", chunks},
+      {"sessions_reopened", sessions_reopened},
+      {"late_prefetches", late},
+      {"mean_lead_steps", prefetches ? static_cast<double>(lead_sum) / static_cast<double>(prefetches) : 0.0},
+      {"wait_s", exec.wait_s},
+      {"boundary_jerk", exec.boundary_jerk},
+      {"within_jerk", exec.within_jerk}};
   std::ofstream out(absl::GetFlag(FLAGS_summary_json));
   out << j.dump(2) << "\n";
   if (!out) Die("cannot write " + absl::GetFlag(FLAGS_summary_json));

@@ -25,6 +25,7 @@
 #include "model/cpu_threads.h"
 #include "model/param_count.h"
 #include "model/stwam_model.h"
+#include "model/training/encode_cache.h"
 #include "model/training/episode_dataset.h"
 #include "model/training/trainer.h"
 
@@ -72,6 +73,9 @@ ABSL_FLAG(double, ema_decay, stwam::TrainerOptions().ema_decay,
 ABSL_FLAG(int64_t, rtc_max_delay, 0,
           "training-time real-time chunking: each sample's first d ~ U{0..N} actions are given clean and left out "
           "of the loss; the model then takes RTC prefixes with delay <= N without a backward pass (0 = off)");
+ABSL_FLAG(std::string, encode_cache, "auto",
+          "directory caching the frozen encoders' outputs, so a second training on the same episodes, encoders and "
+          "clip settings skips the encoder pass (auto: DATA/.encode-cache; none: off)");
 ABSL_FLAG(bool, plot_only, false, "only redraw --out's loss_curve.png from its losses.csv");
 
 namespace {
@@ -136,6 +140,12 @@ Flags FlagsFromCommandLine(int argc, char** argv) {
     return f;
   }
   if (f.data.empty()) stwam::FlagError("--data is required");
+  const std::string cache = absl::GetFlag(FLAGS_encode_cache);
+  f.trainer.encode_cache_dir = cache == "none" ? "" : cache == "auto" ? f.data + "/.encode-cache" : cache;
+  if (!f.trainer.encode_cache_dir.empty() && !stwam::EncodeCacheAvailable()) {
+    std::cerr << "(built without OpenSSL: no encode cache; install libssl-dev and rebuild)\n";
+    f.trainer.encode_cache_dir.clear();
+  }
   if (!f.init.empty() && !f.resume.empty()) stwam::FlagError("--init and --resume are exclusive");
   if (f.keep_stats && f.init.empty()) stwam::FlagError("--keep_stats needs --init (a --resume always keeps them)");
   if (f.out.empty()) f.out = f.resume;
@@ -295,7 +305,12 @@ double PrepareTrainer(const Flags& f, bool tty, stwam::Trainer* trainer) {
                      if (!tty || done == total) std::fprintf(stderr, "\n");
                    });
   const double prep_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - prep_start).count();
-  std::cerr << "  encoded in " << Duration(prep_s) << "\n";
+  std::cerr << "  encoded in " << Duration(prep_s);
+  if (!f.trainer.encode_cache_dir.empty()) {
+    std::cerr << " (" << trainer->encode_cache_hits() << " episodes read from the encode cache "
+              << f.trainer.encode_cache_dir << ")";
+  }
+  std::cerr << "\n";
   return prep_s;
 }
 

@@ -6,9 +6,13 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <iostream>
 #include <map>
 #include <nlohmann/json.hpp>
+#include <optional>
 #include <stdexcept>
+
+#include "model/training/encode_cache.h"
 
 namespace stwam {
 
@@ -86,9 +90,12 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
     auto stats = ActionStateNormalizer::ComputeStats(actions, states, config.action_horizon);
     model_->SetNormalizer(ActionStateNormalizer::FromStats(stats, config.normalization), options_.device);
   }
+  std::optional<EncodeCache> cache;
+  if (!options_.encode_cache_dir.empty()) cache.emplace(options_.encode_cache_dir, EncodeSetupKey());
   std::map<std::string, int64_t> text_index;
   encoded_.clear();
   cumulative_steps_.clear();
+  encode_cache_hits_ = 0;
   int64_t total = 0;
   for (size_t e = 0; e < episodes.size(); ++e) {
     const auto& ep = episodes[e];
@@ -96,38 +103,93 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
     auto [it, inserted] = text_index.emplace(ep.instruction, static_cast<int64_t>(text_contexts_.size()));
     if (inserted) text_contexts_.push_back(model_->text()->Encode(ep.instruction).to(options_.device));
     enc.text = it->second;
-    const int64_t steps = ep.steps();
-    std::vector<int64_t> all(steps);
-    for (int64_t t = 0; t < steps; ++t) all[t] = t;
-    auto images = ComposeModelImages(config, ep, all).to(options_.device);  // [T, 3, H, W]
-    std::vector<torch::Tensor> dino, vae;
-    if (options_.train_dino) {
-      enc.images = images.to(torch::kHalf);  // Encoded per batch: the weights change every step.
-    } else {
-      for (int64_t s = 0; s < steps; s += kEncodeBatch) {
-        dino.push_back(model_->dino()->EncodeFrames(images.slice(0, s, std::min(steps, s + kEncodeBatch))));
+    const std::string key = cache ? EpisodeDigest(ep) : std::string();
+    if (!(cache && FromCache(*cache, key, ep.steps(), &enc))) {
+      EncodeEpisode(ep, &enc);
+      if (cache) {
+        TensorMap entry = {{"vae_clips", enc.vae_clips}};
+        if (!options_.train_dino) entry["dino"] = enc.dino;
+        try {
+          cache->Store(key, entry);
+        } catch (const std::exception& e) {  // A read-only or full disk costs the cache, not the training.
+          std::cerr << e.what() << "; continuing without the encode cache\n";
+          cache.reset();
+        }
       }
-      enc.dino = torch::cat(dino);
+    } else if (options_.train_dino) {
+      enc.images = ComposeAllFrames(ep).to(torch::kHalf);
     }
-    // Every step's clip: frames t, t + stride, ... clamped to the last frame (padding is masked in the loss).
-    for (int64_t s = 0; s < steps; s += kEncodeBatch) {
-      std::vector<torch::Tensor> clips;
-      for (int64_t t = s; t < std::min(steps, s + kEncodeBatch); ++t) {
-        std::vector<int64_t> idx;
-        for (int64_t k = 0; k < options_.video_frames; ++k)
-          idx.push_back(std::min(steps - 1, t + k * options_.video_stride));
-        clips.push_back(images.index_select(0, torch::tensor(idx, torch::kLong).to(options_.device)).transpose(0, 1));
-      }
-      vae.push_back(model_->vae()->EncodeVideo(torch::stack(clips)));
-    }
-    enc.vae_clips = torch::cat(vae);
     enc.actions = model_->normalizer().NormalizeAction(ep.actions.to(options_.device));
     enc.states = model_->normalizer().NormalizeState(ep.states.to(options_.device));
     encoded_.push_back(std::move(enc));
-    total += steps;
+    total += ep.steps();
     cumulative_steps_.push_back(total);
     if (progress) progress("encode", static_cast<int64_t>(e + 1), static_cast<int64_t>(episodes.size()));
   }
+}
+
+std::string Trainer::EncodeSetupKey() const {
+  const auto& config = model_->config();
+  const auto full = nlohmann::json::parse(ConfigToJson(config));
+  nlohmann::json setup = {{"format", "stwam-encode-cache-v1"},
+                          {"image_height", config.image_height},
+                          {"image_width", config.image_width},
+                          {"cameras", full.at("cameras")},
+                          {"vae", full.at("vae")},
+                          {"video_frames", options_.video_frames},
+                          {"video_stride", options_.video_stride},
+                          {"train_dino", options_.train_dino},
+                          {"device", options_.device.str()}};
+  if (!options_.train_dino) setup["dino"] = full.at("dino");
+  ContentDigest d;
+  d.Add(setup.dump());
+  d.Add(*model_->vae());
+  if (!options_.train_dino) d.Add(*model_->dino());
+  return d.Hex();
+}
+
+bool Trainer::FromCache(const EncodeCache& cache, const std::string& key, int64_t steps, EncodedEpisode* enc) {
+  auto entry = cache.Load(key);
+  if (!entry) return false;
+  auto vae = entry->find("vae_clips"), dino = entry->find("dino");
+  if (vae == entry->end() || vae->second.size(0) != steps) return false;
+  if (!options_.train_dino && (dino == entry->end() || dino->second.size(0) != steps)) return false;
+  enc->vae_clips = vae->second.to(options_.device);
+  if (!options_.train_dino) enc->dino = dino->second.to(options_.device);
+  ++encode_cache_hits_;
+  return true;
+}
+
+torch::Tensor Trainer::ComposeAllFrames(const RecordedEpisode& ep) const {
+  std::vector<int64_t> all(static_cast<size_t>(ep.steps()));
+  for (int64_t t = 0; t < ep.steps(); ++t) all[static_cast<size_t>(t)] = t;
+  return ComposeModelImages(model_->config(), ep, all).to(options_.device);
+}
+
+void Trainer::EncodeEpisode(const RecordedEpisode& ep, EncodedEpisode* enc) {
+  const int64_t steps = ep.steps();
+  auto images = ComposeAllFrames(ep);
+  std::vector<torch::Tensor> dino, vae;
+  if (options_.train_dino) {
+    enc->images = images.to(torch::kHalf);  // Encoded per batch: the weights change every step.
+  } else {
+    for (int64_t s = 0; s < steps; s += kEncodeBatch) {
+      dino.push_back(model_->dino()->EncodeFrames(images.slice(0, s, std::min(steps, s + kEncodeBatch))));
+    }
+    enc->dino = torch::cat(dino);
+  }
+  // Every step's clip: frames t, t + stride, ... clamped to the last frame (padding is masked in the loss).
+  for (int64_t s = 0; s < steps; s += kEncodeBatch) {
+    std::vector<torch::Tensor> clips;
+    for (int64_t t = s; t < std::min(steps, s + kEncodeBatch); ++t) {
+      std::vector<int64_t> idx;
+      for (int64_t k = 0; k < options_.video_frames; ++k)
+        idx.push_back(std::min(steps - 1, t + k * options_.video_stride));
+      clips.push_back(images.index_select(0, torch::tensor(idx, torch::kLong).to(options_.device)).transpose(0, 1));
+    }
+    vae.push_back(model_->vae()->EncodeVideo(torch::stack(clips)));
+  }
+  enc->vae_clips = torch::cat(vae);
 }
 
 TrainingBatch Trainer::SampleBatch() {

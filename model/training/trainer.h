@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "model/stwam_model.h"
+#include "model/training/encode_cache.h"
 #include "model/training/episode_dataset.h"
 #include "model/training/joint_flow_loss.h"
 #include "model/training/parameter_ema.h"
@@ -43,6 +44,9 @@ struct TrainerOptions {
   // Training-time RTC: each sample's first d ~ U{0..rtc_max_delay} actions are given clean and left out
   // of the loss, and the saved config records rtc.training_max_delay = rtc_max_delay (0 = off).
   int64_t rtc_max_delay = 0;
+  // On-disk cache of the frozen encoders' outputs (model/training/encode_cache.h); empty = none. A
+  // second Prepare over the same episodes, encoders and clip settings reads them instead of encoding.
+  std::string encode_cache_dir;
   std::string out_dir;  // Model directory written by SaveCheckpoint.
   torch::Device device = torch::kCPU;
 };
@@ -62,8 +66,9 @@ class Trainer {
   Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, TrainerOptions options);
 
   // Computes the dataset statistics into the model's normaliser (official layout) unless `keep_stats`,
-  // then encodes every episode with the frozen encoders. `progress(stage, done, total)` is called as
-  // work completes.
+  // then encodes every episode with the frozen encoders, or reads it from options.encode_cache_dir.
+  // `progress(stage, done, total)` is called as work completes. A cache that cannot be written is
+  // dropped with a warning on stderr.
   void Prepare(bool keep_stats, const std::function<void(const std::string&, int64_t, int64_t)>& progress);
 
   // Runs from the current step to options.steps; `on_step` sees every step's log. Checkpoints every
@@ -83,6 +88,8 @@ class Trainer {
   void RestoreOptimizer(const std::string& dir);
 
   int64_t step() const { return step_; }
+  // Episodes the last Prepare read from the encode cache.
+  int64_t encode_cache_hits() const { return encode_cache_hits_; }
   double LearningRate(int64_t step) const;
   // The model with its live (not averaged) weights.
   StwamModel& model() { return *model_; }
@@ -94,6 +101,16 @@ class Trainer {
  private:
   // DINO latents [B, D, T, h, w] of `frames` [B, T, 3, H, W]: frame 0 with autograd, the rest without.
   torch::Tensor EncodeDinoClips(const torch::Tensor& frames);
+
+  struct EncodedEpisode;
+  // What the cached encodings depend on besides the episode: encoder weights and config, clip settings.
+  std::string EncodeSetupKey() const;
+  // Fills enc's latents from the cache entry `key` when it is there and fits `steps`.
+  bool FromCache(const EncodeCache& cache, const std::string& key, int64_t steps, EncodedEpisode* enc);
+  // Every step's model input [T, 3, H, W] on the device.
+  torch::Tensor ComposeAllFrames(const RecordedEpisode& episode) const;
+  // Runs the frozen encoders over the episode (or keeps its frames, with train_dino) into enc.
+  void EncodeEpisode(const RecordedEpisode& episode, EncodedEpisode* enc);
 
   struct EncodedEpisode {
     torch::Tensor dino;       // [T, D, h, w] on the device (frozen DINO only).
@@ -116,6 +133,7 @@ class Trainer {
   std::vector<int64_t> cumulative_steps_;     // For uniform sampling over all steps.
   at::Generator generator_;
   int64_t step_ = 0;
+  int64_t encode_cache_hits_ = 0;
 };
 
 }  // namespace stwam

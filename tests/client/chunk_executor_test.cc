@@ -307,6 +307,8 @@ TEST(ChunkExecutor, RtcQueriesCarryTheExecutingChunkFromTheirStep) {
     }
   }
   EXPECT_EQ(ex.stats().last_lead, 3);
+  EXPECT_EQ(ex.stats().prefetches, 2);  // The first query blocks; the two after it are prefetched.
+  EXPECT_DOUBLE_EQ(ex.stats().MeanLead(), 3.0);
 }
 
 // The lead follows the slowest recent round trip in control steps, within 1 <= lead <= min(N - 1, H - N).
@@ -333,6 +335,8 @@ TEST(ChunkExecutor, TrackDelaySetsTheLeadFromObservedRoundTrips) {
   for (int t = 0; t < 13; ++t) MustStep(ex2, t);
   EXPECT_EQ(slow.acts, (std::vector<int64_t>{0, 1}));
   EXPECT_EQ(ex2.stats().last_lead, 11);
+  EXPECT_EQ(ex2.stats().prefetches, 1);
+  EXPECT_EQ(ex2.stats().lead_sum, 11);
 }
 
 // A late prefetch counts as standing still only for the part of its round trip that the steps executed

@@ -192,6 +192,74 @@ TEST(Trainer, RtcMaxDelayIsRecordedInTheSavedConfig) {
   EXPECT_THROW(Trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options), std::invalid_argument);
 }
 
+// The encode cache: a second Prepare over the same episodes reads every episode's latents instead of
+// encoding, and gets exactly the same ones; changed frames or another clip setting miss.
+TEST(Trainer, EncodeCacheServesASecondPrepareExactly) {
+  if (!EncodeCacheAvailable()) GTEST_SKIP() << "built without OpenSSL: no encode cache";
+  const auto dir = WriteDataset("episodes_cache", 3, 16, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  auto options = SmallRun(1);
+  options.encode_cache_dir = testing::MakeTempDir("encode_cache");
+  Trainer first(StwamModel::Random(PresetConfig("tiny"), 4), data, options);
+  first.Prepare(false, nullptr);
+  EXPECT_EQ(first.encode_cache_hits(), 1);  // Episode 2 has episode 0's content (WriteDataset alternates).
+  const auto fresh = first.SampleBatch();
+
+  Trainer second(StwamModel::Random(PresetConfig("tiny"), 4), data, options);
+  second.Prepare(false, nullptr);
+  EXPECT_EQ(second.encode_cache_hits(), 3);
+  const auto cached = second.SampleBatch();  // Same seed: the same samples.
+  EXPECT_TRUE(torch::equal(cached.vae_latents, fresh.vae_latents));
+  EXPECT_TRUE(torch::equal(cached.dino_latents, fresh.dino_latents));
+
+  // Other encoder weights, or another clip stride, are another setup: a new folder, nothing read from the
+  // first one (the one hit is episode 2 reading episode 0's fresh entry again).
+  auto setups = [&] {
+    return std::distance(fs::directory_iterator(options.encode_cache_dir), fs::directory_iterator());
+  };
+  Trainer other_weights(StwamModel::Random(PresetConfig("tiny"), 5), data, options);
+  other_weights.Prepare(false, nullptr);
+  EXPECT_EQ(other_weights.encode_cache_hits(), 1);
+  EXPECT_EQ(setups(), 2);
+  auto strided = options;
+  strided.video_stride = 2;
+  Trainer other_stride(StwamModel::Random(PresetConfig("tiny"), 4), data, strided);
+  other_stride.Prepare(false, nullptr);
+  EXPECT_EQ(other_stride.encode_cache_hits(), 1);
+  EXPECT_EQ(setups(), 3);
+
+  // One episode's frames changed on disk: that episode alone is encoded again.
+  {
+    std::fstream f(fs::path(dir) / "episode_000001" / "front.rgb", std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(100);
+    f.put(static_cast<char>(123));
+  }
+  const auto changed = EpisodeDataset::Load(dir);
+  Trainer third(StwamModel::Random(PresetConfig("tiny"), 4), changed, options);
+  third.Prepare(false, nullptr);
+  EXPECT_EQ(third.encode_cache_hits(), 2);
+}
+
+TEST(ContentDigest, IsSha256AndSeesDtypeShapeAndBytes) {
+  if (!EncodeCacheAvailable()) GTEST_SKIP() << "built without OpenSSL";
+  ContentDigest empty;
+  // SHA-256 of the 8-byte length prefix 0 of an empty string.
+  empty.Add(std::string());
+  EXPECT_EQ(empty.Hex(), "af5570f5a1810b7af78caf4bc70a660f0df51e42baf91d4de5b2328de0e83dfc");
+  auto digest = [](const torch::Tensor& t) {
+    ContentDigest d;
+    d.Add(t);
+    return d.Hex();
+  };
+  const auto a = torch::arange(6, torch::kFloat32);
+  EXPECT_EQ(digest(a), digest(a.clone()));
+  EXPECT_NE(digest(a), digest(a.view({2, 3})));
+  EXPECT_NE(digest(a), digest(a.to(torch::kFloat64)));
+  auto b = a.clone();
+  b[5] = 5.5f;
+  EXPECT_NE(digest(a), digest(b));
+}
+
 // --train_dino: the encoder learns from the current frame (its latent carries gradients, the future
 // targets do not), its weights change, and the checkpoint carries them; without it DINO stays frozen.
 TEST(Trainer, TrainDinoUpdatesTheEncoderAndSavesIt) {
