@@ -61,18 +61,23 @@ std::vector<std::vector<LayerModulation>> ActionDenoiser::StepModulations(const 
                                                                           const RtcConditioning* conditioning) {
   auto& action = mot_->action();
   const int64_t steps = timesteps.size(0);
-  ExpertState all;
+  // One embedding for every step's timestep and, with conditioning, one more row block for the clean
+  // (t = 0) prefix tokens.
   auto t = timesteps.view({steps, 1}).expand({steps, batch}).reshape({-1});  // [steps * B]
-  if (conditioning) {  // Per token [steps * B, H]: the frozen steps are clean.
-    auto frozen = conditioning->frozen.repeat({steps, 1});
-    t = torch::where(frozen, torch::zeros_like(t).unsqueeze(1), t.unsqueeze(1));
-  }
+  if (conditioning) t = torch::cat({t, torch::zeros({batch}, t.options())});
+  ExpertState all;
   action.EmbedTimesteps(t, &all);
   std::vector<std::vector<LayerModulation>> out(static_cast<size_t>(steps));
   for (size_t layer = 0; layer < static_cast<size_t>(mot_->config().num_layers); ++layer) {
-    const LayerModulation m = action.block(layer).SplitModulation(all.t_mod);  // Each [steps * B, 1 or H, D].
+    const LayerModulation m = action.block(layer).SplitModulation(all.t_mod);  // Each [rows, 1, D].
+    auto clean = [&](const torch::Tensor& x) { return x.narrow(0, steps * batch, batch); };
+    const auto frozen = conditioning ? conditioning->frozen.unsqueeze(2) : torch::Tensor();  // [B, H, 1]
     for (int64_t i = 0; i < steps; ++i) {
-      auto rows = [&](const torch::Tensor& t) { return t.narrow(0, i * batch, batch); };
+      // Per token only with conditioning: [B, H, D], the frozen tokens modulated at t = 0.
+      auto rows = [&](const torch::Tensor& x) {
+        auto r = x.narrow(0, i * batch, batch);
+        return conditioning ? torch::where(frozen, clean(x), r) : r;
+      };
       out[static_cast<size_t>(i)].push_back({rows(m.shift_msa), rows(m.gain_msa), rows(m.gate_msa), rows(m.shift_mlp),
                                              rows(m.gain_mlp), rows(m.gate_mlp)});
     }
