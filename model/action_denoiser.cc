@@ -67,11 +67,11 @@ std::vector<std::vector<LayerModulation>> ActionDenoiser::StepModulations(const 
   if (conditioning) t = torch::cat({t, torch::zeros({batch}, t.options())});
   ExpertState all;
   action.EmbedTimesteps(t, &all);
+  const auto frozen = conditioning ? conditioning->frozen.unsqueeze(2) : torch::Tensor();  // [B, H, 1]
+  auto clean = [&](const torch::Tensor& x) { return x.narrow(0, steps * batch, batch); };
   std::vector<std::vector<LayerModulation>> out(static_cast<size_t>(steps));
   for (size_t layer = 0; layer < static_cast<size_t>(mot_->config().num_layers); ++layer) {
     const LayerModulation m = action.block(layer).SplitModulation(all.t_mod);  // Each [rows, 1, D].
-    auto clean = [&](const torch::Tensor& x) { return x.narrow(0, steps * batch, batch); };
-    const auto frozen = conditioning ? conditioning->frozen.unsqueeze(2) : torch::Tensor();  // [B, H, 1]
     for (int64_t i = 0; i < steps; ++i) {
       // Per token only with conditioning: [B, H, D], the frozen tokens modulated at t = 0.
       auto rows = [&](const torch::Tensor& x) {

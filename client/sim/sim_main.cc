@@ -654,6 +654,9 @@ void PrintSummary(const RunOptions& run, const SuccessTally& tally, const Execut
   }
 }
 
+// sum / n, 0 for n = 0 (a mean over no steps or no prefetches).
+double MeanOrZero(double sum, int64_t n) { return n > 0 ? sum / static_cast<double>(n) : 0.0; }
+
 nlohmann::json EpisodeJson(const EpisodeResult& r) {
   return {{"task", r.task},
           {"seed", r.seed},
@@ -663,10 +666,10 @@ nlohmann::json EpisodeJson(const EpisodeResult& r) {
           {"chunks_executed", r.chunks_executed},
           {"frames_pushed", r.frames_pushed},
           {"late_prefetches", r.late_prefetches},
-          {"mean_lead_steps", r.prefetches ? static_cast<double>(r.lead_sum) / static_cast<double>(r.prefetches) : 0.0},
+          {"mean_lead_steps", MeanOrZero(static_cast<double>(r.lead_sum), r.prefetches)},
           {"wait_s", r.wait_s},
-          {"boundary_jerk", r.boundary_jerk_steps ? r.boundary_jerk_sum / r.boundary_jerk_steps : 0.0},
-          {"within_jerk", r.within_jerk_steps ? r.within_jerk_sum / r.within_jerk_steps : 0.0},
+          {"boundary_jerk", MeanOrZero(r.boundary_jerk_sum, r.boundary_jerk_steps)},
+          {"within_jerk", MeanOrZero(r.within_jerk_sum, r.within_jerk_steps)},
           {"wall_s", r.wall_s},
           {"physics_s", r.physics_s},
           {"render_s", r.render_s},
@@ -703,19 +706,18 @@ void WriteSummaryJson(const Setup& s, const std::vector<EpisodeResult>& results,
   nlohmann::json tj = nlohmann::json::object();
   for (const auto& [t, ns] : tally.per_task) tj[t] = {{"episodes", ns.first}, {"successes", ns.second}};
   j["tasks"] = tj;
-  j["totals"] = {
-      {"episodes", tally.total},
-      {"successes", tally.ok},
-      {"steps", steps},
-      {"queries", queries},
-      {"frames_pushed", frames},
-      {"chunks_executed", chunks},
-      {"sessions_reopened", sessions_reopened},
-      {"late_prefetches", late},
-      {"mean_lead_steps", prefetches ? static_cast<double>(lead_sum) / static_cast<double>(prefetches) : 0.0},
-      {"wait_s", exec.wait_s},
-      {"boundary_jerk", exec.boundary_jerk},
-      {"within_jerk", exec.within_jerk}};
+  j["totals"] = {{"episodes", tally.total},
+                 {"successes", tally.ok},
+                 {"steps", steps},
+                 {"queries", queries},
+                 {"frames_pushed", frames},
+                 {"chunks_executed", chunks},
+                 {"sessions_reopened", sessions_reopened},
+                 {"late_prefetches", late},
+                 {"mean_lead_steps", MeanOrZero(static_cast<double>(lead_sum), prefetches)},
+                 {"wait_s", exec.wait_s},
+                 {"boundary_jerk", exec.boundary_jerk},
+                 {"within_jerk", exec.within_jerk}};
   std::ofstream out(absl::GetFlag(FLAGS_summary_json));
   out << j.dump(2) << "\n";
   if (!out) Die("cannot write " + absl::GetFlag(FLAGS_summary_json));

@@ -2,6 +2,7 @@
 
 #include <filesystem>
 #include <iostream>
+#include <sstream>
 #include <stdexcept>
 
 #ifdef STWAM_HAVE_OPENSSL
@@ -89,7 +90,8 @@ std::string EpisodeDigest(const RecordedEpisode& episode) {
   return d.Hex();
 }
 
-EncodeCache::EncodeCache(std::string dir, std::string setup_key) : dir_(std::move(dir)), setup_key_(std::move(setup_key)) {}
+EncodeCache::EncodeCache(std::string dir, std::string setup_key)
+    : dir_(std::move(dir)), setup_key_(std::move(setup_key)) {}
 
 std::string EncodeCache::SetupDir() const { return (fs::path(dir_) / setup_key_).string(); }
 

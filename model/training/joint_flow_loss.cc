@@ -157,8 +157,7 @@ JointLoss JointFlowLoss::Compute(const TrainingBatch& b, const FlowDraws& draws,
   const bool any_prefix = out.action_delay.numel() > 0 && out.action_delay.max().item<int64_t>() > 0;
   torch::Tensor prefix;  // bool [B, H]
   if (any_prefix) {
-    prefix = torch::arange(horizon, torch::kLong).unsqueeze(0) < out.action_delay.unsqueeze(1);
-    prefix = prefix.to(b.actions.device());
+    prefix = (torch::arange(horizon, torch::kLong).unsqueeze(0) < out.action_delay.unsqueeze(1)).to(b.actions.device());
     noisy_action = torch::where(prefix.unsqueeze(2), b.actions, noisy_action);
   }
   auto target_vae = FlowMatchScheduler::VelocityTarget(b.vae_latents, noise_vae);
@@ -183,7 +182,7 @@ JointLoss JointFlowLoss::Compute(const TrainingBatch& b, const FlowDraws& draws,
   auto action_per_step =
       (out.pred_action.to(torch::kFloat32) - target_action.to(torch::kFloat32)).pow(2).mean(2);  // [B, H]
   auto action_pad = b.action_is_pad.defined() ? b.action_is_pad.to(device, torch::kBool) : torch::Tensor();
-  if (any_prefix) action_pad = action_pad.defined() ? action_pad.logical_or(prefix.to(device)) : prefix.to(device);
+  if (any_prefix) action_pad = action_pad.defined() ? action_pad.logical_or(prefix) : prefix;
   auto action_per_sample = MaskedMean(action_per_step, action_pad);
 
   out.weight_video = scheduler_.TrainingWeight(t_video).reshape({batch}).to(torch::kFloat32);

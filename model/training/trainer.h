@@ -102,16 +102,6 @@ class Trainer {
   // DINO latents [B, D, T, h, w] of `frames` [B, T, 3, H, W]: frame 0 with autograd, the rest without.
   torch::Tensor EncodeDinoClips(const torch::Tensor& frames);
 
-  struct EncodedEpisode;
-  // What the cached encodings depend on besides the episode: encoder weights and config, clip settings.
-  std::string EncodeSetupKey() const;
-  // Fills enc's latents from the cache entry `key` when it is there and fits `steps`.
-  bool FromCache(const EncodeCache& cache, const std::string& key, int64_t steps, EncodedEpisode* enc);
-  // Every step's model input [T, 3, H, W] on the device.
-  torch::Tensor ComposeAllFrames(const RecordedEpisode& episode) const;
-  // Runs the frozen encoders over the episode (or keeps its frames, with train_dino) into enc.
-  void EncodeEpisode(const RecordedEpisode& episode, EncodedEpisode* enc);
-
   struct EncodedEpisode {
     torch::Tensor dino;       // [T, D, h, w] on the device (frozen DINO only).
     torch::Tensor images;     // [T, 3, H, W] float16 composed frames (trained DINO only).
@@ -120,6 +110,15 @@ class Trainer {
     torch::Tensor states;     // [T, S] normalised.
     int64_t text = 0;         // Index into text_contexts_.
   };
+
+  // What the cached encodings depend on besides the episode: encoder weights and config, clip settings.
+  std::string EncodeSetupKey() const;
+  // Fills enc's latents from the cache entry `key` when it is there and fits `steps`.
+  bool FromCache(const EncodeCache& cache, const std::string& key, int64_t steps, EncodedEpisode* enc);
+  // Every step's model input [T, 3, H, W] on the device.
+  torch::Tensor ComposeAllFrames(const RecordedEpisode& episode) const;
+  // Runs the frozen encoders over the episode (or keeps its frames, with train_dino) into enc.
+  void EncodeEpisode(const RecordedEpisode& episode, EncodedEpisode* enc);
 
   std::unique_ptr<StwamModel> model_;
   const EpisodeDataset& data_;
