@@ -29,6 +29,16 @@ target_link_libraries(stwam_model PRIVATE stwam_common absl::strings)
 target_compile_options(stwam_model PUBLIC ${TORCH_CXX_FLAGS})
 stwam_set_warnings(stwam_model)
 stwam_torch_pch(stwam_model)
+# LibTorch 1.x: attention.cc spreads the attention heads over LibTorch's OpenMP pool with at::parallel_for,
+# whose OpenMP code is inlined into the caller, so that file is compiled with OpenMP (and without the
+# precompiled header, which is not). LibTorch 2.x uses its fused attention there, and a wheel's LibTorch
+# brings its own OpenMP runtime, which a second one must not join.
+if(Torch_VERSION VERSION_LESS 2)
+  find_package(OpenMP REQUIRED COMPONENTS CXX)
+  set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/mot/attention.cc PROPERTIES
+    SKIP_PRECOMPILE_HEADERS ON COMPILE_OPTIONS "${OpenMP_CXX_FLAGS}")
+  target_link_libraries(stwam_model PRIVATE ${OpenMP_CXX_LIBRARIES})
+endif()
 
 # stwam_training: datasets, the joint flow loss and the trainer; linked by stwam-train and the tests only.
 file(GLOB STWAM_TRAINING_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/training/*.cc)

@@ -8,8 +8,12 @@
 //     spinning pools on the same cores were measured several times slower; the reference BLAS is
 //     single-threaded anyway.
 // The server's gRPC, image-decoding and /metrics threads do I/O and decoding only (server/README.md).
+// The same call sets glibc's allocator to keep freed memory: by default every tensor above its mmap
+// threshold (128 KiB, growing with use) is a fresh mapping whose pages fault in on first touch, which
+// cost the VAE more than its convolutions (a batch-4 VAE pass 46-69 ms against 21 ms without).
 #pragma once
 
+#include <cstddef>
 #include <string>
 
 namespace stwam {
@@ -21,6 +25,9 @@ struct CpuThreads {
   int blas = 1;              // Threads one BLAS call may use (OpenBLAS's own setting; 1 for the reference BLAS).
   std::string blas_library;  // Real path of the loaded BLAS, e.g. ".../openblas-openmp/libopenblasp-r0.3.21.so".
   std::string blas_kind;     // "openblas-openmp", "openblas-pthread", "openblas-sequential" or "reference".
+  // Blocks up to this size come from (and return to) the heap instead of their own mapping; 0 when
+  // the allocator was left as it was (the environment already tunes glibc's malloc).
+  size_t malloc_mmap_threshold = 0;
 };
 
 // CPUs this process may run on: the affinity mask, capped by /sys/fs/cgroup/cpu.max when that sets a
@@ -32,10 +39,13 @@ int AvailableCpus();
 int CgroupCpuLimit(const std::string& cpu_max);
 
 // Applies the rule above for `requested` threads (0 = AvailableCpus(); < 0 is treated as 0) and
-// returns what it set. Process-wide; call it before the first model call, from any one thread.
+// the allocator setting (unless MALLOC_MMAP_THRESHOLD_, MALLOC_TRIM_THRESHOLD_ or a glibc.malloc
+// tunable in GLIBC_TUNABLES is set), and returns what it set. Process-wide; call it before the first
+// model call, from any one thread.
 CpuThreads ConfigureCpuThreads(int requested);
 
-// One line for logs and benchmark headers: "intra-op 2, BLAS openblas-openmp 2 (.../libopenblasp-r0.3.21.so), 2 CPUs".
+// One line for logs and benchmark headers: "intra-op 2, BLAS openblas-openmp 2 (.../libopenblasp-r0.3.21.so), 2 CPUs,
+// malloc keeps freed blocks up to 32 MiB".
 std::string Describe(const CpuThreads& threads);
 
 }  // namespace stwam

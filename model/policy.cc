@@ -71,9 +71,27 @@ class StwamPolicy final : public Policy {
   }
 
   PolicyOutput Act(const std::vector<PolicyQuery>& batch) override {
-    torch::NoGradGuard no_grad;
     if (batch.empty()) throw std::invalid_argument("Act needs at least one query");
     for (size_t i = 0; i < batch.size(); ++i) Validate(batch[i], i);
+    // Guided RTC differentiates through the action expert. Everything else runs in inference mode,
+    // which drops autograd's bookkeeping (about a tenth of a CPU chunk); its results are copied out
+    // of it so that callers may change them in place.
+    if (std::any_of(batch.begin(), batch.end(), [&](const PolicyQuery& q) { return q.rtc && !Conditioned(*q.rtc); })) {
+      torch::NoGradGuard no_grad;
+      return Run(batch, /*guided=*/true);
+    }
+    PolicyOutput out;
+    {
+      c10::InferenceMode inference;
+      out = Run(batch, /*guided=*/false);
+    }
+    out.actions = out.actions.clone();
+    out.current_dino = out.current_dino.clone();
+    return out;
+  }
+
+ private:
+  PolicyOutput Run(const std::vector<PolicyQuery>& batch, bool guided) {
     const auto start = Clock::now();
     const auto device = options_.device;
     const auto model = torch::TensorOptions().device(device).dtype(options_.dtype);
@@ -123,10 +141,9 @@ class StwamPolicy final : public Policy {
     const auto conditioning = Conditioning(batch, model);
     const RtcConditioning* conditioned = conditioning.frozen.defined() ? &conditioning : nullptr;
     auto actions =
-        std::any_of(batch.begin(), batch.end(), [&](const PolicyQuery& q) { return q.rtc && !Conditioned(*q.rtc); })
-            ? denoiser_->DenoiseGuided(prepared, noise, schedule_.timesteps, schedule_.deltas, Guidance(batch, model),
-                                       conditioned)
-            : denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas, nullptr, conditioned);
+        guided ? denoiser_->DenoiseGuided(prepared, noise, schedule_.timesteps, schedule_.deltas,
+                                          Guidance(batch, model), conditioned)
+               : denoiser_->Denoise(prepared, noise, schedule_.timesteps, schedule_.deltas, nullptr, conditioned);
     out.actions = model_->normalizer().UnnormalizeAction(actions.to(torch::kFloat32)).to(torch::kCPU).contiguous();
     for (size_t i = 0; i < batch.size(); ++i) {
       if (const auto& rtc = batch[i].rtc) {
@@ -141,7 +158,6 @@ class StwamPolicy final : public Policy {
     return out;
   }
 
- private:
   torch::Tensor InitialNoise(const std::optional<uint64_t>& seed) const {
     // Same draw as the official torch.randn((1, H, A), generator=Generator("cpu").manual_seed(seed)).
     const std::vector<int64_t> shape = {1, config_.action_horizon, config_.action_dim};

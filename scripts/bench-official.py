@@ -42,6 +42,9 @@ re-executes itself with /usr/bin/python3 when `python3` has no torch):
   --threads         torch.set_num_threads on the Python side, --threads for stwam-bench / stwam-act
   --blas_threads    OPENBLAS_NUM_THREADS set before torch loads, inherited by the C++ runs (default 1;
                     0 leaves the environment alone)
+  --malloc          keep (default): the Python side gets the glibc malloc setting that every stwam binary
+                    applies (model/cpu_threads.h: freed blocks up to 32 MiB stay in the heap, so large
+                    tensors do not page-fault in afresh); default: the Python side keeps glibc's defaults
   --iters/--warmup  timed repeats and warm-ups per batch size (defaults 20 and 3, as the official
                     scripts/benchmark_action_chunk_latency.py)
   --seed            weights seed (the model is rebuilt identically from it); also the noise seed
@@ -118,6 +121,8 @@ def parse_args():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--blas_threads", type=int, default=1,
                    help="OPENBLAS_NUM_THREADS (and GOTO/BLIS) set before torch loads; 0 leaves the environment alone")
+    p.add_argument("--malloc", choices=["keep", "default"], default="keep",
+                   help="keep: the Python side gets the stwam binaries' glibc malloc setting; default: glibc's")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
@@ -709,19 +714,35 @@ def describe_official_config():
     return f"our {ARGS.preset or ARGS.config} config.json (sizes mapped by scripts/bench_official_model.py); " + what
 
 
+def keep_freed_memory():
+    """The glibc malloc setting of model/cpu_threads.cc (ConfigureCpuThreads), in this process."""
+    if ARGS.malloc != "keep":
+        return "glibc defaults"
+    if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")):
+        return "as the environment set it"
+    import ctypes
+    libc = ctypes.CDLL("libc.so.6")
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    if libc.mallopt(m_mmap_threshold, 32 << 20) != 1:
+        return "glibc defaults (mallopt refused)"
+    libc.mallopt(m_trim_threshold, 1 << 30)
+    return "keeps freed blocks up to 32 MiB"
+
+
 def main():
     out_dir = Path(ARGS.out).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     model_dir = out_dir / "model"
     batches = [int(b) for b in str(ARGS.batch).split(",") if b.strip()]
     torch.set_num_threads(ARGS.threads)
+    malloc = keep_freed_memory()
     off = import_official(ARGS.official_dir)
     prov = official_provenance(ARGS.official_dir)
     log(f"official code: {prov['path']} (commit {prov['commit'] or 'unknown'}, wan22 sha256 "
         f"{prov['src_fastwam_models_wan22_sha256'][:12]})")
     log("shims: " + ("; ".join(SHIMS) if SHIMS else "none needed"))
     log(f"torch {torch.__version__}, threads {torch.get_num_threads()}, OPENBLAS_NUM_THREADS="
-        f"{os.environ.get('OPENBLAS_NUM_THREADS')}, BLAS {loaded_blas()}")
+        f"{os.environ.get('OPENBLAS_NUM_THREADS')}, BLAS {loaded_blas()}, malloc {malloc}")
     if ARGS.no_export:
         log("--no_export: built on the device and timed only (no model directory, parity or C++ runs)")
     else:
@@ -735,7 +756,7 @@ def main():
                "device": str(DEVICE), "dtype": ARGS.dtype, "build": notes,
                "device_name": torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else None,
                "torch": torch.__version__, "torch_cuda": getattr(torch.version, "cuda", None),
-               "threads": ARGS.threads, "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS"),
+               "threads": ARGS.threads, "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS"), "malloc": malloc,
                "blas": loaded_blas(), "iters": ARGS.iters, "warmup": ARGS.warmup, "seed": ARGS.seed, "results": {}}
     if not ARGS.no_export:
         bom.export_model_dir(model, text_encoder, S, model_dir, save_safetensors,

@@ -28,38 +28,9 @@ torch::ScalarType NormaliseDtype(torch::ScalarType param_dtype) {
   return param_dtype == torch::kFloat64 ? torch::kFloat64 : torch::kFloat32;
 }
 
-// Debian's LibTorch 1.13 links the reference (netlib) BLAS, so at::linear / at::bmm on CPU run at a
-// few GFLOP/s; oneDNN, which the same build ships, is 10-50x faster for float32 (measured: the
-// ViT-S/16 MLP up-projection for 5 frames, 666 ms -> 14 ms). Dense float32 CPU tensors therefore go
-// through mkldnn_linear; everything else (CUDA, bf16/fp16, float64) through at::linear.
-bool UseOneDnn(const torch::Tensor& x) {
-  return x.device().is_cpu() && x.scalar_type() == torch::kFloat32 && x.layout() == torch::kStrided && at::hasMKLDNN();
-}
-
-// y = x W^T + b over the last dimension.
-torch::Tensor Linear(const torch::Tensor& x, const torch::Tensor& weight, const torch::Tensor& bias) {
-  if (!UseOneDnn(x) || x.numel() == 0) return at::linear(x, weight, bias);
-  auto sizes = x.sizes().vec();
-  sizes.back() = weight.size(0);
-  auto y = at::mkldnn_linear(x.reshape({-1, x.size(-1)}).to_mkldnn(), weight.contiguous(), bias).to_dense();
-  return y.view(sizes);
-}
-
-// How softmax(q k^T / sqrt(hd)) v is computed for a given dtype/device.
-enum class AttentionPath {
-  kSdpa,    // LibTorch 2.x: at::scaled_dot_product_attention (applies the scale itself).
-  kOneDnn,  // 1.x, float32 CPU: one oneDNN GEMM pair per (frame, head); q carries the scale.
-  kMatmul,  // 1.x otherwise: batched matmul + float32 softmax; q carries the scale.
-};
-
-AttentionPath ChooseAttention(const torch::Tensor& x) {
-#if TORCH_VERSION_MAJOR >= 2
-  (void)x;
-  return AttentionPath::kSdpa;
-#else
-  return UseOneDnn(x) ? AttentionPath::kOneDnn : AttentionPath::kMatmul;
-#endif
-}
+// Whether attention applies 1/sqrt(head_dim) itself (LibTorch 2.x's fused attention) rather than
+// taking it folded into q.
+constexpr bool kAttentionScales = TORCH_VERSION_MAJOR >= 2;
 
 }  // namespace
 
@@ -95,11 +66,11 @@ class DinoBlockImpl : public torch::nn::Module {
     // it can never go stale after a reload or a dtype/device change of the parameters.
     auto w_qkv = torch::cat({q_proj->weight, k_proj->weight, v_proj->weight}, 0);
     auto b_qkv = torch::cat({q_proj->bias, torch::zeros_like(q_proj->bias), v_proj->bias}, 0);
-    auto qkv = Linear(h, w_qkv, b_qkv).view({n, s, 3, num_heads_, head_dim_});
+    auto qkv = at::linear(h, w_qkv, b_qkv).view({n, s, 3, num_heads_, head_dim_});
 
     // Rotate q and k together, writing them straight into head-major [2, N, H, S, hd] storage,
     // which attention wants anyway. rotate_half(x) * sin == swap_halves(x) * sin_signed.
-    // A trainer fine-tuning the encoder needs autograd, which out= kernels and oneDNN tensors lack:
+    // A trainer fine-tuning the encoder needs autograd, which out= kernels lack:
     // then the same arithmetic runs out of place.
     const bool with_grad = qkv.requires_grad();
     auto qk = qkv.narrow(2, 0, 2);
@@ -117,43 +88,21 @@ class DinoBlockImpl : public torch::nn::Module {
     auto v = qkv.select(2, 2);              // [N, S, H, hd], strided.
 
     torch::Tensor attn;  // [N, S, H, hd]
-    auto path = ChooseAttention(x);
-    if (with_grad && path == AttentionPath::kOneDnn) path = AttentionPath::kMatmul;  // Both fold the scale into q.
-    switch (path) {
-      case AttentionPath::kSdpa:
 #if TORCH_VERSION_MAJOR >= 2
-        attn = at::scaled_dot_product_attention(q, k, v.transpose(1, 2)).transpose(1, 2);
+    attn = at::scaled_dot_product_attention(q, k, v.transpose(1, 2)).transpose(1, 2);
+#else
+    auto scores = at::matmul(q, k.transpose(-2, -1));  // q carries the scale.
+    auto probs = x.scalar_type() == torch::kFloat32 || x.scalar_type() == torch::kFloat64
+                     ? at::softmax(scores, -1)
+                     : at::softmax(scores, -1, torch::kFloat32).to(x.scalar_type());
+    attn = at::matmul(probs, v.transpose(1, 2)).transpose(1, 2);
 #endif
-        break;
-      case AttentionPath::kOneDnn: {
-        // Per (frame, head): scores = q k^T (k as the GEMM weight), out = p v (v^T as the weight).
-        auto v_t = v.permute({0, 2, 3, 1}).contiguous();  // [N, H, hd, S]
-        attn = torch::empty({n, s, num_heads_, head_dim_}, qkv.options());
-        for (int64_t i = 0; i < n; ++i) {
-          for (int64_t j = 0; j < num_heads_; ++j) {
-            auto scores = at::mkldnn_linear(q[i][j].to_mkldnn(), k[i][j], c10::nullopt).to_dense();
-            auto probs = at::softmax(scores, -1);
-            attn.select(0, i).select(1, j).copy_(
-                at::mkldnn_linear(probs.to_mkldnn(), v_t[i][j], c10::nullopt).to_dense());
-          }
-        }
-        break;
-      }
-      case AttentionPath::kMatmul: {
-        auto scores = at::matmul(q, k.transpose(-2, -1));
-        auto probs = x.scalar_type() == torch::kFloat32 || x.scalar_type() == torch::kFloat64
-                         ? at::softmax(scores, -1)
-                         : at::softmax(scores, -1, torch::kFloat32).to(x.scalar_type());
-        attn = at::matmul(probs, v.transpose(1, 2)).transpose(1, 2);
-        break;
-      }
-    }
     attn = attn.reshape({n, s, dim_});
-    auto y = torch::addcmul(x, Linear(attn, o_proj->weight, o_proj->bias), lambda1);
+    auto y = torch::addcmul(x, at::linear(attn, o_proj->weight, o_proj->bias), lambda1);
 
     auto m = at::layer_norm(y, {dim_}, norm2->weight, norm2->bias, eps_);
-    m = at::gelu(Linear(m, up_proj->weight, up_proj->bias));
-    m = Linear(m, down_proj->weight, down_proj->bias);
+    m = at::gelu(at::linear(m, up_proj->weight, up_proj->bias));
+    m = at::linear(m, down_proj->weight, down_proj->bias);
     return torch::addcmul(y, m, lambda2);
   }
 
@@ -256,8 +205,8 @@ DinoEncoderImpl::Rope DinoEncoderImpl::RopeFor(int64_t grid_h, int64_t grid_w, c
   auto sign = torch::cat({-torch::ones({hd / 2}), torch::ones({hd / 2})}).view({1, hd});
   auto full_sin = torch::cat({torch::zeros({prefix, hd}), sin * sign}, 0);
   // Slot 0 rotates q, slot 1 rotates k. Where attention does not apply 1/sqrt(head_dim) itself, q
-  // takes it here, for free. The path depends only on dtype and device, which are part of the key.
-  const double q_scale = ChooseAttention(like) == AttentionPath::kSdpa ? 1.0 : 1.0 / std::sqrt(static_cast<double>(hd));
+  // takes it here, for free.
+  const double q_scale = kAttentionScales ? 1.0 : 1.0 / std::sqrt(static_cast<double>(hd));
   Rope rope;
   rope.cos = torch::stack({full_cos * q_scale, full_cos}, 1).unsqueeze(2).to(device, like.scalar_type());
   rope.sin = torch::stack({full_sin * q_scale, full_sin}, 1).unsqueeze(2).to(device, like.scalar_type());

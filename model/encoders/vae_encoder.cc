@@ -156,8 +156,7 @@ class ChannelRmsNormImpl : public torch::nn::Module {
     Tensor xl = x.movedim(1, -1);
     Tensor denom = at::linalg_vector_norm(xl, 2, {-1}, /*keepdim=*/true).clamp_min(1e-12);
     Tensor y = xl / denom;
-    y.mul_(scale_);
-    y.mul_(gamma.view({-1}));
+    y.mul_(gamma.view({-1}) * scale_);  // One pass over the activations instead of two.
     return y.movedim(-1, 1);
   }
 

@@ -7,10 +7,10 @@ ActionExpertImpl::ActionExpertImpl(const ExpertConfig& expert, const MoTConfig& 
   head_ = register_module("head", torch::nn::Linear(expert.hidden_dim, expert.out_dim));
 }
 
-torch::Tensor ActionExpertImpl::EmbedActions(const torch::Tensor& actions) { return action_encoder_->forward(actions); }
+torch::Tensor ActionExpertImpl::EmbedActions(const torch::Tensor& actions) { return Project(action_encoder_, actions); }
 
 RopeTable ActionExpertImpl::Rope(int64_t horizon) const { return Rope1D(horizon, mot_.head_dim, mot_.rope_theta); }
 
-torch::Tensor ActionExpertImpl::Head(const torch::Tensor& tokens) { return head_->forward(tokens); }
+torch::Tensor ActionExpertImpl::Head(const torch::Tensor& tokens) { return Project(head_, tokens); }
 
 }  // namespace stwam

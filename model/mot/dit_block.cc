@@ -22,23 +22,34 @@ LayerModulation DiTBlockImpl::SplitModulation(const torch::Tensor& t_mod) const 
 
 AttentionInputs DiTBlockImpl::BeginLayer(const torch::Tensor& x, const LayerModulation& mod, const RopeTable& rope) {
   auto h = Modulate(PlainLayerNorm(x, eps_), mod.shift_msa, mod.gain_msa);
-  auto q = self_attn_->norm_q->forward(self_attn_->q->forward(h));
-  auto k = self_attn_->norm_k->forward(self_attn_->k->forward(h));
-  auto v = self_attn_->v->forward(h);
+  auto& p = *self_attn_;
+  torch::Tensor q, k, v;
+  if (torch::GradMode::is_enabled()) {
+    q = Project(p.q, h), k = Project(p.k, h), v = Project(p.v, h);
+  } else {
+    // Without autograd one GEMM computes q|k|v; its weight is concatenated per call (a few microseconds,
+    // and never stale after a reload or a dtype or device change).
+    auto qkv = torch::linear(h, torch::cat({p.q->weight, p.k->weight, p.v->weight}),
+                             torch::cat({p.q->bias, p.k->bias, p.v->bias}))
+                   .chunk(3, -1);
+    q = qkv[0], k = qkv[1], v = qkv[2];
+  }
+  q = p.norm_q->forward(q);
+  k = p.norm_k->forward(k);
   return {ApplyRope(q, rope, num_heads_), ApplyRope(k, rope, num_heads_), v};
 }
 
 CrossAttentionContext DiTBlockImpl::ProjectContext(const torch::Tensor& context, const torch::Tensor& mask) {
-  return {cross_attn_->norm_k->forward(cross_attn_->k->forward(context)), cross_attn_->v->forward(context), mask};
+  return {cross_attn_->norm_k->forward(Project(cross_attn_->k, context)), Project(cross_attn_->v, context), mask};
 }
 
 torch::Tensor DiTBlockImpl::FinishLayer(const torch::Tensor& x, const torch::Tensor& attention,
                                         const LayerModulation& mod, const CrossAttentionContext& context) {
-  auto out = torch::addcmul(x, mod.gate_msa, self_attn_->o->forward(attention));
-  auto q = cross_attn_->norm_q->forward(cross_attn_->q->forward(norm3_->forward(out)));
+  auto out = torch::addcmul(x, mod.gate_msa, Project(self_attn_->o, attention));
+  auto q = cross_attn_->norm_q->forward(Project(cross_attn_->q, norm3_->forward(out)));
   torch::Tensor mask;
   if (context.mask.defined()) mask = context.mask.unsqueeze(1);  // [B, 1, L]: same for every query.
-  out = out + cross_attn_->o->forward(MultiHeadAttention(q, context.k, context.v, num_heads_, mask));
+  out = out + Project(cross_attn_->o, MultiHeadAttention(q, context.k, context.v, num_heads_, mask));
   auto h = Modulate(PlainLayerNorm(out, eps_), mod.shift_mlp, mod.gain_mlp);
   return torch::addcmul(out, mod.gate_mlp, ffn_->forward(h));
 }

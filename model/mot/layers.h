@@ -4,6 +4,8 @@
 
 #include <torch/torch.h>
 
+#include "model/mot/attention.h"
+
 namespace stwam {
 
 // RMSNorm over the last dimension with a learned scale; statistics in float32 (as the official
@@ -55,6 +57,11 @@ class AttentionProjectionsImpl : public torch::nn::Module {
 };
 TORCH_MODULE(AttentionProjections);
 
+// x W^T + b of a Linear module through at::linear, which runs a 3D input as one GEMM with the bias;
+// LinearImpl::forward multiplies, then adds the bias in a second kernel (about 2 us more per call at the
+// experts' sizes, where a flow step makes dozens of calls). Same autograd as forward.
+torch::Tensor Project(const torch::nn::Linear& linear, const torch::Tensor& x);
+
 // x * gain + shift, in one kernel (gain = 1 + the official scale).
 torch::Tensor Modulate(const torch::Tensor& x, const torch::Tensor& shift, const torch::Tensor& gain);
 
@@ -80,10 +87,5 @@ RopeTable Rope3D(int64_t frames, int64_t height, int64_t width, int64_t head_dim
 // Rotates adjacent channel pairs of every head of x [B, S, heads*head_dim] by the table; math in
 // float32, result in x's dtype.
 torch::Tensor ApplyRope(const torch::Tensor& x, const RopeTable& rope, int64_t num_heads);
-
-// Softmax attention on [B, S, heads*head_dim] tensors with scale 1/sqrt(head_dim). `mask` is an
-// optional bool [Sq, Sk] or [B, Sq, Sk] (true = may attend). Returns [B, Sq, heads*head_dim].
-torch::Tensor MultiHeadAttention(const torch::Tensor& q, const torch::Tensor& k, const torch::Tensor& v,
-                                 int64_t num_heads, const torch::Tensor& mask = {});
 
 }  // namespace stwam

@@ -1,7 +1,10 @@
 #include "model/cpu_threads.h"
 
 #include <gtest/gtest.h>
+#include <malloc.h>
 #include <torch/torch.h>
+
+#include <cstdlib>
 
 namespace stwam {
 namespace {
@@ -40,6 +43,23 @@ TEST(CpuThreads, OnePoolForLibTorchAndBlas) {
   const auto a = torch::randn({64, 48}, torch::kFloat64), b = torch::randn({48, 32}, torch::kFloat64);
   EXPECT_TRUE(torch::allclose(torch::mm(a, b), (a.unsqueeze(2) * b.unsqueeze(0)).sum(1)));
   ConfigureCpuThreads(saved);
+}
+
+// After ConfigureCpuThreads a large tensor (8 MiB, the size of a batch-4 VAE activation) comes from the
+// heap, which keeps freed memory for the next one, rather than from a mapping of its own, whose pages
+// fault in afresh on every chunk (glibc's default for blocks above 128 KiB).
+TEST(CpuThreads, LargeTensorsComeFromTheHeap) {
+  if (std::getenv("MALLOC_MMAP_THRESHOLD_") || std::getenv("MALLOC_TRIM_THRESHOLD_") || std::getenv("GLIBC_TUNABLES")) {
+    GTEST_SKIP() << "the environment tunes malloc itself";
+  }
+  const CpuThreads t = ConfigureCpuThreads(torch::get_num_threads());
+  ASSERT_EQ(t.malloc_mmap_threshold, size_t{32} << 20);
+  EXPECT_NE(Describe(t).find("malloc keeps freed blocks up to 32 MiB"), std::string::npos) << Describe(t);
+  const size_t mapped_before = mallinfo2().hblkhd;
+  auto tensor = torch::full({(int64_t{8} << 20) / 4}, 2.0f);
+  const size_t mapped_with = mallinfo2().hblkhd;
+  EXPECT_DOUBLE_EQ(tensor.sum().item<double>(), 2.0 * static_cast<double>(tensor.numel()));
+  EXPECT_LT(mapped_with, mapped_before + (size_t{1} << 20)) << "the 8 MiB tensor got a mapping of its own";
 }
 
 }  // namespace

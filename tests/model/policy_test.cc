@@ -78,6 +78,22 @@ TEST(Policy, BatchedEqualsOneByOneAndSeedsAreDeterministic) {
   EXPECT_GT((policy->Act({other_seed}).actions[0] - again.actions[0]).abs().max().item<float>(), 1e-4);
 }
 
+// Act runs in inference mode, but what it returns is ordinary tensors: a caller may change them in
+// place (the server writes RTC prefixes and history slots), and autograd may see them later.
+TEST(Policy, ResultsAreOrdinaryTensorsCallersMayChange) {
+  auto policy = Policy::Random(PresetConfig("tiny"), 42);
+  auto text = policy->EncodeInstruction("open the drawer");
+  auto out = policy->Act({testing::RandomQuery(*policy, text, 1)});
+  EXPECT_FALSE(out.actions.is_inference());
+  EXPECT_FALSE(out.current_dino.is_inference());
+  const auto before = out.actions.clone();
+  out.actions.add_(1.0);
+  out.current_dino.zero_();
+  EXPECT_TRUE(testing::AllClose(out.actions, before + 1.0, 1e-6, 1e-6));
+  // A second call is not affected by the first one's results being changed.
+  EXPECT_TRUE(torch::equal(policy->Act({testing::RandomQuery(*policy, text, 1)}).actions, before));
+}
+
 // action_noise_scale scales the flow's starting noise: at 0 the chunk no longer depends on the
 // noise seed; in between it differs from both ends.
 TEST(Policy, ActionNoiseScaleScalesTheStartingNoise) {
