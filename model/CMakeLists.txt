@@ -33,7 +33,7 @@ stwam_torch_pch(stwam_model)
 # whose OpenMP code is inlined into the caller, so that file is compiled with OpenMP (and without the
 # precompiled header, which is not). LibTorch 2.x uses its fused attention there, and a wheel's LibTorch
 # brings its own OpenMP runtime, which a second one must not join.
-if(Torch_VERSION VERSION_LESS 2)
+if(DEFINED Torch_VERSION AND Torch_VERSION VERSION_LESS 2)
   find_package(OpenMP REQUIRED COMPONENTS CXX)
   set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/mot/attention.cc PROPERTIES
     SKIP_PRECOMPILE_HEADERS ON COMPILE_OPTIONS "${OpenMP_CXX_FLAGS}")

@@ -84,22 +84,25 @@ namespace {
 // glibc's largest mmap threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX); larger blocks are mapped anyway.
 constexpr size_t kMmapThreshold = size_t{32} << 20;
 
-// Keeps freed blocks in the heap (see the header), unless the environment already tunes malloc.
-// Returns the threshold set, or 0.
-size_t KeepFreedMemory() {
-  const char* tunables = std::getenv("GLIBC_TUNABLES");
-  if (std::getenv("MALLOC_MMAP_THRESHOLD_") || std::getenv("MALLOC_TRIM_THRESHOLD_") ||
-      (tunables && std::strstr(tunables, "glibc.malloc."))) {
-    return 0;
-  }
+// Keeps freed blocks in the heap (see the header) and says what it did.
+std::string KeepFreedMemory(size_t* threshold) {
+  *threshold = 0;
+  if (MallocTunedByEnvironment()) return "as the environment set it";
   // Setting the thresholds also turns off glibc's dynamic adjustment of them. The trim threshold keeps
   // the heap's free top (a chunk's activations) for the next chunk instead of returning it.
-  if (mallopt(M_MMAP_THRESHOLD, static_cast<int>(kMmapThreshold)) != 1) return 0;
+  if (mallopt(M_MMAP_THRESHOLD, static_cast<int>(kMmapThreshold)) != 1) return "unchanged (mallopt refused)";
   mallopt(M_TRIM_THRESHOLD, 1 << 30);
-  return kMmapThreshold;
+  *threshold = kMmapThreshold;
+  return "keeps freed blocks up to " + std::to_string(kMmapThreshold >> 20) + " MiB";
 }
 
 }  // namespace
+
+bool MallocTunedByEnvironment() {
+  const char* tunables = std::getenv("GLIBC_TUNABLES");
+  return std::getenv("MALLOC_MMAP_THRESHOLD_") || std::getenv("MALLOC_TRIM_THRESHOLD_") ||
+         (tunables && std::strstr(tunables, "glibc.malloc."));
+}
 
 CpuThreads ConfigureCpuThreads(int requested) {
   CpuThreads t;
@@ -121,7 +124,7 @@ CpuThreads ConfigureCpuThreads(int requested) {
     t.blas = 1;
   }
   torch::set_num_threads(t.intra_op);
-  t.malloc_mmap_threshold = KeepFreedMemory();
+  t.malloc = KeepFreedMemory(&t.malloc_mmap_threshold);
   return t;
 }
 
@@ -130,11 +133,7 @@ std::string Describe(const CpuThreads& t) {
   out << "intra-op " << t.intra_op << ", BLAS " << t.blas_kind << " " << t.blas;
   if (!t.blas_library.empty()) out << " (" << t.blas_library << ")";
   out << ", " << t.available_cpus << " CPU" << (t.available_cpus == 1 ? "" : "s");
-  if (t.malloc_mmap_threshold > 0) {
-    out << ", malloc keeps freed blocks up to " << (t.malloc_mmap_threshold >> 20) << " MiB";
-  } else {
-    out << ", malloc as the environment set it";
-  }
+  if (!t.malloc.empty()) out << ", malloc " << t.malloc;
   return out.str();
 }
 

@@ -10,7 +10,7 @@
 // The server's gRPC, image-decoding and /metrics threads do I/O and decoding only (server/README.md).
 // The same call sets glibc's allocator to keep freed memory: by default every tensor above its mmap
 // threshold (128 KiB, growing with use) is a fresh mapping whose pages fault in on first touch, which
-// cost the VAE more than its convolutions (a batch-4 VAE pass 46-69 ms against 21 ms without).
+// cost the VAE more than its convolutions (a batch-4 VAE pass 46-69 ms against 20-21 ms with it).
 #pragma once
 
 #include <cstddef>
@@ -26,8 +26,10 @@ struct CpuThreads {
   std::string blas_library;  // Real path of the loaded BLAS, e.g. ".../openblas-openmp/libopenblasp-r0.3.21.so".
   std::string blas_kind;     // "openblas-openmp", "openblas-pthread", "openblas-sequential" or "reference".
   // Blocks up to this size come from (and return to) the heap instead of their own mapping; 0 when
-  // the allocator was left as it was (the environment already tunes glibc's malloc).
+  // the allocator was left as it was: the environment tunes glibc's malloc, or mallopt refused (as a
+  // sanitizer's allocator does).
   size_t malloc_mmap_threshold = 0;
+  std::string malloc;  // What was done, for Describe: "keeps freed blocks up to 32 MiB", ...
 };
 
 // CPUs this process may run on: the affinity mask, capped by /sys/fs/cgroup/cpu.max when that sets a
@@ -39,10 +41,13 @@ int AvailableCpus();
 int CgroupCpuLimit(const std::string& cpu_max);
 
 // Applies the rule above for `requested` threads (0 = AvailableCpus(); < 0 is treated as 0) and
-// the allocator setting (unless MALLOC_MMAP_THRESHOLD_, MALLOC_TRIM_THRESHOLD_ or a glibc.malloc
-// tunable in GLIBC_TUNABLES is set), and returns what it set. Process-wide; call it before the first
-// model call, from any one thread.
+// the allocator setting (unless MallocTunedByEnvironment()), and returns what it set. Process-wide; call it before the
+// first model call, from any one thread.
 CpuThreads ConfigureCpuThreads(int requested);
+
+// Whether MALLOC_MMAP_THRESHOLD_, MALLOC_TRIM_THRESHOLD_ or a glibc.malloc tunable in GLIBC_TUNABLES is set:
+// then ConfigureCpuThreads leaves malloc alone.
+bool MallocTunedByEnvironment();
 
 // One line for logs and benchmark headers: "intra-op 2, BLAS openblas-openmp 2 (.../libopenblasp-r0.3.21.so), 2 CPUs,
 // malloc keeps freed blocks up to 32 MiB".

@@ -718,7 +718,8 @@ def keep_freed_memory():
     """The glibc malloc setting of model/cpu_threads.cc (ConfigureCpuThreads), in this process."""
     if ARGS.malloc != "keep":
         return "glibc defaults"
-    if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")):
+    if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")) or \
+            "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):
         return "as the environment set it"
     import ctypes
     libc = ctypes.CDLL("libc.so.6")

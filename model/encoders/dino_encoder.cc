@@ -197,7 +197,9 @@ DinoEncoderImpl::Rope DinoEncoderImpl::RopeFor(int64_t grid_h, int64_t grid_w, c
     auto it = rope_cache_.find(key);
     if (it != rope_cache_.end()) return it->second;
   }
-  // Built outside the lock (cheap, deterministic): a concurrent duplicate build is harmless.
+  // Built outside the lock (cheap, deterministic): a concurrent duplicate build is harmless. Never as
+  // inference tensors, which a later fine-tuning pass with autograd could not save for backward.
+  c10::InferenceMode not_inference(false);
   torch::NoGradGuard no_grad;
   auto [cos, sin] = DinoRopeTables(grid_h, grid_w, head_dim_, config_.rope_theta);
   const int64_t prefix = 1 + config_.num_register_tokens, hd = head_dim_;

@@ -24,11 +24,16 @@ AttentionInputs DiTBlockImpl::BeginLayer(const torch::Tensor& x, const LayerModu
   auto h = Modulate(PlainLayerNorm(x, eps_), mod.shift_msa, mod.gain_msa);
   auto& p = *self_attn_;
   torch::Tensor q, k, v;
-  if (torch::GradMode::is_enabled()) {
+  // Without autograd, on the CPU and for small projections, one GEMM computes q|k|v: its weight is
+  // concatenated per call, a copy of at most 1 MiB that stays in cache and can never go stale after a
+  // reload. At the paper's widths (tens of MiB per layer) or on a GPU the copy would cost more than it
+  // saves.
+  constexpr int64_t kMaxFusedBytes = int64_t{1} << 20;
+  const bool fuse = !torch::GradMode::is_enabled() && h.device().is_cpu() &&
+                    3 * p.q->weight.numel() * p.q->weight.element_size() <= kMaxFusedBytes;
+  if (!fuse) {
     q = Project(p.q, h), k = Project(p.k, h), v = Project(p.v, h);
   } else {
-    // Without autograd one GEMM computes q|k|v; its weight is concatenated per call (a few microseconds,
-    // and never stale after a reload or a dtype or device change).
     auto qkv = torch::linear(h, torch::cat({p.q->weight, p.k->weight, p.v->weight}),
                              torch::cat({p.q->bias, p.k->bias, p.v->bias}))
                    .chunk(3, -1);

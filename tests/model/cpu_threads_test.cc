@@ -49,10 +49,9 @@ TEST(CpuThreads, OnePoolForLibTorchAndBlas) {
 // heap, which keeps freed memory for the next one, rather than from a mapping of its own, whose pages
 // fault in afresh on every chunk (glibc's default for blocks above 128 KiB).
 TEST(CpuThreads, LargeTensorsComeFromTheHeap) {
-  if (std::getenv("MALLOC_MMAP_THRESHOLD_") || std::getenv("MALLOC_TRIM_THRESHOLD_") || std::getenv("GLIBC_TUNABLES")) {
-    GTEST_SKIP() << "the environment tunes malloc itself";
-  }
+  if (MallocTunedByEnvironment()) GTEST_SKIP() << "the environment tunes malloc itself";
   const CpuThreads t = ConfigureCpuThreads(torch::get_num_threads());
+  if (t.malloc == "unchanged (mallopt refused)") GTEST_SKIP() << "another allocator (a sanitizer's) serves malloc";
   ASSERT_EQ(t.malloc_mmap_threshold, size_t{32} << 20);
   EXPECT_NE(Describe(t).find("malloc keeps freed blocks up to 32 MiB"), std::string::npos) << Describe(t);
   const size_t mapped_before = mallinfo2().hblkhd;
