@@ -282,9 +282,19 @@ TEST_F(ClientIntegrationSim, RtcWithInjectedLatencyTracksTheDelay) {
                         dir);
   ASSERT_TRUE(j.is_object());
   const auto& ep = j["episodes"][0];
-  EXPECT_EQ(ep["steps"], 40);
-  EXPECT_EQ(ep["queries"], 5);  // Step 0, then one before each replan point 10, 20, 30 and 40.
-  EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}), 5.0);
+  // The random model may open the drawer by chance: which frames its chunks see depends on the timing.
+  const int steps = ep["steps"].get<int>();
+  if (!ep["success"].get<bool>()) {
+    EXPECT_EQ(steps, 40);
+  }
+  EXPECT_LE(steps, 40);
+  // Step 0, then one query before each replan point (10, 20, 30, 40) the episode reached, 3-9 steps early;
+  // 5 for the whole 40 steps.
+  const int queries = ep["queries"].get<int>();
+  EXPECT_GE(queries, 1 + steps / 10);
+  EXPECT_LE(queries, 1 + (steps + 8) / 10);
+  EXPECT_EQ(Metric(server_, "stwam_requests_total", {"rpc=\"StreamSession/Act\"", "code=\"OK\""}),
+            static_cast<double>(queries));
   EXPECT_GE(ep["wait_s"].get<double>(), 0.15);  // At least the first, blocking query.
   EXPECT_GT(ep["within_jerk"].get<double>(), 0.0);
   EXPECT_GT(ep["boundary_jerk"].get<double>(), 0.0);
