@@ -353,6 +353,19 @@ ModelConfig LoadConfigFile(const std::string& path) {
   }
 }
 
+ModelConfig PatchConfig(const ModelConfig& config, const std::string& merge_patch_json) {
+  nlohmann::json patch;
+  try {
+    patch = nlohmann::json::parse(merge_patch_json);
+  } catch (const std::exception& e) {
+    throw std::invalid_argument(std::string("config patch is not valid JSON: ") + e.what());
+  }
+  if (!patch.is_object()) throw std::invalid_argument("config patch must be a JSON object, got " + patch.dump());
+  auto j = nlohmann::json::parse(ConfigToJson(config));
+  j.merge_patch(patch);
+  return ConfigFromJson(j.dump());
+}
+
 void SaveConfigFile(const ModelConfig& config, const std::string& path) {
   std::ofstream out(path, std::ios::trunc);
   if (!out) throw std::runtime_error("cannot write " + path);

@@ -8,6 +8,9 @@
 #   OUT        output folder (default out/eval)
 #   BUILD_DIR  build folder holding stwam-server and stwam-sim (default build/release)
 #   PARALLEL   1 = run the shifts concurrently (the server batches their queries); default 0
+#   SEEDS      scene seeds: test (default; 100000+i, the protocol's, reported and never used to choose a model)
+#              or validation (200000+i, for choosing between models, e.g. training seeds or checkpoints);
+#              the demonstrations use seeds below 10000
 #   MAX_STEPS  control steps before an episode counts as failed (default 250)
 #   SERVER_FLAGS  extra stwam-server flags (default --num_threads=1: several simulators share the CPU)
 set -euo pipefail
@@ -20,6 +23,11 @@ STRENGTH=${STRENGTH:-0.5}
 OUT=${OUT:-out/eval}
 PARALLEL=${PARALLEL:-0}
 MAX_STEPS=${MAX_STEPS:-250}
+case "${SEEDS:-test}" in
+  test) FIRST_SEED=100000 ;;
+  validation) FIRST_SEED=200000 ;;
+  *) echo "SEEDS must be test or validation, got '$SEEDS'"; exit 1 ;;
+esac
 for bin in server/stwam-server client/stwam-sim; do
   [ -x "$BUILD_DIR/$bin" ] || { echo "missing $BUILD_DIR/$bin: build it first (cmake --build $BUILD_DIR)"; exit 1; }
 done
@@ -37,7 +45,7 @@ done
 PORT=$(sed -E 's/.*"grpc_port":([0-9]+).*/\1/' "$OUT/ports.json")
 start=$(date +%s)
 run_shift() {
-  "$BUILD_DIR/client/stwam-sim" --server="127.0.0.1:$PORT" --task=all --episodes="$EPISODES" --seed=100000 \
+  "$BUILD_DIR/client/stwam-sim" --server="127.0.0.1:$PORT" --task=all --episodes="$EPISODES" --seed="$FIRST_SEED" \
     --max_steps="$MAX_STEPS" --shift="$1" --shift_strength="$STRENGTH" --shift_seed=7 --video="$OUT/videos/$1" \
     --summary_json="$OUT/$1.json" >"$OUT/$1.log" 2>&1
 }
@@ -53,13 +61,13 @@ for shift in $SHIFTS; do
   fi
 done
 for p in "${pids[@]}"; do wait "$p"; done
-python3 - "$OUT" "$MODEL_DIR" "$STRENGTH" $SHIFTS <<'PY'
+python3 - "$OUT" "$MODEL_DIR" "$STRENGTH" "${SEEDS:-test} seeds $FIRST_SEED+i" $SHIFTS <<'PY'
 import json, sys, os
-out, model, strength, shifts = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
+out, model, strength, seeds, shifts = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5:]
 res = {s: json.load(open(os.path.join(out, s + ".json"))) for s in shifts}
 tasks = sorted({t for r in res.values() for t in r["tasks"]})
 lines = [f"# Closed-loop success of `{model}` (stwam-sim through stwam-server)", "",
-         f"Episodes per cell: see n; shift strength {strength}; seeds 100000+i; videos under `videos/<shift>/`.", "",
+         f"Episodes per cell: see n; shift strength {strength}; {seeds}; videos under `videos/<shift>/`.", "",
          "| task | " + " | ".join(shifts) + " |", "|---|" + "---|" * len(shifts)]
 for t in tasks + ["all"]:
     cells = []

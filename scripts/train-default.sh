@@ -9,6 +9,8 @@
 #   NOISE      --expert_noise of the recording, metres (default 0: the bundled model; 0.006 measured, not better)
 #   THREADS    stwam-train --threads (default 1, as the bundled model was trained; 2 is faster on an idle
 #              2-core machine but not bit-identical)
+#   CAMERA     camera width and height in pixels (default 64, the demo preset's); other sizes record at that
+#              size and train the preset with --config_patch setting both cameras (front | wrist) to it
 #   STEPS      optimisation steps of the first cosine schedule (default 1500)
 #   STEPS2     steps of the second stage, a warm restart from the first stage's weights on the same data
 #              (default 750; 0 skips it)
@@ -33,23 +35,30 @@ STEPS2=${STEPS2:-750}
 LR2=${LR2:-2e-4}
 OUT=${OUT:-models/default}
 DATA=${DATA:-out/demos}
+CAMERA=${CAMERA:-64}
+PATCH=()
+if [ "$CAMERA" != 64 ]; then
+  PATCH=(--config_patch="{\"image_height\":$CAMERA,\"image_width\":$((2 * CAMERA)),\"cameras\":[\
+{\"name\":\"front\",\"height\":$CAMERA,\"width\":$CAMERA,\"x\":0,\"y\":0},\
+{\"name\":\"wrist\",\"height\":$CAMERA,\"width\":$CAMERA,\"x\":$CAMERA,\"y\":0}]}")
+fi
 cmake -S . -B "$BUILD_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSTWAM_BUILD_TESTS=OFF >/dev/null
 cmake --build "$BUILD_DIR" --target stwam-sim stwam-train
 start=$(date +%s)
 rm -rf "$DATA"
-# 64x64 cameras: the demo preset's camera layout (front | wrist).
-"$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size=64 \
+# The model's camera layout: two CAMERA x CAMERA cameras side by side (front | wrist).
+"$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size="$CAMERA" \
   --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^all|^(pick|push|open)"
 if [ "$DETOUR_DEMOS" -gt 0 ]; then
   # Appended to the same dataset: drawer episodes where the arm is pushed DETOUR metres off the path once and
   # the expert recovers (the learned policy's typical failure was overshooting the handle).
   "$BUILD_DIR/client/stwam-sim" --policy=expert --task=open_drawer --episodes="$DETOUR_DEMOS" --seed=1000 \
-    --camera_size=64 --expert_noise="$NOISE" --expert_detour="$DETOUR" --record="$DATA" | grep -E "^task|^open"
+    --camera_size="$CAMERA" --expert_noise="$NOISE" --expert_detour="$DETOUR" --record="$DATA" | grep -E "^task|^open"
 fi
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
 STAGE1=$OUT
 [ "$STEPS2" -gt 0 ] && STAGE1=$OUT.stage1
-"$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$STAGE1" --steps="$STEPS" \
+"$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$STAGE1" "${PATCH[@]}" --steps="$STEPS" \
   --batch_size="$BATCH" --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 \
   --threads="$THREADS" --train_dino
 if [ "$STEPS2" -gt 0 ]; then

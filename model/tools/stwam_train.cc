@@ -36,6 +36,9 @@
 
 ABSL_FLAG(std::string, data, "", "recorded episodes to train on (stwam-sim --record); required");
 ABSL_FLAG(std::string, preset, "demo", "start from random weights of this preset (demo, tiny, ...)");
+ABSL_FLAG(std::string, config_patch, "",
+          "with --preset: a JSON merge patch (RFC 7386) of the preset's config.json, inline ({...}) or a file, e.g. "
+          "larger cameras");
 ABSL_FLAG(std::string, init, "", "fine-tune this model directory (its dataset stats are recomputed)");
 ABSL_FLAG(std::string, resume, "",
           "continue the run in this model directory: loads the model, optimizer.pt and trainer_state.json; "
@@ -83,7 +86,7 @@ namespace {
 namespace fs = std::filesystem;
 
 struct Flags {
-  std::string data, preset, init, resume, out, device;
+  std::string data, preset, config_patch, init, resume, out, device;
   stwam::TrainerOptions trainer;
   int threads = 0, log_every = 10, max_episodes = 0;
   bool all_episodes = false;
@@ -119,11 +122,36 @@ stwam::TrainerOptions TrainerOptionsFromFlags() {
   return t;
 }
 
+// The --preset's config with the --config_patch (inline JSON or a file) applied; a bad patch ends the run.
+stwam::ModelConfig PresetWithPatch(const Flags& f) {
+  stwam::ModelConfig config;
+  try {
+    config = stwam::PresetConfig(f.preset);
+  } catch (const std::invalid_argument& e) {
+    stwam::FlagError(std::string("--preset: ") + e.what());
+  }
+  if (f.config_patch.empty()) return config;
+  std::string text = f.config_patch;
+  if (text.find('{') == std::string::npos) {
+    std::ifstream in(text);
+    if (!in) stwam::FlagError("--config_patch: cannot read the file '" + text + "'");
+    std::stringstream buffer;
+    buffer << in.rdbuf();
+    text = buffer.str();
+  }
+  try {
+    return stwam::PatchConfig(config, text);
+  } catch (const std::invalid_argument& e) {
+    stwam::FlagError(std::string("--config_patch: ") + e.what());
+  }
+}
+
 Flags FlagsFromCommandLine(int argc, char** argv) {
   stwam::ParseFlags(argc, argv, kUsage);
   Flags f;
   f.data = absl::GetFlag(FLAGS_data);
   f.preset = absl::GetFlag(FLAGS_preset);
+  f.config_patch = absl::GetFlag(FLAGS_config_patch);
   f.init = absl::GetFlag(FLAGS_init);
   f.resume = absl::GetFlag(FLAGS_resume);
   f.out = absl::GetFlag(FLAGS_out);
@@ -147,6 +175,10 @@ Flags FlagsFromCommandLine(int argc, char** argv) {
     f.trainer.encode_cache_dir.clear();
   }
   if (!f.init.empty() && !f.resume.empty()) stwam::FlagError("--init and --resume are exclusive");
+  if (!f.config_patch.empty() && !(f.init.empty() && f.resume.empty())) {
+    stwam::FlagError("--config_patch changes a --preset; a --init or --resume model keeps its own config.json");
+  }
+  if (!f.config_patch.empty()) PresetWithPatch(f);  // A bad patch ends the run before any data is read.
   if (f.keep_stats && f.init.empty()) stwam::FlagError("--keep_stats needs --init (a --resume always keeps them)");
   if (f.out.empty()) f.out = f.resume;
   if (f.out.empty()) stwam::FlagError("--out is required");
@@ -286,7 +318,7 @@ std::unique_ptr<stwam::StwamModel> LoadModel(const Flags& f, uint64_t seed) {
   if (!source.empty()) {
     model = stwam::StwamModel::Load(source);
   } else {
-    model = stwam::StwamModel::Random(stwam::PresetConfig(f.preset), seed);
+    model = stwam::StwamModel::Random(PresetWithPatch(f), seed);
   }
   int64_t trainable = 0;
   for (const auto& c : stwam::CountParameters(model->config())) trainable += c.trainable ? c.count : 0;
@@ -296,14 +328,22 @@ std::unique_ptr<stwam::StwamModel> LoadModel(const Flags& f, uint64_t seed) {
 }
 
 // Encodes the episodes with the frozen encoders, with a progress line; returns the seconds it took.
+// The pass uses every CPU whatever --threads says: its results are the same on any thread count (the
+// encoders are frozen and each output element is computed by one thread), so only the time changes.
 double PrepareTrainer(const Flags& f, bool tty, stwam::Trainer* trainer) {
   const auto prep_start = std::chrono::steady_clock::now();
+  const bool widen = f.threads != 0 && f.threads < stwam::AvailableCpus();
+  if (widen) {
+    std::cerr << "encoding on " << stwam::ConfigureCpuThreads(0).intra_op << " threads (training on " << f.threads
+              << ")\n";
+  }
   trainer->Prepare(/*keep_stats=*/!f.resume.empty() || f.keep_stats,
                    [&](const std::string& stage, int64_t done, int64_t total) {
                      std::fprintf(stderr, "%sencoding episodes with the frozen encoders: %lld/%lld", tty ? "\r" : "",
                                   static_cast<long long>(done), static_cast<long long>(total));
                      if (!tty || done == total) std::fprintf(stderr, "\n");
                    });
+  if (widen) stwam::ConfigureCpuThreads(f.threads);
   const double prep_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - prep_start).count();
   std::cerr << "  encoded in " << Duration(prep_s);
   if (!f.trainer.encode_cache_dir.empty()) {

@@ -37,7 +37,7 @@ OWN_FLAGS = {
     "stwam-bench": ["preset", "model_dir", "config", "device", "dtype", "batch", "iters", "warmup", "threads",
                     "no_static_cache", "json", "count_params", "print_config", "cair"],
     "stwam-train": ["data", "preset", "init", "resume", "out", "steps", "batch_size", "lr", "video_frames",
-                    "train_dino", "keep_stats", "ema_decay", "plot_only"],
+                    "train_dino", "keep_stats", "ema_decay", "plot_only", "config_patch"],
     "stwam-act": ["model_dir", "inputs", "out", "threads", "no_static_cache", "one_by_one"],
 }
 
@@ -120,6 +120,14 @@ def train_checks(binary):
     expect(binary, ["--out", "o"], 2, "--data is required")
     expect(binary, ["--data", "d", "--init", "a", "--resume", "b"], 2, "--init and --resume are exclusive")
     expect(binary, ["--plot_only"], 2, "--plot_only needs --out=MODEL_DIR")
+    expect(binary, ["--data", "d", "--out", "o", "--init", "m", "--config_patch", "{}"], 2,
+           "--config_patch changes a --preset")
+    expect(binary, ["--data", "d", "--out", "o", "--config_patch", '{"mot": {"num_layer": 2}}'], 2,
+           "--config_patch: ")
+    expect(binary, ["--data", "d", "--out", "o", "--config_patch", '{"image_width": 64}'], 2,
+           "--config_patch: ")
+    expect(binary, ["--data", "d", "--out", "o", "--config_patch", "no_such_patch.json"], 2,
+           "cannot read the file 'no_such_patch.json'")
 
 
 def act_checks(binary):

@@ -39,6 +39,34 @@ TEST(ModelConfig, RejectsUnknownFieldsAndBadValues) {
   EXPECT_THROW(PresetConfig("huge"), std::invalid_argument);
 }
 
+TEST(ModelConfig, PatchMergesObjectsAndReplacesArrays) {
+  const ModelConfig demo = PresetConfig("demo");
+  const ModelConfig big = PatchConfig(demo, R"({"image_height": 96, "image_width": 192, "mot": {"num_layers": 2},
+      "cameras": [{"name": "front", "height": 96, "width": 96, "x": 0, "y": 0},
+                  {"name": "wrist", "height": 96, "width": 96, "x": 96, "y": 0}]})");
+  EXPECT_EQ(big.image_height, 96);
+  EXPECT_EQ(big.image_width, 192);
+  ASSERT_EQ(big.cameras.size(), 2u);
+  EXPECT_EQ(big.cameras[1].x, 96);
+  EXPECT_EQ(big.cameras[1].width, 96);
+  EXPECT_EQ(big.DinoTokens(), 6 * 12);
+  EXPECT_EQ(big.mot.num_layers, 2);
+  // Siblings of a patched key keep the preset's values.
+  EXPECT_EQ(big.mot.num_heads, demo.mot.num_heads);
+  EXPECT_EQ(big.mot.video.hidden_dim, demo.mot.video.hidden_dim);
+  EXPECT_EQ(big.action_horizon, demo.action_horizon);
+  EXPECT_EQ(ConfigToJson(PatchConfig(demo, "{}")), ConfigToJson(demo));
+}
+
+TEST(ModelConfig, PatchRejectsBadJsonUnknownKeysAndInconsistentResults) {
+  const ModelConfig demo = PresetConfig("demo");
+  EXPECT_THROW(PatchConfig(demo, "{"), std::invalid_argument);
+  EXPECT_THROW(PatchConfig(demo, "[1]"), std::invalid_argument);
+  EXPECT_THROW(PatchConfig(demo, R"({"mot": {"num_layer": 2}})"), std::invalid_argument);
+  // The cameras no longer fit the image.
+  EXPECT_THROW(PatchConfig(demo, R"({"image_width": 64})"), std::invalid_argument);
+}
+
 TEST(ModelConfig, MissingFieldsKeepDefaults) {
   ModelConfig c = ConfigFromJson(R"({"name": "x"})");
   EXPECT_EQ(c.name, "x");
