@@ -215,8 +215,9 @@ ModelConfig ConfigFromJson(const std::string& json_text);
 ModelConfig LoadConfigFile(const std::string& path);
 
 // `config` with a JSON merge patch (RFC 7386) applied: objects merge key by key, anything else (arrays
-// included) replaces, null removes (restoring the default). Throws std::invalid_argument for invalid JSON,
-// a patch that is not an object, an unknown key or an inconsistent result.
+// included) replaces, null removes the key (it then takes ModelConfig's default, not the preset's). Throws
+// std::invalid_argument for invalid JSON, a patch that is not an object, an unknown key outside the arrays
+// (as ConfigFromJson) or an inconsistent result.
 ModelConfig PatchConfig(const ModelConfig& config, const std::string& merge_patch_json);
 void SaveConfigFile(const ModelConfig& config, const std::string& path);
 

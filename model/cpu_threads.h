@@ -42,7 +42,8 @@ int CgroupCpuLimit(const std::string& cpu_max);
 
 // Applies the rule above for `requested` threads (0 = AvailableCpus(); < 0 is treated as 0) and
 // the allocator setting (unless MallocTunedByEnvironment()), and returns what it set. Process-wide; call it before the
-// first model call, from any one thread.
+// first model call, from any one thread; it may be called again between model calls to change the count
+// (stwam-train encodes on every CPU, then trains on --threads).
 CpuThreads ConfigureCpuThreads(int requested);
 
 // Whether MALLOC_MMAP_THRESHOLD_, MALLOC_TRIM_THRESHOLD_ or a glibc.malloc tunable in GLIBC_TUNABLES is set:

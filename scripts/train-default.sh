@@ -9,8 +9,9 @@
 #   NOISE      --expert_noise of the recording, metres (default 0: the bundled model; 0.006 measured, not better)
 #   THREADS    stwam-train --threads (default 1, as the bundled model was trained; 2 is faster on an idle
 #              2-core machine but not bit-identical)
-#   CAMERA     camera width and height in pixels (default 64, the demo preset's); other sizes record at that
-#              size and train the preset with --config_patch setting both cameras (front | wrist) to it
+#   CAMERA     camera width and height in pixels, a multiple of 32 (default 64, the demo preset's); other
+#              sizes record at that size and train the preset with --config_patch setting both cameras
+#              (front | wrist) to it
 #   STEPS      optimisation steps of the first cosine schedule (default 1500)
 #   STEPS2     steps of the second stage, a warm restart from the first stage's weights on the same data
 #              (default 750; 0 skips it)
@@ -36,6 +37,11 @@ LR2=${LR2:-2e-4}
 OUT=${OUT:-models/default}
 DATA=${DATA:-out/demos}
 CAMERA=${CAMERA:-64}
+# The VAE grid (CAMERA / 16) must split into the video stream's 2x2 patches; checked before anything is deleted.
+if [ $((CAMERA % 32)) != 0 ] || [ "$CAMERA" -le 0 ]; then
+  echo "CAMERA must be a positive multiple of 32, got $CAMERA"
+  exit 1
+fi
 PATCH=()
 if [ "$CAMERA" != 64 ]; then
   PATCH=(--config_patch="{\"image_height\":$CAMERA,\"image_width\":$((2 * CAMERA)),\"cameras\":[\

@@ -132,7 +132,8 @@ stwam::ModelConfig PresetWithPatch(const Flags& f) {
   }
   if (f.config_patch.empty()) return config;
   std::string text = f.config_patch;
-  if (text.find('{') == std::string::npos) {
+  const auto first = text.find_first_not_of(" \t\n");
+  if (first == std::string::npos || text[first] != '{') {
     std::ifstream in(text);
     if (!in) stwam::FlagError("--config_patch: cannot read the file '" + text + "'");
     std::stringstream buffer;
@@ -328,14 +329,14 @@ std::unique_ptr<stwam::StwamModel> LoadModel(const Flags& f, uint64_t seed) {
 }
 
 // Encodes the episodes with the frozen encoders, with a progress line; returns the seconds it took.
-// The pass uses every CPU whatever --threads says: its results are the same on any thread count (the
-// encoders are frozen and each output element is computed by one thread), so only the time changes.
+// The pass uses every CPU whatever --threads says: the VAE latents are bit for bit the same on any thread
+// count and the frozen DINO's the same to the last float bits, so only the time changes.
 double PrepareTrainer(const Flags& f, bool tty, stwam::Trainer* trainer) {
   const auto prep_start = std::chrono::steady_clock::now();
   const bool widen = f.threads != 0 && f.threads < stwam::AvailableCpus();
   if (widen) {
-    std::cerr << "encoding on " << stwam::ConfigureCpuThreads(0).intra_op << " threads (training on " << f.threads
-              << ")\n";
+    stwam::ConfigureCpuThreads(0);
+    std::cerr << "encoding on " << torch::get_num_threads() << " threads (training on " << f.threads << ")\n";
   }
   trainer->Prepare(/*keep_stats=*/!f.resume.empty() || f.keep_stats,
                    [&](const std::string& stage, int64_t done, int64_t total) {

@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 
 #include "model/config.h"
+#include "model/cpu_threads.h"
 #include "model/policy.h"
 #include "model/stwam_model.h"
 #include "test_util.h"
@@ -194,6 +195,29 @@ TEST(Trainer, RtcMaxDelayIsRecordedInTheSavedConfig) {
 
 // The encode cache: a second Prepare over the same episodes reads every episode's latents instead of
 // encoding, and gets exactly the same ones; changed frames or another clip setting miss.
+// stwam-train encodes on every CPU and trains on --threads. The VAE latents (all that is encoded with
+// --train_dino, as for the bundled model) are bit for bit the same on any thread count, so such a run's result
+// does not depend on the machine; the frozen DINO's may differ in the last float bits (its GEMMs split the
+// work differently).
+TEST(Trainer, EncodingOnMoreThreadsKeepsTheLatents) {
+  const auto dir = WriteDataset("episodes_threads", 2, 24, 64, 64);
+  const auto data = EpisodeDataset::Load(dir);
+  const int before = at::get_num_threads();
+  auto encode = [&](int threads) {
+    ConfigureCpuThreads(threads);
+    Trainer t(StwamModel::Random(PresetConfig("demo"), 4), data, SmallRun(1));
+    t.Prepare(false, nullptr);
+    return t.SampleBatch();  // Same seed: the same samples.
+  };
+  const auto one = encode(1);
+  const auto two = encode(2);
+  ConfigureCpuThreads(before);
+  EXPECT_TRUE(torch::equal(one.vae_latents, two.vae_latents));
+  EXPECT_TRUE(torch::allclose(one.dino_latents, two.dino_latents, /*rtol=*/0, /*atol=*/1e-5))
+      << (one.dino_latents - two.dino_latents).abs().max().item<float>();
+  EXPECT_GT(one.vae_latents.abs().sum().item<double>(), 0);
+}
+
 TEST(Trainer, EncodeCacheServesASecondPrepareExactly) {
   if (!EncodeCacheAvailable()) GTEST_SKIP() << "built without OpenSSL: no encode cache";
   const auto dir = WriteDataset("episodes_cache", 3, 16, 64, 48);
