@@ -13,6 +13,7 @@
 #include <fstream>
 #include <iostream>
 #include <nlohmann/json.hpp>
+#include <optional>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -87,6 +88,7 @@ namespace fs = std::filesystem;
 
 struct Flags {
   std::string data, preset, config_patch, init, resume, out, device;
+  std::optional<stwam::ModelConfig> patched_preset;  // --preset with --config_patch applied, when one is given.
   stwam::TrainerOptions trainer;
   int threads = 0, log_every = 10, max_episodes = 0;
   bool all_episodes = false;
@@ -130,7 +132,6 @@ stwam::ModelConfig PresetWithPatch(const Flags& f) {
   } catch (const std::invalid_argument& e) {
     stwam::FlagError(std::string("--preset: ") + e.what());
   }
-  if (f.config_patch.empty()) return config;
   std::string text = f.config_patch;
   const auto first = text.find_first_not_of(" \t\n");
   if (first == std::string::npos || text[first] != '{') {
@@ -179,7 +180,7 @@ Flags FlagsFromCommandLine(int argc, char** argv) {
   if (!f.config_patch.empty() && !(f.init.empty() && f.resume.empty())) {
     stwam::FlagError("--config_patch changes a --preset; a --init or --resume model keeps its own config.json");
   }
-  if (!f.config_patch.empty()) PresetWithPatch(f);  // A bad patch ends the run before any data is read.
+  if (!f.config_patch.empty()) f.patched_preset = PresetWithPatch(f);  // A bad patch ends the run here.
   if (f.keep_stats && f.init.empty()) stwam::FlagError("--keep_stats needs --init (a --resume always keeps them)");
   if (f.out.empty()) f.out = f.resume;
   if (f.out.empty()) stwam::FlagError("--out is required");
@@ -319,7 +320,7 @@ std::unique_ptr<stwam::StwamModel> LoadModel(const Flags& f, uint64_t seed) {
   if (!source.empty()) {
     model = stwam::StwamModel::Load(source);
   } else {
-    model = stwam::StwamModel::Random(PresetWithPatch(f), seed);
+    model = stwam::StwamModel::Random(f.patched_preset ? *f.patched_preset : stwam::PresetConfig(f.preset), seed);
   }
   int64_t trainable = 0;
   for (const auto& c : stwam::CountParameters(model->config())) trainable += c.trainable ? c.count : 0;
