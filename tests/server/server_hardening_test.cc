@@ -333,13 +333,16 @@ TEST(ServerIntegrationFaults, SlowStreamConsumerHoldsABoundedBacklogAndDoesNotBl
 
 TEST(ServerIntegrationFaults, SigtermUnderLoadFinishesInFlightWorkAndRefusesNewCalls) {
   REQUIRE_SERVER_BINARY();
-  auto server = StartServer({"--max_batch_size=4", "--max_queue_delay_ms=20"});
+  // Batches wait 500 ms for more queries than there are clients, so every client's Act sits in the
+  // queue most of the time, and the signal can land while all eight are in flight.
+  auto server = StartServer({"--max_batch_size=16", "--max_queue_delay_ms=500"});
   ASSERT_NE(server, nullptr);
   constexpr int kClients = 8;
   std::atomic<bool> stop{false};
   std::atomic<int> ok_before{0};
   std::atomic<bool> signalled{false};
-  std::vector<std::map<int, int>> codes(kClients);  // Status code -> count, per client.
+  // Per client: status code -> count, for calls begun before and after the signal was sent.
+  std::vector<std::map<int, int>> before(kClients), after(kClients);
   std::vector<std::thread> threads;
   for (int c = 0; c < kClients; ++c) {
     threads.emplace_back([&, c] {
@@ -347,12 +350,13 @@ TEST(ServerIntegrationFaults, SigtermUnderLoadFinishesInFlightWorkAndRefusesNewC
       std::string id;
       if (!client.Create("push the puck", &id).ok()) return;
       for (int step = 0; !stop.load(); ++step) {
+        const bool began_after = signalled.load();
         v1::ActionChunk chunk;
         grpc::Status st = client.Act(id, Obs(step, c), &chunk);
-        ++codes[c][st.error_code()];
-        if (st.ok() && !signalled.load()) ++ok_before;
+        ++(began_after ? after : before)[c][st.error_code()];
         if (st.ok()) {
           EXPECT_EQ(chunk.actions_size(), 32 * 7);
+          if (!began_after) ++ok_before;
         } else {
           std::this_thread::sleep_for(milliseconds(50));
         }
@@ -360,23 +364,42 @@ TEST(ServerIntegrationFaults, SigtermUnderLoadFinishesInFlightWorkAndRefusesNewC
     });
   }
   for (int i = 0; i < 600 && ok_before.load() < 3 * kClients; ++i) std::this_thread::sleep_for(milliseconds(100));
+  // Signal once the batcher holds every client's next Act.
+  double depth = 0;
+  for (int i = 0; i < 1000 && depth != kClients; ++i) {
+    depth = ParsePrometheus(HttpGet(server->metrics_port(), "/metrics"))["stwam_queue_depth"];
+    if (depth != kClients) std::this_thread::sleep_for(milliseconds(5));
+  }
+  EXPECT_EQ(depth, kClients) << "the clients' Acts never all sat in the batcher";
   signalled.store(true);
   EXPECT_EQ(server->Signal(SIGTERM, seconds(60)), 0) << server->log();
   std::this_thread::sleep_for(milliseconds(500));  // Calls after the exit must fail cleanly too.
   stop.store(true);
   for (auto& t : threads) t.join();
-  int ok = 0, unavailable = 0;
-  for (const auto& per_client : codes) {
-    for (const auto& [code, n] : per_client) {
-      // In-flight work finishes (OK); new calls during and after the drain are refused as UNAVAILABLE.
-      EXPECT_TRUE(code == grpc::StatusCode::OK || code == grpc::StatusCode::UNAVAILABLE)
-          << "status code " << code << " seen " << n << " times";
-      (code == grpc::StatusCode::OK ? ok : unavailable) += n;
+  int ok = 0, unavailable = 0, cancelled = 0;
+  for (int c = 0; c < kClients; ++c) {
+    // Every call begun before the signal was queued when it came, and finishes: a drain that cut work
+    // off would show UNAVAILABLE or CANCELLED here.
+    for (const auto& [code, n] : before[c]) {
+      EXPECT_EQ(code, grpc::StatusCode::OK) << "client " << c << ": " << n << " calls begun before the signal";
+      ok += n;
+    }
+    // New calls are refused. gRPC itself cancels a call that reaches the transport between the start of
+    // its shutdown and the client reading the GOAWAY (the client library retries CANCELLED like
+    // UNAVAILABLE); that is at most the one call a client sends in that window.
+    for (const auto& [code, n] : after[c]) {
+      const bool racing = code == grpc::StatusCode::CANCELLED && n == 1;
+      EXPECT_TRUE(code == grpc::StatusCode::OK || code == grpc::StatusCode::UNAVAILABLE || racing)
+          << "client " << c << ": status code " << code << " seen " << n << " times for calls begun after the signal";
+      (code == grpc::StatusCode::OK ? ok : code == grpc::StatusCode::UNAVAILABLE ? unavailable : cancelled) += n;
     }
   }
-  EXPECT_GE(ok, 3 * kClients);
+  std::printf("SIGTERM with %d clients in flight: %d OK, %d UNAVAILABLE, %d CANCELLED by gRPC's shutdown\n", kClients,
+              ok, unavailable, cancelled);
+  EXPECT_GE(ok, 4 * kClients);  // Three rounds before the signal and the one it interrupted.
   EXPECT_GE(unavailable, kClients);
   EXPECT_NE(server->log().find("drained in"), std::string::npos);
+  if (HasFailure()) std::printf("server log:\n%s\n", server->log().c_str());
 }
 
 }  // namespace
