@@ -77,6 +77,10 @@ ABSL_FLAG(double, ema_decay, stwam::TrainerOptions().ema_decay,
 ABSL_FLAG(int64_t, rtc_max_delay, 0,
           "training-time real-time chunking: each sample's first d ~ U{0..N} actions are given clean and left out "
           "of the loss; the model then takes RTC prefixes with delay <= N without a backward pass (0 = off)");
+ABSL_FLAG(double, sample_within, 0,
+          "draw only the steps whose normalised state and action chunk lie within +-X (demonstrations fill +-1); "
+          "for policy-driven recordings (stwam-sim --record_labels=expert) with --init and --keep_stats, to drop the "
+          "excursions far outside the demonstrated range (0 = every step)");
 ABSL_FLAG(std::string, encode_cache, "auto",
           "directory caching the frozen encoders' outputs, so a second training on the same episodes, encoders and "
           "clip settings skips the encoder pass (auto: DATA/.encode-cache; none: off)");
@@ -118,6 +122,7 @@ stwam::TrainerOptions TrainerOptionsFromFlags() {
   t.train_dino = absl::GetFlag(FLAGS_train_dino);
   t.ema_decay = stwam::GetFlagAtLeast(FLAGS_ema_decay, 0.0);
   t.rtc_max_delay = stwam::GetFlagAtLeast<int64_t>(FLAGS_rtc_max_delay, 0);
+  t.sample_within = stwam::GetFlagAtLeast(FLAGS_sample_within, 0.0);
   if (t.ema_decay >= 1) {
     stwam::FlagError("--ema_decay must be below 1 (0 = off), got '" + absl::StrCat(t.ema_decay) + "'");
   }
@@ -299,6 +304,7 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   take("train_dino", &o->train_dino);
   take("ema_decay", &o->ema_decay);
   take("rtc_max_delay", &o->rtc_max_delay);
+  take("sample_within", &o->sample_within);
   if (!restored.empty()) std::cerr << "from " << path.string() << ": " << restored << "\n";
 }
 
@@ -353,6 +359,10 @@ double PrepareTrainer(const Flags& f, bool tty, stwam::Trainer* trainer) {
               << f.trainer.encode_cache_dir << ")";
   }
   std::cerr << "\n";
+  if (f.trainer.sample_within > 0) {
+    std::cerr << "  drawing from " << trainer->drawable_steps() << " of " << trainer->total_steps()
+              << " steps (normalised state and action chunk within +-" << f.trainer.sample_within << ")\n";
+  }
   return prep_s;
 }
 

@@ -74,6 +74,10 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
   if (options_.ema_decay < 0 || options_.ema_decay >= 1) {
     throw std::invalid_argument("ema_decay must be 0 (off) or in (0, 1), got " + std::to_string(options_.ema_decay));
   }
+  if (!(options_.sample_within >= 0)) {
+    throw std::invalid_argument("sample_within must be 0 (off) or positive, got " +
+                                std::to_string(options_.sample_within));
+  }
   if (options_.ema_decay > 0) ema_ = std::make_unique<ParameterEma>(parameters_, options_.ema_decay);
 }
 
@@ -121,10 +125,30 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
     }
     enc.actions = model_->normalizer().NormalizeAction(ep.actions.to(options_.device));
     enc.states = model_->normalizer().NormalizeState(ep.states.to(options_.device));
+    if (options_.sample_within > 0) SelectDrawableSteps(&enc);
+    total += options_.sample_within > 0 ? static_cast<int64_t>(enc.drawable.size()) : ep.steps();
     encoded_.push_back(std::move(enc));
-    total += ep.steps();
     cumulative_steps_.push_back(total);
     if (progress) progress("encode", static_cast<int64_t>(e + 1), static_cast<int64_t>(episodes.size()));
+  }
+  if (total == 0) {
+    throw std::invalid_argument("no step's normalised state and action chunk lie within sample_within " +
+                                std::to_string(options_.sample_within));
+  }
+}
+
+void Trainer::SelectDrawableSteps(EncodedEpisode* enc) const {
+  const double m = options_.sample_within;
+  const int64_t steps = enc->states.size(0), horizon = model_->config().action_horizon;
+  const auto state_ok = (enc->states.abs().amax(1) <= m).to(torch::kCPU);
+  // bad_before[t]: actions outside the bound among steps [0, t), so a chunk's count is one difference.
+  const auto action_bad = (enc->actions.abs().amax(1) > m).to(torch::kCPU, torch::kLong);
+  const auto bad_before = torch::cat({torch::zeros({1}, torch::kLong), action_bad.cumsum(0)});
+  const auto* bad = bad_before.data_ptr<int64_t>();
+  const auto* ok = state_ok.data_ptr<bool>();
+  enc->drawable.clear();
+  for (int64_t t = 0; t < steps; ++t) {
+    if (ok[t] && bad[std::min(t + horizon, steps)] == bad[t]) enc->drawable.push_back(t);
   }
 }
 
@@ -202,8 +226,9 @@ TrainingBatch Trainer::SampleBatch() {
     const int64_t flat = picks[i].item<int64_t>();
     const size_t e = static_cast<size_t>(std::upper_bound(cumulative_steps_.begin(), cumulative_steps_.end(), flat) -
                                          cumulative_steps_.begin());
-    const int64_t t = flat - (e == 0 ? 0 : cumulative_steps_[e - 1]);
     const auto& enc = encoded_[e];
+    const int64_t local = flat - (e == 0 ? 0 : cumulative_steps_[e - 1]);
+    const int64_t t = enc.drawable.empty() ? local : enc.drawable[static_cast<size_t>(local)];
     const int64_t steps = enc.states.size(0);
     std::vector<int64_t> frame_idx, action_idx;
     std::vector<uint8_t> frame_is_pad, step_is_pad;
@@ -344,6 +369,7 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
                                   {"train_dino", options_.train_dino},
                                   {"ema_decay", options_.ema_decay},
                                   {"rtc_max_delay", options_.rtc_max_delay},
+                                  {"sample_within", options_.sample_within},
                                   {"ema_updates", ema_ ? ema_->updates() : 0},
                                   {"seed", options_.seed}};
   std::ofstream(staging / "trainer_state.json") << state.dump(2) << "\n";

@@ -44,6 +44,10 @@ struct TrainerOptions {
   // Training-time RTC: each sample's first d ~ U{0..rtc_max_delay} actions are given clean and left out
   // of the loss, and the saved config records rtc.training_max_delay = rtc_max_delay (0 = off).
   int64_t rtc_max_delay = 0;
+  // When > 0, only steps whose normalised state and (unpadded) action chunk lie within
+  // [-sample_within, sample_within] are drawn: policy-driven recordings (DAgger) keep the states near
+  // the demonstrated range and drop the far excursions, which the normaliser would clamp. 0 draws all.
+  double sample_within = 0.0;
   // On-disk cache of the frozen encoders' outputs (model/training/encode_cache.h); empty = none. A
   // second Prepare over the same episodes, encoders and clip settings reads them instead of encoding.
   std::string encode_cache_dir;
@@ -90,6 +94,10 @@ class Trainer {
   int64_t step() const { return step_; }
   // Episodes the last Prepare read from the encode cache.
   int64_t encode_cache_hits() const { return encode_cache_hits_; }
+  // Steps SampleBatch draws from after the last Prepare (all of them unless options.sample_within).
+  int64_t drawable_steps() const { return cumulative_steps_.empty() ? 0 : cumulative_steps_.back(); }
+  // Steps of the dataset's episodes.
+  int64_t total_steps() const { return data_.total_steps(); }
   double LearningRate(int64_t step) const;
   // The model with its live (not averaged) weights.
   StwamModel& model() { return *model_; }
@@ -103,13 +111,17 @@ class Trainer {
   torch::Tensor EncodeDinoClips(const torch::Tensor& frames);
 
   struct EncodedEpisode {
-    torch::Tensor dino;       // [T, D, h, w] on the device (frozen DINO only).
-    torch::Tensor images;     // [T, 3, H, W] float16 composed frames (trained DINO only).
-    torch::Tensor vae_clips;  // [T, z, F, h, w]: the VAE latents of the clip starting at each step.
-    torch::Tensor actions;    // [T, A] normalised.
-    torch::Tensor states;     // [T, S] normalised.
-    int64_t text = 0;         // Index into text_contexts_.
+    torch::Tensor dino;             // [T, D, h, w] on the device (frozen DINO only).
+    torch::Tensor images;           // [T, 3, H, W] float16 composed frames (trained DINO only).
+    torch::Tensor vae_clips;        // [T, z, F, h, w]: the VAE latents of the clip starting at each step.
+    torch::Tensor actions;          // [T, A] normalised.
+    torch::Tensor states;           // [T, S] normalised.
+    int64_t text = 0;               // Index into text_contexts_.
+    std::vector<int64_t> drawable;  // The steps SampleBatch may draw; empty = every step.
   };
+
+  // Fills enc->drawable with the steps inside options_.sample_within (Prepare, when it is set).
+  void SelectDrawableSteps(EncodedEpisode* enc) const;
 
   // What the cached encodings depend on besides the episode: encoder weights and config, clip settings.
   std::string EncodeSetupKey() const;
@@ -129,7 +141,7 @@ class Trainer {
   std::unique_ptr<ParameterEma> ema_;
   std::vector<EncodedEpisode> encoded_;
   std::vector<torch::Tensor> text_contexts_;  // [L, text_dim] per distinct instruction.
-  std::vector<int64_t> cumulative_steps_;     // For uniform sampling over all steps.
+  std::vector<int64_t> cumulative_steps_;     // Drawable steps up to each episode, for uniform sampling.
   at::Generator generator_;
   int64_t step_ = 0;
   int64_t encode_cache_hits_ = 0;

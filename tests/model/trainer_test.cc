@@ -8,6 +8,7 @@
 
 #include "model/config.h"
 #include "model/cpu_threads.h"
+#include "model/normalizer.h"
 #include "model/policy.h"
 #include "model/stwam_model.h"
 #include "test_util.h"
@@ -193,8 +194,63 @@ TEST(Trainer, RtcMaxDelayIsRecordedInTheSavedConfig) {
   EXPECT_THROW(Trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options), std::invalid_argument);
 }
 
-// The encode cache: a second Prepare over the same episodes reads every episode's latents instead of
-// encoding, and gets exactly the same ones; changed frames or another clip setting miss.
+// sample_within: with the clean episodes' statistics kept, a policy-driven recording's excursions (a state
+// or an action far outside the demonstrated range) are never drawn; the other steps still are.
+TEST(Trainer, SampleWithinDrawsOnlyStepsInsideTheBound) {
+  constexpr int64_t kSteps = 40;
+  const auto clean = EpisodeDataset::Load(WriteDataset("episodes_clean", 2, kSteps, 64, 48));
+  const auto dir = WriteDataset("episodes_excursion", 2, kSteps, 64, 48);
+  {
+    auto ep = EpisodeDataset::Load(dir).episodes()[1];
+    auto states = ep.states.clone(), actions = ep.actions.clone();
+    states[30][0] = 5.0;
+    states[31][0] = -5.0;
+    actions[20][3] = 2.0;
+    WriteRaw(fs::path(dir) / "episode_000001" / "states.f32", states);
+    WriteRaw(fs::path(dir) / "episode_000001" / "actions.f32", actions);
+  }
+  const auto data = EpisodeDataset::Load(dir);
+  std::vector<torch::Tensor> actions, states;
+  for (const auto& ep : clean.episodes()) {
+    actions.push_back(ep.actions);
+    states.push_back(ep.states);
+  }
+  const ModelConfig config = PresetConfig("tiny");
+  auto with_clean_stats = [&] {
+    auto model = StwamModel::Random(config, 4);
+    model->SetNormalizer(ActionStateNormalizer::FromStats(
+        ActionStateNormalizer::ComputeStats(actions, states, config.action_horizon), config.normalization));
+    return model;
+  };
+  auto options = SmallRun(1);
+  options.sample_within = 1.5;
+  Trainer filtered(with_clean_stats(), data, options);
+  filtered.Prepare(/*keep_stats=*/true, nullptr);
+  // Out: the two far states (after step 20), and every chunk that contains step 20's action.
+  const int64_t h = config.action_horizon;
+  const int64_t chunks_with_20 = 20 - std::max<int64_t>(0, 21 - h) + 1;
+  EXPECT_EQ(filtered.total_steps(), 2 * kSteps);
+  EXPECT_EQ(filtered.drawable_steps(), 2 * kSteps - 2 - chunks_with_20);
+  auto max_action = [](Trainer* t) {
+    double m = 0;
+    for (int i = 0; i < 100; ++i) m = std::max(m, t->SampleBatch().actions.abs().max().item<double>());
+    return m;
+  };
+  EXPECT_LE(max_action(&filtered), 1.5);
+  // Without the bound the excursion is drawn (400 samples of 80 steps, 1 - (1 - 16/80)^400 ~ 1).
+  options.sample_within = 0;
+  Trainer all(with_clean_stats(), data, options);
+  all.Prepare(/*keep_stats=*/true, nullptr);
+  EXPECT_EQ(all.drawable_steps(), 2 * kSteps);
+  EXPECT_GT(max_action(&all), 1.5);
+  // Nothing inside the bound is an error, as is a negative bound.
+  options.sample_within = 1e-9;
+  Trainer none(with_clean_stats(), data, options);
+  EXPECT_THROW(none.Prepare(true, nullptr), std::invalid_argument);
+  options.sample_within = -1;
+  EXPECT_THROW(Trainer(with_clean_stats(), data, options), std::invalid_argument);
+}
+
 // stwam-train encodes on every CPU and trains on --threads. The VAE latents (all that is encoded with
 // --train_dino, as for the bundled model) are bit for bit the same on any thread count, so such a run's result
 // does not depend on the machine; the frozen DINO's may differ in the last float bits (its GEMMs split the
@@ -218,6 +274,8 @@ TEST(Trainer, EncodingOnMoreThreadsKeepsTheLatents) {
   EXPECT_GT(one.vae_latents.abs().sum().item<double>(), 0);
 }
 
+// The encode cache: a second Prepare over the same episodes reads every episode's latents instead of
+// encoding, and gets exactly the same ones; changed frames or another clip setting miss.
 TEST(Trainer, EncodeCacheServesASecondPrepareExactly) {
   if (!EncodeCacheAvailable()) GTEST_SKIP() << "built without OpenSSL: no encode cache";
   const auto dir = WriteDataset("episodes_cache", 3, 16, 64, 48);
