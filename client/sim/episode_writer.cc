@@ -137,10 +137,10 @@ void EpisodeWriter::EndEpisode(bool success) {
   actions_.close();
   for (auto& f : images_) f->close();
   images_.clear();
-  nlohmann::json meta = {{"task", info_.task},    {"instruction", info_.instruction},
-                         {"seed", info_.seed},    {"success", success},
-                         {"num_steps", steps_},   {"shift", info_.shift},
-                         {"labels", info_.labels}};
+  nlohmann::json meta = {{"task", info_.task},     {"instruction", info_.instruction},
+                         {"seed", info_.seed},     {"success", success},
+                         {"num_steps", steps_},    {"shift", info_.shift},
+                         {"labels", info_.labels}, {"first_step", info_.first_step}};
   WriteJsonAtomically(EpisodeDir(episodes_) + "/meta.json", meta);
   open_ = false;
   ++episodes_;

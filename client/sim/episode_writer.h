@@ -4,7 +4,7 @@
 //                       "state_dim":8,"action_dim":7,
 //                       "cameras":[{"name":"front","height":H,"width":W},...],"episodes":N}
 //   DIR/episode_000000/meta.json    {"task":..,"instruction":..,"seed":S,"success":b,"num_steps":T,"shift":..,
-//                                   "labels":"executed"|"expert"}
+//                                   "labels":"executed"|"expert","first_step":K}
 //   DIR/episode_000000/states.f32   T*8 float32 little-endian (state observed at step t)
 //   DIR/episode_000000/actions.f32  T*7 float32 (action applied after observing step t)
 //   DIR/episode_000000/<camera>.rgb T*H*W*3 uint8, RGB, top row first, upright (as sent to a server)
@@ -35,6 +35,7 @@ struct EpisodeInfo {
   uint64_t seed = 0;
   std::string shift = "none";
   std::string labels = "executed";  // Whose actions are recorded: executed, or expert (DAgger relabelling).
+  int64_t first_step = 0;           // The scene's control step of the first recorded step (an expert takeover).
 };
 
 class EpisodeWriter {

@@ -60,6 +60,10 @@ ABSL_FLAG(std::string, expert_detour_start, "5:40",
 ABSL_FLAG(std::string, record_labels, "executed",
           "with --record: the action recorded per step, executed (what ran) or expert (with --policy=server: the "
           "scripted expert's action for the state the policy reached, while the policy's action runs; DAgger)");
+ABSL_FLAG(std::string, expert_takeover, "",
+          "with --policy=server and --record: FIRST:END, the policy drives each episode up to a uniformly random "
+          "control step in [FIRST, END), then a fresh scripted expert takes over; only the expert's part is recorded "
+          "(its own actions, a coherent chunk from a state the policy reached)");
 ABSL_FLAG(std::string, gl, "osmesa", "headless GL: osmesa or egl (surfaceless)");
 ABSL_FLAG(std::string, shift, "none",
           "visual shift: none, background, lighting, object_color, camera, noise, compound");
@@ -89,6 +93,7 @@ struct EpisodeResult {
   std::string task;
   uint64_t seed = 0;
   bool success = false;
+  int64_t takeover_step = -1;  // --expert_takeover: where the expert took over; -1: none (or not reached).
   int64_t steps = 0;
   int64_t queries = 0, chunks_executed = 0, frames_pushed = 0, late_prefetches = 0;
   int64_t prefetches = 0, lead_sum = 0;  // Prefetched queries and the sum of their leads (control steps).
@@ -225,9 +230,10 @@ struct RunOptions {
   sim::GlBackend gl = sim::GlBackend::kOsmesa;
   int episodes = 0, max_steps = 0;
   double expert_noise = 0, expert_detour = 0;
-  int64_t detour_first = 0, detour_end = 0;  // --expert_detour_start FIRST:END.
-  std::string record_labels;                 // executed or expert.
-  bool expert_labels = false;                // --record_labels=expert.
+  int64_t detour_first = 0, detour_end = 0;        // --expert_detour_start FIRST:END.
+  std::string record_labels;                       // executed or expert.
+  bool expert_labels = false;                      // --record_labels=expert.
+  int64_t takeover_first = -1, takeover_end = -1;  // --expert_takeover FIRST:END; -1: none.
 };
 
 // --policy, --task (each a known task), --action_mode, --shift, --shift_strength, --shift_seed and --gl.
@@ -252,7 +258,16 @@ void ParseTaskOptions(RunOptions* o) {
   o->shift.seed = absl::GetFlag(FLAGS_shift_seed);
 }
 
-// --expert_noise, --expert_detour, --expert_detour_start and --record_labels, against the policy and
+// A FIRST:END window of control steps, 0 <= FIRST < END <= 100000; anything else exits with status 2.
+void ParseStepWindow(const std::string& flag, const std::string& value, int64_t* first, int64_t* end) {
+  const std::vector<std::string> w = absl::StrSplit(value, ':');
+  if (w.size() != 2 || !absl::SimpleAtoi(w[0], first) || !absl::SimpleAtoi(w[1], end) || *first < 0 || *end <= *first ||
+      *end > 100000) {
+    Die(flag + " must be FIRST:END with 0 <= FIRST < END <= 100000, got \"" + value + "\"");
+  }
+}
+
+// --expert_noise, --expert_detour, --expert_detour_start, --record_labels and --expert_takeover, against the policy and
 // action mode they need.
 void ParseExpertOptions(RunOptions* o) {
   const bool expert_eef = o->policy == "expert" && o->action_mode == sim::ActionMode::kEefDelta;
@@ -273,11 +288,14 @@ void ParseExpertOptions(RunOptions* o) {
       (o->policy != "server" || absl::GetFlag(FLAGS_record).empty() || o->action_mode != sim::ActionMode::kEefDelta)) {
     Die("--record_labels=expert needs --policy=server, --record and --action_mode=eef_delta");
   }
-  const std::vector<std::string> w = absl::StrSplit(absl::GetFlag(FLAGS_expert_detour_start), ':');
-  if (w.size() != 2 || !absl::SimpleAtoi(w[0], &o->detour_first) || !absl::SimpleAtoi(w[1], &o->detour_end) ||
-      o->detour_first < 0 || o->detour_end <= o->detour_first || o->detour_end > 100000) {
-    Die("--expert_detour_start must be FIRST:END with 0 <= FIRST < END <= 100000, got \"" +
-        absl::GetFlag(FLAGS_expert_detour_start) + "\"");
+  ParseStepWindow("--expert_detour_start", absl::GetFlag(FLAGS_expert_detour_start), &o->detour_first, &o->detour_end);
+  if (const std::string w = absl::GetFlag(FLAGS_expert_takeover); !w.empty()) {
+    if (o->policy != "server" || absl::GetFlag(FLAGS_record).empty() || o->action_mode != sim::ActionMode::kEefDelta ||
+        o->expert_labels) {
+      Die("--expert_takeover needs --policy=server, --record and --action_mode=eef_delta, and not "
+          "--record_labels=expert");
+    }
+    ParseStepWindow("--expert_takeover", w, &o->takeover_first, &o->takeover_end);
   }
 }
 
@@ -427,6 +445,8 @@ struct EpisodeDriver {
   std::mt19937_64 noise_rng;  // Per episode: recordings are reproducible.
   std::normal_distribution<double> noise;
   ExpertDetour detour;
+  int64_t takeover_step = -1;  // --expert_takeover: the step at which the expert replaces the policy; -1: none.
+  bool recording = false;      // Whether the steps go to --record (with a takeover: from the takeover on).
   std::unique_ptr<client::SessionStream> stream;
   std::unique_ptr<client::ChunkSource> source, delayed;
   std::unique_ptr<client::ChunkExecutor> executor;
@@ -532,7 +552,7 @@ bool RunStep(const Setup& s, TaskScene& scene, EpisodeDriver* d, int global_epis
   const auto t_policy = Clock::now();
   const std::vector<float> action = ChooseAction(s, scene, d, global_episode, t, *images, state);
   r->policy_s += Since(t_policy);
-  if (s.out.writer) {
+  if (d->recording) {
     std::vector<const std::vector<uint8_t>*> ptrs;
     for (const auto& im : *images) ptrs.push_back(&im);
     if (d->labeler) {
@@ -564,6 +584,14 @@ void CollectExecutorStats(client::ChunkExecutor* executor, EpisodeResult* r) {
   r->within_jerk_steps = st.within_jerk_steps;
 }
 
+// Starts recording the episode (with --record) at control step `first_step`.
+void BeginRecording(const Setup& s, const TaskScene& scene, uint64_t seed, int64_t first_step, EpisodeDriver* d) {
+  if (!s.out.writer) return;
+  s.out.writer->BeginEpisode(
+      {scene.name, scene.env->instruction(), seed, sim::ShiftName(s.run.shift.type), s.run.record_labels, first_step});
+  d->recording = true;
+}
+
 // Episode `ep` of the scene's task (seed --seed + ep; `global_episode` counts over all tasks), recorded
 // and filmed as the flags say; prints its result line.
 EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_episode,
@@ -585,15 +613,22 @@ EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_ep
   } else {
     ConnectPolicy(s, scene, session, &d);
   }
-  if (s.out.writer) {
-    s.out.writer->BeginEpisode(
-        {scene.name, scene.env->instruction(), r.seed, sim::ShiftName(s.run.shift.type), s.run.record_labels});
+  if (s.run.takeover_first >= 0) {
+    std::mt19937_64 rng(r.seed ^ 0x2545f4914f6cdd1dULL);  // Its own stream: the other draws stay as they were.
+    d.takeover_step = std::uniform_int_distribution<int64_t>(s.run.takeover_first, s.run.takeover_end - 1)(rng);
+  } else {
+    BeginRecording(s, scene, r.seed, 0, &d);
   }
   cv::VideoWriter vw;
   if (s.out.video) OpenVideo(s, scene.name, global_episode, r.seed, &vw);
 
   std::vector<std::vector<uint8_t>> images(s.out.cams.layouts.size());
   for (int64_t t = 0; t < s.run.max_steps; ++t) {
+    if (t == d.takeover_step) {
+      d.expert = scene.env->task().MakeExpert();
+      r.takeover_step = t;
+      BeginRecording(s, scene, r.seed, t, &d);
+    }
     const bool success = RunStep(s, scene, &d, global_episode, t, &images, &vw, &r);
     r.steps = t + 1;
     if (success) {
@@ -605,14 +640,18 @@ EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_ep
   if (d.stream) {
     if (absl::Status st = d.stream->Finish(); !st.ok()) Die(st.ToString());
   }
-  if (s.out.writer) s.out.writer->EndEpisode(r.success);
+  if (d.recording) s.out.writer->EndEpisode(r.success);
   r.wall_s = Since(t_ep);
   r.physics_s = scene.env->physics_seconds() - physics0;
   r.render_s = scene.renderer ? scene.renderer->seconds() - render0 : 0;
+  char takeover[48] = "";
+  if (s.run.takeover_first >= 0) {
+    std::snprintf(takeover, sizeof(takeover), " takeover=%lld", static_cast<long long>(r.takeover_step));
+  }
   std::printf(
-      "[%s %d/%d] seed=%llu success=%d steps=%lld queries=%lld chunks=%lld frames_pushed=%lld wall=%.2fs "
+      "[%s %d/%d] seed=%llu success=%d%s steps=%lld queries=%lld chunks=%lld frames_pushed=%lld wall=%.2fs "
       "(physics %.2fs, render %.2fs, policy %.2fs)\n",
-      scene.name.c_str(), ep + 1, s.run.episodes, static_cast<unsigned long long>(r.seed), r.success ? 1 : 0,
+      scene.name.c_str(), ep + 1, s.run.episodes, static_cast<unsigned long long>(r.seed), r.success ? 1 : 0, takeover,
       static_cast<long long>(r.steps), static_cast<long long>(r.queries), static_cast<long long>(r.chunks_executed),
       static_cast<long long>(r.frames_pushed), r.wall_s, r.physics_s, r.render_s, r.policy_s);
   std::fflush(stdout);
@@ -661,6 +700,7 @@ nlohmann::json EpisodeJson(const EpisodeResult& r) {
   return {{"task", r.task},
           {"seed", r.seed},
           {"success", r.success},
+          {"takeover_step", r.takeover_step},
           {"steps", r.steps},
           {"queries", r.queries},
           {"chunks_executed", r.chunks_executed},

@@ -463,6 +463,56 @@ TEST_F(ClientIntegrationSim, ExpertLabelsRecordTheExpertsActionsWhereThePolicyDr
       << Slurp(dir.File("bad.log"));
 }
 
+// --expert_takeover: the policy drives up to the drawn step, then a fresh expert; only the expert's part
+// is recorded, with its own (executed) actions. With the window 10:11 the takeover is at step 10, so the
+// first recorded state is the DAgger run's state 10 (the same policy drove there) and the first action
+// that run's label 10 (a fresh drawer expert and the labeller that followed the random policy are both
+// still approaching); after it the expert drives, so the states part from the policy's.
+TEST_F(ClientIntegrationSim, ExpertTakeoverRecordsTheExpertFromWhereThePolicyLeftOff) {
+  REQUIRE_SERVER_BINARY();
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  ASSERT_TRUE(StartServer());
+  ASSERT_TRUE(server_.WaitServing(seconds(120)));
+  TempDir dir;
+  const std::vector<std::string> common = {"--task=open_drawer", "--episodes=1", "--seed=3", "--max_steps=30",
+                                           "--act_seed=1"};
+  auto args = common;
+  args.insert(args.end(), {"--record=" + dir.File("dagger"), "--record_labels=expert"});
+  ASSERT_TRUE(RunSim(args, dir).is_object());
+  args = common;
+  args.insert(args.end(), {"--record=" + dir.File("takeover"), "--expert_takeover=10:11"});
+  const auto j = RunSim(args, dir);
+  ASSERT_TRUE(j.is_object());
+  EXPECT_EQ(j["episodes"][0]["takeover_step"], 10);
+  const auto dagger_states = ReadFloats(dir.File("dagger/episode_000000/states.f32"));
+  const auto dagger_labels = ReadFloats(dir.File("dagger/episode_000000/actions.f32"));
+  ExpertRecording took;
+  took.states = ReadFloats(dir.File("takeover/episode_000000/states.f32"));
+  took.actions = ReadFloats(dir.File("takeover/episode_000000/actions.f32"));
+  ASSERT_EQ(dagger_states.size(), 8u * 30);
+  ASSERT_EQ(took.states.size(), 8u * 20);
+  ASSERT_EQ(took.actions.size(), 7u * 20);
+  std::ifstream meta_file(dir.File("takeover/episode_000000/meta.json"));
+  const auto meta = nlohmann::json::parse(meta_file, nullptr, /*allow_exceptions=*/false);
+  ASSERT_TRUE(meta.is_object());
+  EXPECT_EQ(meta["first_step"], 10);
+  EXPECT_EQ(meta["labels"], "executed");
+  for (int i = 0; i < 8; ++i) EXPECT_EQ(took.states[i], dagger_states[8 * 10 + i]) << "state 10, component " << i;
+  for (int i = 0; i < 7; ++i) EXPECT_EQ(took.actions[i], dagger_labels[7 * 10 + i]) << "action 10, component " << i;
+  double parted = 0;
+  for (int i = 0; i < 3; ++i)
+    parted = std::max<double>(parted, std::abs(took.states[8 * 5 + i] - dagger_states[8 * 15 + i]));
+  EXPECT_GT(parted, 1e-3) << "from the takeover on the expert drives, not the random policy";
+  EXPECT_LE(MaxLabelStep(took), 0.02 + 1e-5);
+
+  EXPECT_NE(RunCommand({SimBinary(), "--policy=expert", "--task=open_drawer", "--episodes=1",
+                        "--record=" + dir.File("bad"), "--expert_takeover=10:20"},
+                       dir.File("bad.log")),
+            0);
+  EXPECT_NE(Slurp(dir.File("bad.log")).find("--expert_takeover needs --policy=server"), std::string::npos)
+      << Slurp(dir.File("bad.log"));
+}
+
 // Fault injection: the server crashes (SIGKILL) and a new one starts on the same port while the
 // robot runs. The library retries UNAVAILABLE with backoff, then re-creates the lost session.
 TEST_F(ClientIntegration, ServerRestartIsTransparentToTheClient) {
