@@ -117,7 +117,7 @@ class Trainer {
     torch::Tensor actions;          // [T, A] normalised.
     torch::Tensor states;           // [T, S] normalised.
     int64_t text = 0;               // Index into text_contexts_.
-    std::vector<int64_t> drawable;  // The steps SampleBatch may draw; empty = every step.
+    std::vector<int64_t> drawable;  // With sample_within, the steps SampleBatch may draw; unused otherwise.
   };
 
   // Fills enc->drawable with the steps inside options_.sample_within (Prepare, when it is set).

@@ -4,6 +4,7 @@ the summary table and its ratios, the ParityDevice reading, the no-CAIR config, 
 the environment report. Run by ctest as tools.gpu_check."""
 
 import contextlib
+import importlib.util
 import io
 import json
 import sys
@@ -125,6 +126,7 @@ class FilesTest(unittest.TestCase):
 
 
 class EnvTest(unittest.TestCase):
+    @unittest.skipUnless(importlib.util.find_spec("torch"), f"{sys.executable} has no torch (python3-torch)")
     def test_env_reports_torch_and_every_prerequisite(self):
         with tempfile.TemporaryDirectory() as d, contextlib.redirect_stderr(io.StringIO()):
             out = Path(d)
