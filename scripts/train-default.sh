@@ -7,8 +7,9 @@
 #   DETOUR_DEMOS  extra open_drawer episodes with a detour, recovered by the expert (default 120, seeds 1000..)
 #   DETOUR     --expert_detour of those episodes, metres (default 0.06)
 #   NOISE      --expert_noise of the recording, metres (default 0: the bundled model; 0.006 measured, not better)
-#   THREADS    stwam-train --threads (default 1, as the bundled model was trained; 2 is faster on an idle
-#              2-core machine but not bit-identical)
+#   THREADS    stwam-train --threads of the first two stages (default 1, as the bundled model was trained; 2 is
+#              faster on an idle 2-core machine but not bit-identical)
+#   THREADS3   stwam-train --threads of the third stage (default 2, as the bundled model was trained)
 #   CAMERA     camera width and height in pixels, a multiple of 32 (default 64, the demo preset's); other
 #              sizes record at that size and train the preset with --config_patch setting both cameras
 #              (front | wrist) to it
@@ -16,6 +17,13 @@
 #   STEPS2     steps of the second stage, a warm restart from the first stage's weights on the same data
 #              (default 750; 0 skips it)
 #   LR2        peak learning rate of the second stage (default 2e-4)
+#   STEPS3     steps of the third stage, a warm restart from the previous stage's weights on the
+#              demonstrations plus SHIFT_COPIES re-recordings of them under visual shifts (default 1500; 0 skips it)
+#   LR3        peak learning rate of the third stage (default 2e-4)
+#   SHIFT_COPIES  re-recordings of the demonstrations for the third stage (default 1): the same seeds and therefore
+#              the same trajectories, rendered under SHIFT at SHIFT_STRENGTH with --shift_seed=100+k for copy k
+#   SHIFT      visual shift of those copies (default compound: background, lighting, object colour, camera, noise)
+#   SHIFT_STRENGTH  their shift strength (default 0.5)
 #   BATCH      batch size (default 16)
 #   LR         peak learning rate (default 5e-4)
 #   OUT        model directory to write (default models/default)
@@ -28,12 +36,18 @@ DEMOS=${DEMOS:-120}
 DETOUR_DEMOS=${DETOUR_DEMOS:-120}
 DETOUR=${DETOUR:-0.06}
 THREADS=${THREADS:-1}
+THREADS3=${THREADS3:-2}
 STEPS=${STEPS:-1500}
 NOISE=${NOISE:-0}
 BATCH=${BATCH:-16}
 LR=${LR:-5e-4}
 STEPS2=${STEPS2:-750}
 LR2=${LR2:-2e-4}
+STEPS3=${STEPS3:-1500}
+LR3=${LR3:-2e-4}
+SHIFT_COPIES=${SHIFT_COPIES:-1}
+SHIFT=${SHIFT:-compound}
+SHIFT_STRENGTH=${SHIFT_STRENGTH:-0.5}
 OUT=${OUT:-models/default}
 DATA=${DATA:-out/demos}
 CAMERA=${CAMERA:-64}
@@ -52,33 +66,62 @@ cmake -S . -B "$BUILD_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSTWAM_BUILD_TES
 cmake --build "$BUILD_DIR" --target stwam-sim stwam-train
 start=$(date +%s)
 rm -rf "$DATA"
+# record_demos [stwam-sim flags...]: the demonstrations, appended to DATA; the flags add a visual shift.
+record_demos() {
+  "$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size="$CAMERA" \
+    --expert_noise="$NOISE" --record="$DATA" "$@" | grep -E "^task|^all|^(pick|push|open)"
+  if [ "$DETOUR_DEMOS" -gt 0 ]; then
+    # Drawer episodes where the arm is pushed DETOUR metres off the path once and the expert recovers (the learned
+    # policy's typical failure was overshooting the handle).
+    "$BUILD_DIR/client/stwam-sim" --policy=expert --task=open_drawer --episodes="$DETOUR_DEMOS" --seed=1000 \
+      --camera_size="$CAMERA" --expert_noise="$NOISE" --expert_detour="$DETOUR" --record="$DATA" "$@" |
+      grep -E "^task|^open"
+  fi
+}
 # The model's camera layout: two CAMERA x CAMERA cameras side by side (front | wrist).
-"$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size="$CAMERA" \
-  --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^all|^(pick|push|open)"
-if [ "$DETOUR_DEMOS" -gt 0 ]; then
-  # Appended to the same dataset: drawer episodes where the arm is pushed DETOUR metres off the path once and
-  # the expert recovers (the learned policy's typical failure was overshooting the handle).
-  "$BUILD_DIR/client/stwam-sim" --policy=expert --task=open_drawer --episodes="$DETOUR_DEMOS" --seed=1000 \
-    --camera_size="$CAMERA" --expert_noise="$NOISE" --expert_detour="$DETOUR" --record="$DATA" | grep -E "^task|^open"
-fi
+record_demos
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
-STAGE1=$OUT
-[ "$STEPS2" -gt 0 ] && STAGE1=$OUT.stage1
-"$BUILD_DIR/model/stwam-train" --data="$DATA" --preset=demo --out="$STAGE1" "${PATCH[@]}" --steps="$STEPS" \
-  --batch_size="$BATCH" --lr="$LR" --warmup_steps=100 --video_frames=5 --checkpoint_every=250 --seed=0 \
-  --threads="$THREADS" --train_dino
+# Each stage writes OUT.stageN; the last one run is moved to OUT at the end.
+LAST=1
+[ "$STEPS2" -gt 0 ] && LAST=2
+[ "$STEPS3" -gt 0 ] && LAST=3
+rm -rf "$OUT.stage1" "$OUT.stage2" "$OUT.stage3"
+train() {  # train STAGE STEPS LR WARMUP THREADS [stwam-train flags...]
+  local stage=$1 steps=$2 lr=$3 warmup=$4 threads=$5
+  shift 5
+  "$BUILD_DIR/model/stwam-train" --data="$DATA" --out="$OUT.stage$stage" --steps="$steps" --batch_size="$BATCH" \
+    --lr="$lr" --warmup_steps="$warmup" --video_frames=5 --checkpoint_every=250 --seed=0 --threads="$threads" \
+    --train_dino "$@"
+  echo "[train-default] stage $stage done at $(( $(date +%s) - start )) s"
+}
+train 1 "$STEPS" "$LR" 100 "$THREADS" --preset=demo "${PATCH[@]}"
+PREV=1
 if [ "$STEPS2" -gt 0 ]; then
   # Second stage: a warm restart (a new warm-up and cosine) from the first stage's weights, same data and
   # therefore the same dataset statistics. It lifted the drawer from 74% to 83% (models/default/README.md, results).
-  "$BUILD_DIR/model/stwam-train" --data="$DATA" --init="$STAGE1" --out="$OUT" --steps="$STEPS2" \
-    --batch_size="$BATCH" --lr="$LR2" --warmup_steps=50 --video_frames=5 --checkpoint_every=250 --seed=0 \
-    --threads="$THREADS" --train_dino
-  # One losses.csv for both stages (the second renumbered after the first) and its curve.
-  { cat "$STAGE1/losses.csv"; tail -n +2 "$OUT/losses.csv" | awk -F, -v off="$STEPS" 'BEGIN{OFS=","}{$1=$1+off; print}'; } \
-    >"$OUT/losses.all.csv"
-  mv "$OUT/losses.all.csv" "$OUT/losses.csv"
-  "$BUILD_DIR/model/stwam-train" --plot_only --out="$OUT"
-  rm -rf "$STAGE1"
+  train 2 "$STEPS2" "$LR2" 50 "$THREADS" --init="$OUT.stage$PREV"
+  PREV=2
 fi
-rm -f "$OUT/optimizer.pt"  # Only needed to resume; not shipped.
+if [ "$STEPS3" -gt 0 ]; then
+  # Third stage: the same warm restart on the demonstrations plus re-recordings of them under visual shifts (the
+  # same trajectories, so the same statistics; --keep_stats says so). It lifted the drawer under a changed
+  # background from 14% to 54% for about 5 nominal points (models/default/README.md, results).
+  for k in $(seq 1 "$SHIFT_COPIES"); do
+    record_demos --shift="$SHIFT" --shift_strength="$SHIFT_STRENGTH" --shift_seed=$((100 + k))
+  done
+  train 3 "$STEPS3" "$LR3" 50 "$THREADS3" --init="$OUT.stage$PREV" --keep_stats
+fi
+# One losses.csv for every stage run, each renumbered after the one before, and its curve.
+offset=0
+for stage in 1 2 3; do
+  [ -d "$OUT.stage$stage" ] || continue
+  if [ "$stage" = 1 ]; then cat "$OUT.stage1/losses.csv"; else tail -n +2 "$OUT.stage$stage/losses.csv" |
+    awk -F, -v off="$offset" 'BEGIN{OFS=","}{$1=$1+off; print}'; fi
+  offset=$((offset + $(tail -n +2 "$OUT.stage$stage/losses.csv" | wc -l)))
+done >"$OUT.losses.csv"
+rm -rf "$OUT"
+mv "$OUT.stage$LAST" "$OUT"
+mv "$OUT.losses.csv" "$OUT/losses.csv"
+"$BUILD_DIR/model/stwam-train" --plot_only --out="$OUT"
+rm -rf "$OUT.stage1" "$OUT.stage2" "$OUT.stage3" "$OUT/optimizer.pt"  # optimizer.pt only resumes; not shipped.
 echo "[train-default] total $(( $(date +%s) - start )) s"
