@@ -22,6 +22,8 @@
 #   LR3        peak learning rate of the third stage (default 2e-4)
 #   SHIFT_COPIES  re-recordings of the demonstrations for the third stage (default 1): the same seeds and therefore
 #              the same trajectories, rendered under SHIFT at SHIFT_STRENGTH with --shift_seed=100+k for copy k
+#   SHIFT_DEMOS   episodes of each copy per task and of its drawer detours (default 120: all of them; fewer take
+#              the first seeds, 0.. and 1000..)
 #   SHIFT      visual shift of those copies (default compound: background, lighting, object colour, camera, noise)
 #   SHIFT_STRENGTH  their shift strength (default 0.5)
 #   BATCH      batch size (default 16)
@@ -46,6 +48,7 @@ LR2=${LR2:-2e-4}
 STEPS3=${STEPS3:-1500}
 LR3=${LR3:-2e-4}
 SHIFT_COPIES=${SHIFT_COPIES:-1}
+SHIFT_DEMOS=${SHIFT_DEMOS:-120}
 SHIFT=${SHIFT:-compound}
 SHIFT_STRENGTH=${SHIFT_STRENGTH:-0.5}
 OUT=${OUT:-models/default}
@@ -66,20 +69,23 @@ cmake -S . -B "$BUILD_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSTWAM_BUILD_TES
 cmake --build "$BUILD_DIR" --target stwam-sim stwam-train
 start=$(date +%s)
 rm -rf "$DATA"
-# record_demos [stwam-sim flags...]: the demonstrations, appended to DATA; the flags add a visual shift.
+# record_demos EPISODES DETOUR_EPISODES [stwam-sim flags...]: the demonstrations, appended to DATA; the flags add
+# a visual shift.
 record_demos() {
-  "$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$DEMOS" --seed=0 --camera_size="$CAMERA" \
+  local episodes=$1 detours=$2
+  shift 2
+  "$BUILD_DIR/client/stwam-sim" --policy=expert --task=all --episodes="$episodes" --seed=0 --camera_size="$CAMERA" \
     --expert_noise="$NOISE" --record="$DATA" "$@" | grep -E "^task|^all|^(pick|push|open)"
-  if [ "$DETOUR_DEMOS" -gt 0 ]; then
+  if [ "$detours" -gt 0 ]; then
     # Drawer episodes where the arm is pushed DETOUR metres off the path once and the expert recovers (the learned
     # policy's typical failure was overshooting the handle).
-    "$BUILD_DIR/client/stwam-sim" --policy=expert --task=open_drawer --episodes="$DETOUR_DEMOS" --seed=1000 \
+    "$BUILD_DIR/client/stwam-sim" --policy=expert --task=open_drawer --episodes="$detours" --seed=1000 \
       --camera_size="$CAMERA" --expert_noise="$NOISE" --expert_detour="$DETOUR" --record="$DATA" "$@" |
       grep -E "^task|^open"
   fi
 }
 # The model's camera layout: two CAMERA x CAMERA cameras side by side (front | wrist).
-record_demos
+record_demos "$DEMOS" "$DETOUR_DEMOS"
 echo "[train-default] recorded in $(( $(date +%s) - start )) s"
 # Each stage writes OUT.stageN; the last one run is moved to OUT at the end.
 LAST=1
@@ -103,11 +109,12 @@ if [ "$STEPS2" -gt 0 ]; then
   PREV=2
 fi
 if [ "$STEPS3" -gt 0 ]; then
-  # Third stage: the same warm restart on the demonstrations plus re-recordings of them under visual shifts (the
-  # same trajectories, so the same statistics; --keep_stats says so). It lifted the drawer under a changed
-  # background from 14% to 54% for about 5 nominal points (models/default/README.md, results).
+  # Third stage: the same kind of warm restart on the demonstrations plus re-recordings of them under visual shifts
+  # (trajectories the demonstrations already hold; --keep_stats keeps stage 2's statistics). It lifted the drawer
+  # under a changed background from 10% to 38% for about 5 nominal points (models/default/README.md, results).
   for k in $(seq 1 "$SHIFT_COPIES"); do
-    record_demos --shift="$SHIFT" --shift_strength="$SHIFT_STRENGTH" --shift_seed=$((100 + k))
+    record_demos "$SHIFT_DEMOS" "$((SHIFT_DEMOS < DETOUR_DEMOS ? SHIFT_DEMOS : DETOUR_DEMOS))" --shift="$SHIFT" \
+      --shift_strength="$SHIFT_STRENGTH" --shift_seed=$((100 + k))
   done
   train 3 "$STEPS3" "$LR3" 50 "$THREADS3" --init="$OUT.stage$PREV" --keep_stats
 fi
