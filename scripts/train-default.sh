@@ -22,8 +22,8 @@
 #   LR3        peak learning rate of the third stage (default 2e-4)
 #   SHIFT_COPIES  re-recordings of the demonstrations for the third stage (default 1): the same seeds and therefore
 #              the same trajectories, rendered under SHIFT at SHIFT_STRENGTH with --shift_seed=100+k for copy k
-#   SHIFT_DEMOS   episodes of each copy per task and of its drawer detours (default 120: all of them; fewer take
-#              the first seeds, 0.. and 1000..)
+#   SHIFT_EVERY   each copy re-records every SHIFT_EVERY-th demonstration seed of every task and of the drawer
+#              detours (default 2: seeds 0, 2, .., and 1000, 1002, ..; 1 re-records all of them)
 #   SHIFT      visual shift of those copies (default compound: background, lighting, object colour, camera, noise)
 #   SHIFT_STRENGTH  their shift strength (default 0.5)
 #   BATCH      batch size (default 16)
@@ -48,7 +48,7 @@ LR2=${LR2:-2e-4}
 STEPS3=${STEPS3:-1500}
 LR3=${LR3:-2e-4}
 SHIFT_COPIES=${SHIFT_COPIES:-1}
-SHIFT_DEMOS=${SHIFT_DEMOS:-120}
+SHIFT_EVERY=${SHIFT_EVERY:-2}
 SHIFT=${SHIFT:-compound}
 SHIFT_STRENGTH=${SHIFT_STRENGTH:-0.5}
 OUT=${OUT:-models/default}
@@ -111,10 +111,22 @@ fi
 if [ "$STEPS3" -gt 0 ]; then
   # Third stage: the same kind of warm restart on the demonstrations plus re-recordings of them under visual shifts
   # (trajectories the demonstrations already hold; --keep_stats keeps stage 2's statistics). It lifted the drawer
-  # under a changed background from 10% to 38% for about 5 nominal points (models/default/README.md, results).
+  # under a changed background from 10% to 58% (models/default/README.md, results).
   for k in $(seq 1 "$SHIFT_COPIES"); do
-    record_demos "$SHIFT_DEMOS" "$((SHIFT_DEMOS < DETOUR_DEMOS ? SHIFT_DEMOS : DETOUR_DEMOS))" --shift="$SHIFT" \
-      --shift_strength="$SHIFT_STRENGTH" --shift_seed=$((100 + k))
+    flags=(--camera_size="$CAMERA" --expert_noise="$NOISE" --record="$DATA" --shift="$SHIFT"
+      --shift_strength="$SHIFT_STRENGTH" --shift_seed=$((100 + k)))
+    echo "[train-default] copy $k: seeds 0, $SHIFT_EVERY, ... and 1000, $((1000 + SHIFT_EVERY)), ... under --shift=$SHIFT"
+    # One episode per call: an episode depends only on its seed, so this records the same episodes, in task order.
+    for task in pick_place push open_drawer; do
+      for ((seed = 0; seed < DEMOS; seed += SHIFT_EVERY)); do
+        "$BUILD_DIR/client/stwam-sim" --policy=expert --task="$task" --episodes=1 --seed="$seed" "${flags[@]}" \
+          >/dev/null
+      done
+    done
+    for ((seed = 1000; seed < 1000 + DETOUR_DEMOS; seed += SHIFT_EVERY)); do
+      "$BUILD_DIR/client/stwam-sim" --policy=expert --task=open_drawer --episodes=1 --seed="$seed" \
+        --expert_detour="$DETOUR" "${flags[@]}" >/dev/null
+    done
   done
   train 3 "$STEPS3" "$LR3" 50 "$THREADS3" --init="$OUT.stage$PREV" --keep_stats
 fi
