@@ -61,6 +61,12 @@ ABSL_FLAG(int64_t, checkpoint_every, stwam::TrainerOptions().checkpoint_every,
 ABSL_FLAG(int64_t, video_frames, stwam::TrainerOptions().video_frames,
           "clip frames per sample, 1 + 4k: the current frame and its futures (>= 5)");
 ABSL_FLAG(int64_t, video_stride, stwam::TrainerOptions().video_stride, "control steps between clip frames (>= 1)");
+ABSL_FLAG(double, video_loss_weight, stwam::JointLossWeights().video,
+          "weight of the video (VAE latent) flow loss in the total (>= 0; the paper's lambda)");
+ABSL_FLAG(double, dino_loss_weight, stwam::JointLossWeights().dino,
+          "weight of the DINO feature flow loss in the total (>= 0; the paper's lambda)");
+ABSL_FLAG(double, action_loss_weight, stwam::JointLossWeights().action,
+          "weight of the action flow loss in the total (>= 0; the paper's lambda)");
 ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0: the CPUs this process may use)");
 ABSL_FLAG(int, log_every, 10, "steps between progress lines (>= 1)");
 ABSL_FLAG(int, max_episodes, 0, "use at most this many episodes (0: all)");
@@ -123,6 +129,9 @@ stwam::TrainerOptions TrainerOptionsFromFlags() {
   t.ema_decay = stwam::GetFlagAtLeast(FLAGS_ema_decay, 0.0);
   t.rtc_max_delay = stwam::GetFlagAtLeast<int64_t>(FLAGS_rtc_max_delay, 0);
   t.sample_within = stwam::GetFlagAtLeast(FLAGS_sample_within, 0.0);
+  t.loss_weights.video = stwam::GetFlagAtLeast(FLAGS_video_loss_weight, 0.0);
+  t.loss_weights.dino = stwam::GetFlagAtLeast(FLAGS_dino_loss_weight, 0.0);
+  t.loss_weights.action = stwam::GetFlagAtLeast(FLAGS_action_loss_weight, 0.0);
   if (t.ema_decay >= 1) {
     stwam::FlagError("--ema_decay must be below 1 (0 = off), got '" + absl::StrCat(t.ema_decay) + "'");
   }
@@ -305,6 +314,9 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   take("ema_decay", &o->ema_decay);
   take("rtc_max_delay", &o->rtc_max_delay);
   take("sample_within", &o->sample_within);
+  take("video_loss_weight", &o->loss_weights.video);
+  take("dino_loss_weight", &o->loss_weights.dino);
+  take("action_loss_weight", &o->loss_weights.action);
   if (!restored.empty()) std::cerr << "from " << path.string() << ": " << restored << "\n";
 }
 

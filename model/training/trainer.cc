@@ -370,6 +370,9 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
                                   {"ema_decay", options_.ema_decay},
                                   {"rtc_max_delay", options_.rtc_max_delay},
                                   {"sample_within", options_.sample_within},
+                                  {"video_loss_weight", options_.loss_weights.video},
+                                  {"dino_loss_weight", options_.loss_weights.dino},
+                                  {"action_loss_weight", options_.loss_weights.action},
                                   {"ema_updates", ema_ ? ema_->updates() : 0},
                                   {"seed", options_.seed}};
   std::ofstream(staging / "trainer_state.json") << state.dump(2) << "\n";

@@ -194,6 +194,36 @@ TEST(Trainer, RtcMaxDelayIsRecordedInTheSavedConfig) {
   EXPECT_THROW(Trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options), std::invalid_argument);
 }
 
+// Loss weights: the same first step (same weights, batch and draws) under other weights logs each raw
+// term scaled by its own weight, sums them into the total, and records the weights for a resume.
+TEST(Trainer, LossWeightsScaleEachTermAndAreSaved) {
+  const auto dir = WriteDataset("episodes_weights", 2, 16, 64, 48);
+  const auto data = EpisodeDataset::Load(dir);
+  auto first_step = [&](const JointLossWeights& weights, const std::string& out) {
+    auto options = SmallRun(1);
+    options.loss_weights = weights;
+    options.out_dir = out;
+    Trainer trainer(StwamModel::Random(PresetConfig("tiny"), 4), data, options);
+    trainer.Prepare(false, nullptr);
+    const auto logs = trainer.Train(nullptr);
+    EXPECT_EQ(logs.size(), 1u);
+    return logs.front();
+  };
+  const auto paper = first_step({}, "");
+  const auto out = testing::MakeTempDir("weighted_model");
+  const auto weighted = first_step({0.5, 0.0, 4.0}, out);
+  ASSERT_GT(paper.action, 0);
+  EXPECT_NEAR(weighted.video, 0.5 * paper.video, 1e-5 * paper.video);
+  EXPECT_EQ(weighted.dino, 0);
+  EXPECT_NEAR(weighted.action, 4.0 * paper.action, 1e-5 * paper.action);
+  EXPECT_NEAR(weighted.total, weighted.video + weighted.action, 1e-5 * weighted.total);
+  std::ifstream state_file(fs::path(out) / "trainer_state.json");
+  const auto state = nlohmann::json::parse(state_file);
+  EXPECT_EQ(state.at("video_loss_weight").get<double>(), 0.5);
+  EXPECT_EQ(state.at("dino_loss_weight").get<double>(), 0.0);
+  EXPECT_EQ(state.at("action_loss_weight").get<double>(), 4.0);
+}
+
 // sample_within: with the clean episodes' statistics kept, a policy-driven recording's excursions (a state
 // or an action far outside the demonstrated range) are never drawn; the other steps still are.
 TEST(Trainer, SampleWithinDrawsOnlyStepsInsideTheBound) {
