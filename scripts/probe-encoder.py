@@ -57,21 +57,20 @@ def read_safetensors(path):
 
 
 def load_episodes(data, task):
-    """First frames [N, 64, 128, 3] (front | wrist), start states [N, S], object and target offsets [N, 2]."""
+    """First frames [N, H, W, 3] (the cameras side by side, in the dataset's order), start states [N, S], object and target offsets [N, 2]."""
     layout = json.load(open(os.path.join(data, "dataset.json")))
-    cams = layout["cameras"]
-    h, w, sdim = cams[0]["height"], cams[0]["width"], layout["state_dim"]
+    cams, sdim = layout["cameras"], layout["state_dim"]
     images, states, objects, targets = [], [], [], []
     for name in sorted(os.listdir(data)):
-        path = os.path.join(data, name)
         if not name.startswith("episode_"):
             continue
+        path = os.path.join(data, name)
         meta = json.load(open(os.path.join(path, "meta.json")))
         if meta["task"] != task or meta.get("shift", "none") != "none" or not meta.get("success", True):
             continue
         s = np.fromfile(os.path.join(path, "states.f32"), np.float32).reshape(-1, sdim)
-        frames = [np.fromfile(os.path.join(path, c["name"] + ".rgb"), np.uint8, count=h * w * 3).reshape(h, w, 3)
-                  for c in cams]
+        frames = [np.fromfile(os.path.join(path, c["name"] + ".rgb"), np.uint8, count=c["height"] * c["width"] * 3)
+                  .reshape(c["height"], c["width"], 3) for c in cams]
         images.append(np.concatenate(frames, 1))
         states.append(s[0])
         objects.append(s[np.argmin(s[:, 2]), :2] - s[0, :2])
@@ -99,20 +98,23 @@ def dino_maps(build_dir, model_dir, image, state):
 def ridge_cv(x, y, folds, lambdas=(1, 10, 100, 1e3, 1e4, 1e5)):
     """Median and RMS held-out error of ridge regression x -> y, the best lambda of `lambdas` (by RMS)."""
     x = (x - x.mean(0)) / (x.std(0) + 1e-6)
-    best = None
-    for lam in lambdas:
-        errors = []
-        for held in folds:
-            train = np.setdiff1d(np.arange(len(x)), held)
-            mean = y[train].mean(0)
-            kernel = x[train] @ x[train].T  # Dual form: far fewer episodes than features.
+    errors = {lam: [] for lam in lambdas}
+    for held in folds:
+        train = np.setdiff1d(np.arange(len(x)), held)
+        mean = y[train].mean(0)
+        kernel = x[train] @ x[train].T  # Dual form: far fewer episodes than features. One kernel per fold.
+        cross = x[held] @ x[train].T
+        for lam in lambdas:
             alpha = np.linalg.solve(kernel + lam * np.eye(len(train)), y[train] - mean)
-            errors.append(np.linalg.norm(x[held] @ (x[train].T @ alpha) + mean - y[held], axis=1))
-        e = np.concatenate(errors)
-        result = (np.median(e), np.sqrt(np.mean(e ** 2)))
-        if best is None or result[1] < best[1]:
-            best = result
-    return best
+            errors[lam].append(np.linalg.norm(cross @ alpha + mean - y[held], axis=1))
+    results = [(np.median(e), np.sqrt(np.mean(e ** 2))) for e in (np.concatenate(v) for v in errors.values())]
+    return min(results, key=lambda r: r[1])
+
+
+def print_row(name, obj, target):
+    """One table row: median / rms errors (metres) of the object and the target offsets, in cm."""
+    print("  %-34s object %4.1f / %4.1f   target %4.1f / %4.1f" % (name, obj[0] * 100, obj[1] * 100,
+                                                                   target[0] * 100, target[1] * 100))
 
 
 def main():
@@ -132,10 +134,9 @@ def main():
 
     def spread(y):
         e = np.linalg.norm(y - y.mean(0), axis=1)
-        return np.median(e) * 100, np.sqrt(np.mean(e ** 2)) * 100
+        return np.median(e), np.sqrt(np.mean(e ** 2))
 
-    print("  %-34s object %4.1f / %4.1f   target %4.1f / %4.1f" % ("the mean (no image)", *spread(objects),
-                                                                   *spread(targets)))
+    print_row("the mean (no image)", spread(objects), spread(targets))
     features = [("pixels", image.reshape(n, -1))]
     for i, spec in enumerate(args.models, 1):
         name, _, model_dir = spec.partition("=")
@@ -145,9 +146,7 @@ def main():
         features += [(name + " DINO", maps.reshape(n, -1)), (name + " DINO, front half", maps[..., :half].reshape(n, -1)),
                      (name + " DINO, wrist half", maps[..., half:].reshape(n, -1))]
     for name, x in features:
-        o, t = ridge_cv(x, objects, folds), ridge_cv(x, targets, folds)
-        print("  %-34s object %4.1f / %4.1f   target %4.1f / %4.1f" % (name, o[0] * 100, o[1] * 100, t[0] * 100,
-                                                                       t[1] * 100))
+        print_row(name, ridge_cv(x, objects, folds), ridge_cv(x, targets, folds))
 
 
 if __name__ == "__main__":
