@@ -57,7 +57,8 @@ def read_safetensors(path):
 
 
 def load_episodes(data, task):
-    """First frames [N, H, W, 3] (the cameras side by side, in the dataset's order), start states [N, S], object and target offsets [N, 2]."""
+    """First frames [N, H, W, 3] (the cameras side by side, in the dataset's order), start states [N, S],
+    object and target offsets [N, 2]."""
     layout = json.load(open(os.path.join(data, "dataset.json")))
     cams, sdim = layout["cameras"], layout["state_dim"]
     images, states, objects, targets = [], [], [], []
@@ -143,7 +144,8 @@ def main():
         print(f"  [{i}/{len(args.models)}] encoding with {model_dir} ...", file=sys.stderr)
         maps = dino_maps(args.build_dir, model_dir, image, states.astype(np.float32))
         half = maps.shape[-1] // 2
-        features += [(name + " DINO", maps.reshape(n, -1)), (name + " DINO, front half", maps[..., :half].reshape(n, -1)),
+        features += [(name + " DINO", maps.reshape(n, -1)),
+                     (name + " DINO, front half", maps[..., :half].reshape(n, -1)),
                      (name + " DINO, wrist half", maps[..., half:].reshape(n, -1))]
     for name, x in features:
         print_row(name, ridge_cv(x, objects, folds), ridge_cv(x, targets, folds))
