@@ -3,11 +3,12 @@
 // compared with this one on the same inputs and the same initial noise.
 //
 //   stwam-act --model_dir=DIR --inputs=IN.safetensors --out=OUT.safetensors [--threads=N]
-//             [--no_static_cache] [--one_by_one]
+//             [--no_static_cache] [--one_by_one] [--instruction=TEXT]
 //
 // IN (float32 unless noted; B queries):
 //   image [B, 3, H, W] in [-1, 1]    state [B, state_dim] (raw; normalized with the dataset stats)
-//   context [B, max_length, text_dim] (precomputed text context; the text encoder is not run)
+//   context [B, max_length, text_dim] (precomputed text context; not read with --instruction, which
+//   runs the model's text encoder once and gives every query that instruction, as the server does)
 //   noise_seed [B] int64              history_dino [B, dino_dim, T, h, w] (optional; CAIR only)
 // OUT: actions [B, horizon, action_dim] (un-normalized) and current_dino [B, dino_dim, h, w] from one
 // batched Act call; with --one_by_one also actions_one_by_one (B separate Act calls).
@@ -34,6 +35,8 @@ ABSL_FLAG(std::string, out, "",
 ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0: the CPUs this process may use)");
 ABSL_FLAG(bool, no_static_cache, false, "recompute the prefix K/V at every denoising step");
 ABSL_FLAG(bool, one_by_one, false, "also run the queries one Act call each (actions_one_by_one)");
+ABSL_FLAG(std::string, instruction, "",
+          "encode this instruction with the model's text encoder for every query instead of reading 'context'");
 
 namespace {
 
@@ -66,11 +69,13 @@ int main(int argc, char** argv) {
     const auto in = stwam::ReadSafetensors(inputs).tensors;
     const auto image = Need(in, "image", inputs).to(torch::kFloat32);
     const auto state = Need(in, "state", inputs).to(torch::kFloat32);
-    const auto context = Need(in, "context", inputs).to(torch::kFloat32);
+    const std::string instruction = absl::GetFlag(FLAGS_instruction);
+    const auto context = instruction.empty() ? Need(in, "context", inputs).to(torch::kFloat32) : torch::Tensor();
+    const auto encoded = instruction.empty() ? nullptr : policy->EncodeInstruction(instruction);
     const auto seeds = Need(in, "noise_seed", inputs).to(torch::kInt64);
     const bool has_history = in.count("history_dino") > 0;
     const int64_t b = image.size(0);
-    if (state.size(0) != b || context.size(0) != b || seeds.numel() != b)
+    if (state.size(0) != b || (context.defined() && context.size(0) != b) || seeds.numel() != b)
       throw std::runtime_error(inputs + ": image, state, context and noise_seed must have the same batch size");
 
     std::vector<stwam::PolicyQuery> batch(static_cast<size_t>(b));
@@ -79,10 +84,14 @@ int main(int argc, char** argv) {
       q.image = image[i].contiguous();
       q.state = state[i].contiguous();
       if (has_history) q.history_dino = in.at("history_dino")[i].to(torch::kFloat32).contiguous();
-      auto text = std::make_shared<stwam::TextContext>();
-      text->instruction = "(precomputed context " + std::to_string(i) + ")";
-      text->context = context[i].contiguous();
-      q.text = text;
+      if (encoded) {
+        q.text = encoded;
+      } else {
+        auto text = std::make_shared<stwam::TextContext>();
+        text->instruction = "(precomputed context " + std::to_string(i) + ")";
+        text->context = context[i].contiguous();
+        q.text = text;
+      }
       q.noise_seed = static_cast<uint64_t>(seeds[i].item<int64_t>());
     }
 

@@ -6,14 +6,15 @@
 For the binary: `--help` exits 0 and lists the binary's own flags (common/flags.h installs the usage
 config; abseil's default lists only flags of a file named after the binary and says "No flags
 matched"), `--version` prints "<name> <version>", the `--flag value` form parses like `--flag=value`,
-and bad command lines exit 2 with a message naming the flag. Every check runs without a server, a
-model file or a robot. An empty or missing PATH (the binary is not part of this build) is a skip
+and bad command lines exit 2 with a message naming the flag. Every check runs without a server or a
+robot, and without a model file but stwam-act's --instruction check, which runs the bundled models/default. An empty or missing PATH (the binary is not part of this build) is a skip
 (exit 77) that says so.
 """
 
 import argparse
 import json
 import os
+import struct
 import re
 import subprocess
 import sys
@@ -38,7 +39,7 @@ OWN_FLAGS = {
                     "no_static_cache", "json", "count_params", "print_config", "cair"],
     "stwam-train": ["data", "preset", "init", "resume", "out", "steps", "batch_size", "lr", "video_frames",
                     "train_dino", "keep_stats", "ema_decay", "plot_only", "config_patch"],
-    "stwam-act": ["model_dir", "inputs", "out", "threads", "no_static_cache", "one_by_one"],
+    "stwam-act": ["model_dir", "inputs", "out", "threads", "no_static_cache", "one_by_one", "instruction"],
 }
 
 
@@ -136,6 +137,55 @@ def act_checks(binary):
         missing = os.path.join(d, "no_model")
         # All three parsed from the spaced form: the run gets as far as loading the model directory.
         expect(binary, ["--model_dir", missing, "--inputs", "i", "--out", "o"], 1, missing)
+    act_instruction_checks(binary)
+
+
+def write_safetensors(path, tensors):
+    """tensors: name -> (dtype "F32" or "I64", shape, flat list of values)."""
+    header, blobs, offset = {}, [], 0
+    for name, (dtype, shape, values) in tensors.items():
+        data = struct.pack("<%d%s" % (len(values), "f" if dtype == "F32" else "q"), *values)
+        header[name] = {"dtype": dtype, "shape": shape, "data_offsets": [offset, offset + len(data)]}
+        blobs.append(data)
+        offset += len(data)
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(text)) + text + b"".join(blobs))
+
+
+def read_f32(path, name):
+    with open(path, "rb") as f:
+        raw = f.read()
+    n = struct.unpack("<Q", raw[:8])[0]
+    entry = json.loads(raw[8:8 + n])[name]
+    begin, end = entry["data_offsets"]
+    return entry["shape"], struct.unpack("<%df" % ((end - begin) // 4), raw[8 + n + begin:8 + n + end])
+
+
+def act_instruction_checks(binary):
+    """--instruction runs the model's text encoder: no 'context' is read, the same instruction gives the
+    same chunk to equal queries, and another instruction another chunk."""
+    model = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "models", "default")
+    config = json.load(open(os.path.join(model, "config.json")))
+    h, w, s = config["image_height"], config["image_width"], config["state_dim"]
+    with tempfile.TemporaryDirectory() as d:
+        inputs, out = os.path.join(d, "in.safetensors"), os.path.join(d, "out.safetensors")
+        write_safetensors(inputs, {"image": ("F32", [2, 3, h, w], [0.1] * (2 * 3 * h * w)),
+                                   "state": ("F32", [2, s], [0.3] * (2 * s)), "noise_seed": ("I64", [2], [5, 5])})
+        args = ["--model_dir", model, "--inputs", inputs, "--out", out, "--threads", "1"]
+        expect(binary, args, 1, "no tensor 'context'")
+        chunks = {}
+        for text in ("open the drawer", "push the cube to the green target"):
+            expect(binary, args + ["--instruction", text], 0, "2 queries")
+            shape, values = read_f32(out, "actions")
+            half = len(values) // 2
+            same = max(abs(a - b) for a, b in zip(values[:half], values[half:]))
+            check(shape[0] == 2 and same < 1e-5, f"{text!r}: equal queries differ by {same} (batch rows, 1e-5)")
+            chunks[text] = values[:half]
+        diff = max(abs(a - b) for a, b in zip(*chunks.values()))
+        check(diff > 1e-4, f"two instructions gave the same chunk (max difference {diff})")
+        print(f"ok: stwam-act --instruction: two instructions differ by up to {diff:.4f}")
 
 
 def server_checks(binary):
