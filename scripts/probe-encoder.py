@@ -13,87 +13,24 @@ although its encoder's map locates it is limited after the encoder, not by it.
 
 A model directory per NAME=DIR; a random-weight one: `stwam-train --preset=demo --steps=1 --lr=0
 --train_dino --max_episodes=4 --data=... --out=out/random-demo`. Needs python3-numpy and a build with
-stwam-act (--build_dir). Safetensors are read and written here with numpy (a few lines), because
-Debian 12 packages no Python safetensors library.
+stwam-act (--build_dir); scripts/probe_lib.py reads the episodes and runs stwam-act.
 """
 import argparse
-import json
 import os
-import struct
-import subprocess
 import sys
-import tempfile
 
 import numpy as np
 
-DTYPES = {"F32": np.float32, "I64": np.int64}
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from probe_lib import load_episodes, model_image, run_act  # noqa: E402
 
 
-def write_safetensors(path, tensors):
-    header, blobs, offset = {}, [], 0
-    for name, array in tensors.items():
-        data = np.ascontiguousarray(array).tobytes()
-        code = {np.dtype(np.float32): "F32", np.dtype(np.int64): "I64"}[array.dtype]
-        header[name] = {"dtype": code, "shape": list(array.shape), "data_offsets": [offset, offset + len(data)]}
-        blobs.append(data)
-        offset += len(data)
-    text = json.dumps(header).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)) + text + b"".join(blobs))
-
-
-def read_safetensors(path):
-    with open(path, "rb") as f:
-        raw = f.read()
-    n = struct.unpack("<Q", raw[:8])[0]
-    out = {}
-    for name, v in json.loads(raw[8:8 + n]).items():
-        if name == "__metadata__" or v["dtype"] not in DTYPES:
-            continue
-        begin, end = v["data_offsets"]
-        out[name] = np.frombuffer(raw[8 + n + begin:8 + n + end], DTYPES[v["dtype"]]).reshape(v["shape"])
-    return out
-
-
-def load_episodes(data, task):
-    """First frames [N, H, W, 3] (the cameras side by side, in the dataset's order), start states [N, S],
-    object and target offsets [N, 2]."""
-    layout = json.load(open(os.path.join(data, "dataset.json")))
-    cams, sdim = layout["cameras"], layout["state_dim"]
-    images, states, objects, targets = [], [], [], []
-    for name in sorted(os.listdir(data)):
-        if not name.startswith("episode_"):
-            continue
-        path = os.path.join(data, name)
-        meta = json.load(open(os.path.join(path, "meta.json")))
-        if meta["task"] != task or meta.get("shift", "none") != "none" or not meta.get("success", True):
-            continue
-        s = np.fromfile(os.path.join(path, "states.f32"), np.float32).reshape(-1, sdim)
-        frames = [np.fromfile(os.path.join(path, c["name"] + ".rgb"), np.uint8, count=c["height"] * c["width"] * 3)
-                  .reshape(c["height"], c["width"], 3) for c in cams]
-        images.append(np.concatenate(frames, 1))
-        states.append(s[0])
-        objects.append(s[np.argmin(s[:, 2]), :2] - s[0, :2])
-        targets.append(s[-1, :2] - s[0, :2])
-    if not images:
-        sys.exit(f"no unshifted successful {task} episodes in {data}")
-    return np.stack(images), np.stack(states), np.stack(objects), np.stack(targets)
-
-
-def dino_maps(build_dir, model_dir, image, state):
-    """The model's current-frame DINO map [N, D, h, w] of `image` ([N, 3, H, W] in [-1, 1])."""
-    config = json.load(open(os.path.join(model_dir, "config.json")))
-    text = config["text"]
-    n = len(image)
-    with tempfile.TemporaryDirectory() as tmp:
-        inputs, out = os.path.join(tmp, "in.safetensors"), os.path.join(tmp, "out.safetensors")
-        write_safetensors(inputs, {"image": image, "state": state,
-                                   "context": np.zeros((n, text["max_length"], config["mot"]["text_dim"]), np.float32),
-                                   "noise_seed": np.arange(n, dtype=np.int64)})
-        subprocess.run([os.path.join(build_dir, "model", "stwam-act"), "--model_dir=" + model_dir,
-                        "--inputs=" + inputs, "--out=" + out], check=True, stdout=subprocess.DEVNULL)
-        return read_safetensors(out)["current_dino"].astype(np.float32)
+def offsets(episodes):
+    """First frames [N, H, W, 3], start states [N, S], object and target offsets [N, 2]: the object is
+    the expert's lowest gripper point (where it grasps or pushes), the target where the episode ends."""
+    s = [e["states"] for e in episodes]
+    return (np.stack([e["frame"](0) for e in episodes]), np.stack([x[0] for x in s]),
+            np.stack([x[np.argmin(x[:, 2]), :2] - x[0, :2] for x in s]), np.stack([x[-1, :2] - x[0, :2] for x in s]))
 
 
 def ridge_cv(x, y, folds, lambdas=(1, 10, 100, 1e3, 1e4, 1e5)):
@@ -125,10 +62,10 @@ def main():
     p.add_argument("--build_dir", default="build/release")
     p.add_argument("models", nargs="+", help="NAME=MODEL_DIR")
     args = p.parse_args()
-    images, states, objects, targets = load_episodes(args.data, args.task)
+    images, states, objects, targets = offsets(load_episodes(args.data, args.task))
     n = len(images)
     folds = np.array_split(np.random.default_rng(0).permutation(n), 5)
-    image = (images.astype(np.float32) / 127.5 - 1).transpose(0, 3, 1, 2).copy()
+    image = model_image(images)
     print(f"{n} {args.task} episodes; offsets' spread (std, cm): object {np.round(objects.std(0) * 100, 1)}, "
           f"target {np.round(targets.std(0) * 100, 1)}")
     print("held-out error in cm, median / rms, of the offsets from the gripper's start (5-fold ridge):")
@@ -142,7 +79,7 @@ def main():
     for i, spec in enumerate(args.models, 1):
         name, _, model_dir = spec.partition("=")
         print(f"  [{i}/{len(args.models)}] encoding with {model_dir} ...", file=sys.stderr)
-        maps = dino_maps(args.build_dir, model_dir, image, states.astype(np.float32))
+        maps = run_act(args.build_dir, model_dir, image, states, np.arange(n))["current_dino"]
         half = maps.shape[-1] // 2
         features += [(name + " DINO", maps.reshape(n, -1)),
                      (name + " DINO, front half", maps[..., :half].reshape(n, -1)),
