@@ -57,6 +57,10 @@ ABSL_FLAG(double, expert_detour, 0.0,
           "actions stay the expert's, so a dataset shows how to recover from large errors");
 ABSL_FLAG(std::string, expert_detour_start, "5:40",
           "with --expert_detour: FIRST:END, the detour starts at a uniformly random control step in [FIRST, END)");
+ABSL_FLAG(double, expert_start_offset, 0.0,
+          "with --policy=expert: before each episode the arm moves, unrecorded, to a random point of the horizontal "
+          "disc of this radius (m) around its start, and the expert starts from there, so that where the arm is "
+          "no longer tells which way the expert will go");
 ABSL_FLAG(std::string, record_labels, "executed",
           "with --record: the action recorded per step, executed (what ran) or expert (with --policy=server: the "
           "scripted expert's action for the state the policy reached, while the policy's action runs; DAgger)");
@@ -229,7 +233,7 @@ struct RunOptions {
   sim::ShiftOptions shift;
   sim::GlBackend gl = sim::GlBackend::kOsmesa;
   int episodes = 0, max_steps = 0;
-  double expert_noise = 0, expert_detour = 0;
+  double expert_noise = 0, expert_detour = 0, expert_start_offset = 0;
   int64_t detour_first = 0, detour_end = 0;        // --expert_detour_start FIRST:END.
   std::string record_labels;                       // executed or expert.
   bool expert_labels = false;                      // --record_labels=expert.
@@ -267,8 +271,8 @@ void ParseStepWindow(const std::string& flag, const std::string& value, int64_t*
   }
 }
 
-// --expert_noise, --expert_detour, --expert_detour_start, --record_labels and --expert_takeover, against the policy and
-// action mode they need.
+// --expert_noise, --expert_detour, --expert_detour_start, --expert_start_offset, --record_labels and --expert_takeover,
+// against the policy and action mode they need.
 void ParseExpertOptions(RunOptions* o) {
   const bool expert_eef = o->policy == "expert" && o->action_mode == sim::ActionMode::kEefDelta;
   o->expert_noise = absl::GetFlag(FLAGS_expert_noise);
@@ -279,6 +283,12 @@ void ParseExpertOptions(RunOptions* o) {
   o->expert_detour = absl::GetFlag(FLAGS_expert_detour);
   if (!(o->expert_detour >= 0 && o->expert_detour <= 0.2)) Die("--expert_detour must be in [0, 0.2] m");
   if (o->expert_detour > 0 && !expert_eef) Die("--expert_detour needs --policy=expert and --action_mode=eef_delta");
+  o->expert_start_offset = absl::GetFlag(FLAGS_expert_start_offset);
+  if (!(o->expert_start_offset >= 0 && o->expert_start_offset <= 0.2))
+    Die("--expert_start_offset must be in [0, 0.2] m");
+  if (o->expert_start_offset > 0 && !expert_eef) {
+    Die("--expert_start_offset needs --policy=expert and --action_mode=eef_delta");
+  }
   o->record_labels = absl::GetFlag(FLAGS_record_labels);
   if (o->record_labels != "executed" && o->record_labels != "expert") {
     Die("--record_labels must be executed or expert, got \"" + o->record_labels + "\"");
@@ -592,6 +602,31 @@ void BeginRecording(const Setup& s, const TaskScene& scene, uint64_t seed, int64
   d->recording = true;
 }
 
+// --expert_start_offset of one episode: before step 0 the arm moves, at most 1 cm per control step and
+// unrecorded, to a uniformly random point of the horizontal disc of `radius` around its start (its own random
+// stream, seeded by the episode seed), holding the gripper command the expert starts with; it stops within
+// 2 mm of the point, or after 50 steps. The episode starts from there.
+void MoveToRandomStart(TaskScene& scene, uint64_t episode_seed, double radius) {
+  if (radius <= 0) return;
+  std::mt19937_64 rng(episode_seed ^ 0x5851f42d4c957f2dULL);
+  std::uniform_real_distribution<double> u(0.0, 1.0);
+  const double r = radius * std::sqrt(u(rng)), angle = 2.0 * M_PI * u(rng);
+  const auto start = scene.env->State();
+  const double goal[2] = {start[0] + r * std::cos(angle), start[1] + r * std::sin(angle)};
+  const auto first = scene.env->task().MakeExpert()->Act(*scene.env);
+  std::vector<float> action(first.size(), 0.0f);
+  action.back() = first.back();
+  for (int i = 0; i < 50; ++i) {
+    const auto now = scene.env->State();
+    const double dx = goal[0] - now[0], dy = goal[1] - now[1], left = std::hypot(dx, dy);
+    if (left < 0.002) break;
+    const double scale = std::min(1.0, ExpertDetour::kSpeed / left);
+    action[0] = static_cast<float>(dx * scale);
+    action[1] = static_cast<float>(dy * scale);
+    scene.env->Step(action);
+  }
+}
+
 // Episode `ep` of the scene's task (seed --seed + ep; `global_episode` counts over all tasks), recorded
 // and filmed as the flags say; prints its result line.
 EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_episode,
@@ -608,6 +643,7 @@ EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_ep
   d.noise_rng.seed(r.seed ^ 0x9e3779b97f4a7c15ULL);
   d.noise = std::normal_distribution<double>(0.0, s.run.expert_noise > 0 ? s.run.expert_noise : 1.0);
   d.detour = ExpertDetour::Draw(r.seed, s.run.expert_detour, s.run.detour_first, s.run.detour_end);
+  MoveToRandomStart(scene, r.seed, s.run.expert_start_offset);
   if (s.run.policy == "expert") {
     d.expert = scene.env->task().MakeExpert();
   } else {

@@ -418,6 +418,32 @@ TEST(ClientIntegrationSimExpert, DetourRecordsTheExpertsRecoveryAndStillSucceeds
       << Slurp(dir.File("bad.log"));
 }
 
+// --expert_start_offset moves the arm, unrecorded, to a seeded random start in the plane before the
+// expert begins: the first recorded state lies centimetres from the usual start at the same height,
+// the same seed gives the same start, the labels stay expert-sized steps, and the expert still succeeds.
+TEST(ClientIntegrationSimExpert, StartOffsetMovesTheStartAndTheExpertStillSucceeds) {
+  if (SimBinary().empty()) GTEST_SKIP() << "this build has no stwam-sim";
+  TempDir dir;
+  const ExpertRecording clean = RecordExpert(dir, "clean", "pick_place", {});
+  const ExpertRecording moved = RecordExpert(dir, "moved", "pick_place", {"--expert_start_offset=0.08"});
+  const ExpertRecording again = RecordExpert(dir, "again", "pick_place", {"--expert_start_offset=0.08"});
+  EXPECT_TRUE(clean.success);
+  EXPECT_TRUE(moved.success);
+  ASSERT_GE(clean.states.size(), 8u);
+  ASSERT_GE(moved.states.size(), 8u);
+  const double planar = std::hypot(moved.states[0] - clean.states[0], moved.states[1] - clean.states[1]);
+  EXPECT_GT(planar, 0.005);
+  EXPECT_LT(planar, 0.08 + 0.003) << "the start lies inside the disc (2 mm tolerance of the move)";
+  EXPECT_NEAR(moved.states[2], clean.states[2], 0.01);
+  EXPECT_EQ(moved.states, again.states);
+  EXPECT_LE(MaxLabelStep(moved), 0.02 + 1e-5);
+  EXPECT_NE(RunCommand({SimBinary(), "--policy=expert", "--task=push", "--episodes=1", "--expert_start_offset=0.3"},
+                       dir.File("bad.log")),
+            0);
+  EXPECT_NE(Slurp(dir.File("bad.log")).find("--expert_start_offset must be in [0, 0.2] m"), std::string::npos)
+      << Slurp(dir.File("bad.log"));
+}
+
 // --record_labels=expert (DAgger): the server's policy drives while the recorded actions are the
 // expert's for the states the policy reached. The random tiny policy leaves the expert's path, the
 // first label is exactly the expert's first action (same scene, fresh expert), every label is an
