@@ -1,43 +1,28 @@
-"""What scripts/probe-encoder.py and scripts/probe-conditioning.py share: safetensors files read and
-written with numpy (Debian 12 packages no Python safetensors library), recorded episodes (stwam-sim
---record) and one stwam-act run."""
+"""What scripts/probe-encoder.py and scripts/probe-conditioning.py share: safetensors files as numpy
+arrays (through safetensors_io.py), recorded episodes (stwam-sim --record) and one stwam-act run."""
 import json
 import os
-import struct
 import subprocess
 import sys
 import tempfile
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import safetensors_io  # noqa: E402  (next to this file)
+
 DTYPES = {"F32": np.float32, "I64": np.int64}
 
 
-def write_safetensors(path, tensors):
-    header, blobs, offset = {}, [], 0
-    for name, array in tensors.items():
-        data = np.ascontiguousarray(array).tobytes()
-        code = {np.dtype(np.float32): "F32", np.dtype(np.int64): "I64"}[array.dtype]
-        header[name] = {"dtype": code, "shape": list(array.shape), "data_offsets": [offset, offset + len(data)]}
-        blobs.append(data)
-        offset += len(data)
-    text = json.dumps(header).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)) + text + b"".join(blobs))
+def write_safetensors(path, arrays):
+    codes = {np.dtype(np.float32): "F32", np.dtype(np.int64): "I64"}
+    safetensors_io.write(path, {k: (codes[a.dtype], a.shape, np.ascontiguousarray(a).tobytes())
+                                for k, a in arrays.items()})
 
 
 def read_safetensors(path):
-    with open(path, "rb") as f:
-        raw = f.read()
-    n = struct.unpack("<Q", raw[:8])[0]
-    out = {}
-    for name, v in json.loads(raw[8:8 + n]).items():
-        if name == "__metadata__" or v["dtype"] not in DTYPES:
-            continue
-        begin, end = v["data_offsets"]
-        out[name] = np.frombuffer(raw[8 + n + begin:8 + n + end], DTYPES[v["dtype"]]).reshape(v["shape"])
-    return out
+    return {k: np.frombuffer(data, DTYPES[dtype]).reshape(shape)
+            for k, (dtype, shape, data) in safetensors_io.read(path).items() if dtype in DTYPES}
 
 
 def load_episodes(data, task, limit=None):

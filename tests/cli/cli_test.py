@@ -7,7 +7,8 @@ For the binary: `--help` exits 0 and lists the binary's own flags (common/flags.
 config; abseil's default lists only flags of a file named after the binary and says "No flags
 matched"), `--version` prints "<name> <version>", the `--flag value` form parses like `--flag=value`,
 and bad command lines exit 2 with a message naming the flag. Every check runs without a server or a
-robot, and without a model file but stwam-act's --instruction check, which runs the bundled models/default. An empty or missing PATH (the binary is not part of this build) is a skip
+robot, and without a model file but stwam-act's --instruction check, which runs the bundled
+models/default. An empty or missing PATH (the binary is not part of this build) is a skip
 (exit 77) that says so.
 """
 
@@ -22,6 +23,8 @@ import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "deploy"))
 from deploy_lib import check, skip  # noqa: E402  (the deployment tests' helpers, standard library only)
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
+import safetensors_io  # noqa: E402  (standard library only)
 
 # Flags each binary must list under --help: its own and, for the clients, the shared connection flags
 # (client/connection_flags.h).
@@ -140,29 +143,6 @@ def act_checks(binary):
     act_instruction_checks(binary)
 
 
-def write_safetensors(path, tensors):
-    """tensors: name -> (dtype "F32" or "I64", shape, flat list of values)."""
-    header, blobs, offset = {}, [], 0
-    for name, (dtype, shape, values) in tensors.items():
-        data = struct.pack("<%d%s" % (len(values), "f" if dtype == "F32" else "q"), *values)
-        header[name] = {"dtype": dtype, "shape": shape, "data_offsets": [offset, offset + len(data)]}
-        blobs.append(data)
-        offset += len(data)
-    text = json.dumps(header).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)) + text + b"".join(blobs))
-
-
-def read_f32(path, name):
-    with open(path, "rb") as f:
-        raw = f.read()
-    n = struct.unpack("<Q", raw[:8])[0]
-    entry = json.loads(raw[8:8 + n])[name]
-    begin, end = entry["data_offsets"]
-    return entry["shape"], struct.unpack("<%df" % ((end - begin) // 4), raw[8 + n + begin:8 + n + end])
-
-
 def act_instruction_checks(binary):
     """--instruction runs the model's text encoder: no 'context' is read, the same instruction gives the
     same chunk to equal queries, and another instruction another chunk."""
@@ -171,14 +151,17 @@ def act_instruction_checks(binary):
     h, w, s = config["image_height"], config["image_width"], config["state_dim"]
     with tempfile.TemporaryDirectory() as d:
         inputs, out = os.path.join(d, "in.safetensors"), os.path.join(d, "out.safetensors")
-        write_safetensors(inputs, {"image": ("F32", [2, 3, h, w], [0.1] * (2 * 3 * h * w)),
-                                   "state": ("F32", [2, s], [0.3] * (2 * s)), "noise_seed": ("I64", [2], [5, 5])})
+        floats = lambda n, v: struct.pack("<%df" % n, *[v] * n)  # noqa: E731
+        safetensors_io.write(inputs, {"image": ("F32", [2, 3, h, w], floats(6 * h * w, 0.1)),
+                                      "state": ("F32", [2, s], floats(2 * s, 0.3)),
+                                      "noise_seed": ("I64", [2], struct.pack("<2q", 5, 5))})
         args = ["--model_dir", model, "--inputs", inputs, "--out", out, "--threads", "1"]
         expect(binary, args, 1, "no tensor 'context'")
         chunks = {}
         for text in ("open the drawer", "push the cube to the green target"):
             expect(binary, args + ["--instruction", text], 0, "2 queries")
-            shape, values = read_f32(out, "actions")
+            _, shape, data = safetensors_io.read(out)["actions"]
+            values = struct.unpack("<%df" % (len(data) // 4), data)
             half = len(values) // 2
             same = max(abs(a - b) for a, b in zip(values[:half], values[half:]))
             check(shape[0] == 2 and same < 1e-5, f"{text!r}: equal queries differ by {same} (batch rows, 1e-5)")
