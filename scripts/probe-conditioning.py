@@ -45,13 +45,12 @@ def probe_step(args, model_dir, episodes, t):
     expert = np.stack([chunk_at(e["actions"], s, args.actions) for e, s in zip(episodes, steps)])
     nxt = np.roll(np.arange(n), -1)
 
-    def mean_chunk(image, state):
-        out = run_act(args.build_dir, model_dir, np.repeat(image, seeds, 0), np.repeat(state, seeds, 0),
-                      np.tile(np.arange(seeds), n), episodes[0]["instruction"])["actions"]
-        return out.reshape(n, seeds, *out.shape[1:]).mean(1)[:, :args.actions]
-
-    pred, image_swap, state_swap = (mean_chunk(frames, states), mean_chunk(frames[nxt], states),
-                                    mean_chunk(frames, states[nxt]))
+    # The three variants (as recorded, images swapped, states swapped) in one stwam-act call: one model load.
+    images = np.concatenate([frames, frames[nxt], frames])
+    inputs = np.concatenate([states, states, states[nxt]])
+    out = run_act(args.build_dir, model_dir, np.repeat(images, seeds, 0), np.repeat(inputs, seeds, 0),
+                  np.tile(np.arange(seeds), 3 * n), episodes[0]["instruction"])["actions"]
+    pred, image_swap, state_swap = out.reshape(3, n, seeds, *out.shape[1:]).mean(2)[:, :, :args.actions]
     average = expert.mean(0, keepdims=True)
     print("%4d | %6.4f %6.4f | %6.4f %6.4f | %6.4f %6.4f | %6.4f %6.4f" % (
         t, distance(expert, average), distance(pred, pred.mean(0, keepdims=True)), distance(pred, expert),

@@ -33,7 +33,9 @@ def load_episodes(data, task, limit=None):
     cams, sdim, adim = layout["cameras"], layout["state_dim"], layout["action_dim"]
     episodes = []
     for name in sorted(os.listdir(data)):
-        if not name.startswith("episode_") or (limit is not None and len(episodes) == limit):
+        if limit is not None and len(episodes) == limit:
+            break
+        if not name.startswith("episode_"):
             continue
         path = os.path.join(data, name)
         meta = json.load(open(os.path.join(path, "meta.json")))

@@ -15,8 +15,8 @@ models/default. An empty or missing PATH (the binary is not part of this build) 
 import argparse
 import json
 import os
-import struct
 import re
+import struct
 import subprocess
 import sys
 import tempfile
