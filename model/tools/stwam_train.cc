@@ -87,6 +87,11 @@ ABSL_FLAG(double, sample_within, 0,
           "draw only the steps whose normalised state and action chunk lie within +-X (demonstrations fill +-1); "
           "for policy-driven recordings (stwam-sim --record_labels=expert) with --init and --keep_stats, to drop the "
           "excursions far outside the demonstrated range (0 = every step)");
+ABSL_FLAG(int64_t, first_steps, 0,
+          "with --first_steps_weight: each episode's first N steps are drawn more often than the rest (0 = off)");
+ABSL_FLAG(int64_t, first_steps_weight, 1,
+          "how many times as often as the other steps each episode's first --first_steps steps are drawn; they are "
+          "the steps whose chunk only the image decides when every demonstration starts from the same pose");
 ABSL_FLAG(std::string, encode_cache, "auto",
           "directory caching the frozen encoders' outputs, so a second training on the same episodes, encoders and "
           "clip settings skips the encoder pass (auto: DATA/.encode-cache; none: off)");
@@ -129,6 +134,8 @@ stwam::TrainerOptions TrainerOptionsFromFlags() {
   t.ema_decay = stwam::GetFlagAtLeast(FLAGS_ema_decay, 0.0);
   t.rtc_max_delay = stwam::GetFlagAtLeast<int64_t>(FLAGS_rtc_max_delay, 0);
   t.sample_within = stwam::GetFlagAtLeast(FLAGS_sample_within, 0.0);
+  t.first_steps = stwam::GetFlagAtLeast<int64_t>(FLAGS_first_steps, 0);
+  t.first_steps_weight = stwam::GetFlagAtLeast<int64_t>(FLAGS_first_steps_weight, 1);
   t.loss_weights.video = stwam::GetFlagAtLeast(FLAGS_video_loss_weight, 0.0);
   t.loss_weights.dino = stwam::GetFlagAtLeast(FLAGS_dino_loss_weight, 0.0);
   t.loss_weights.action = stwam::GetFlagAtLeast(FLAGS_action_loss_weight, 0.0);
@@ -314,6 +321,8 @@ void ResumeSettings(const Flags& f, stwam::TrainerOptions* o) {
   take("ema_decay", &o->ema_decay);
   take("rtc_max_delay", &o->rtc_max_delay);
   take("sample_within", &o->sample_within);
+  take("first_steps", &o->first_steps);
+  take("first_steps_weight", &o->first_steps_weight);
   take("video_loss_weight", &o->loss_weights.video);
   take("dino_loss_weight", &o->loss_weights.dino);
   take("action_loss_weight", &o->loss_weights.action);
@@ -371,9 +380,16 @@ double PrepareTrainer(const Flags& f, bool tty, stwam::Trainer* trainer) {
               << f.trainer.encode_cache_dir << ")";
   }
   std::cerr << "\n";
-  if (f.trainer.sample_within > 0) {
-    std::cerr << "  drawing from " << trainer->drawable_steps() << " of " << trainer->total_steps()
-              << " steps (normalised state and action chunk within +-" << f.trainer.sample_within << ")\n";
+  if (f.trainer.sample_within > 0 || f.trainer.first_steps_weight > 1) {
+    std::cerr << "  " << trainer->drawable_steps() << " draws per pass over " << trainer->total_steps() << " steps";
+    if (f.trainer.sample_within > 0) {
+      std::cerr << " (normalised state and action chunk within +-" << f.trainer.sample_within << ")";
+    }
+    if (f.trainer.first_steps > 0 && f.trainer.first_steps_weight > 1) {
+      std::cerr << " (each episode's first " << f.trainer.first_steps << " steps " << f.trainer.first_steps_weight
+                << "x)";
+    }
+    std::cerr << "\n";
   }
   return prep_s;
 }

@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <limits>
 #include <map>
 #include <nlohmann/json.hpp>
 #include <optional>
@@ -78,6 +79,11 @@ Trainer::Trainer(std::unique_ptr<StwamModel> model, const EpisodeDataset& data, 
     throw std::invalid_argument("sample_within must be 0 (off) or positive, got " +
                                 std::to_string(options_.sample_within));
   }
+  if (options_.first_steps < 0 || options_.first_steps_weight < 1) {
+    throw std::invalid_argument("first_steps must be >= 0 and first_steps_weight >= 1, got " +
+                                std::to_string(options_.first_steps) + " and " +
+                                std::to_string(options_.first_steps_weight));
+  }
   if (options_.ema_decay > 0) ema_ = std::make_unique<ParameterEma>(parameters_, options_.ema_decay);
 }
 
@@ -125,8 +131,8 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
     }
     enc.actions = model_->normalizer().NormalizeAction(ep.actions.to(options_.device));
     enc.states = model_->normalizer().NormalizeState(ep.states.to(options_.device));
-    if (options_.sample_within > 0) SelectDrawableSteps(&enc);
-    total += options_.sample_within > 0 ? static_cast<int64_t>(enc.drawable.size()) : ep.steps();
+    if (DrawsSelectedSteps()) SelectDrawableSteps(&enc);
+    total += DrawsSelectedSteps() ? static_cast<int64_t>(enc.drawable.size()) : ep.steps();
     encoded_.push_back(std::move(enc));
     cumulative_steps_.push_back(total);
     if (progress) progress("encode", static_cast<int64_t>(e + 1), static_cast<int64_t>(episodes.size()));
@@ -137,8 +143,12 @@ void Trainer::Prepare(bool keep_stats, const std::function<void(const std::strin
   }
 }
 
+bool Trainer::DrawsSelectedSteps() const {
+  return options_.sample_within > 0 || (options_.first_steps > 0 && options_.first_steps_weight > 1);
+}
+
 void Trainer::SelectDrawableSteps(EncodedEpisode* enc) const {
-  const double m = options_.sample_within;
+  const double m = options_.sample_within > 0 ? options_.sample_within : std::numeric_limits<double>::infinity();
   const int64_t steps = enc->states.size(0), horizon = model_->config().action_horizon;
   const auto state_ok = (enc->states.abs().amax(1) <= m).to(torch::kCPU);
   // bad_before[t]: actions outside the bound among steps [0, t), so a chunk's count is one difference.
@@ -148,7 +158,9 @@ void Trainer::SelectDrawableSteps(EncodedEpisode* enc) const {
   const auto* ok = state_ok.data_ptr<bool>();
   enc->drawable.clear();
   for (int64_t t = 0; t < steps; ++t) {
-    if (ok[t] && bad[std::min(t + horizon, steps)] == bad[t]) enc->drawable.push_back(t);
+    if (!ok[t] || bad[std::min(t + horizon, steps)] != bad[t]) continue;
+    const int64_t copies = t < options_.first_steps ? options_.first_steps_weight : 1;
+    enc->drawable.insert(enc->drawable.end(), static_cast<size_t>(copies), t);
   }
 }
 
@@ -370,6 +382,8 @@ void Trainer::SaveCheckpoint(const std::string& dir) const {
                                   {"ema_decay", options_.ema_decay},
                                   {"rtc_max_delay", options_.rtc_max_delay},
                                   {"sample_within", options_.sample_within},
+                                  {"first_steps", options_.first_steps},
+                                  {"first_steps_weight", options_.first_steps_weight},
                                   {"video_loss_weight", options_.loss_weights.video},
                                   {"dino_loss_weight", options_.loss_weights.dino},
                                   {"action_loss_weight", options_.loss_weights.action},

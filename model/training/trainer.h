@@ -48,6 +48,11 @@ struct TrainerOptions {
   // [-sample_within, sample_within] are drawn: policy-driven recordings (DAgger) keep the states near
   // the demonstrated range and drop the far excursions, which the normaliser would clamp. 0 draws all.
   double sample_within = 0.0;
+  // Each episode's first `first_steps` steps are drawn `first_steps_weight` times as often as its other
+  // steps: they are the only ones whose chunk the image alone decides (every demonstration starts from
+  // about the same state), and a model needs tens of visits of them per scene to read the scene there.
+  int64_t first_steps = 0;
+  int64_t first_steps_weight = 1;
   // On-disk cache of the frozen encoders' outputs (model/training/encode_cache.h); empty = none. A
   // second Prepare over the same episodes, encoders and clip settings reads them instead of encoding.
   std::string encode_cache_dir;
@@ -94,7 +99,8 @@ class Trainer {
   int64_t step() const { return step_; }
   // Episodes the last Prepare read from the encode cache.
   int64_t encode_cache_hits() const { return encode_cache_hits_; }
-  // Steps SampleBatch draws from after the last Prepare (all of them unless options.sample_within).
+  // Draws per pass over the data after the last Prepare: the steps inside options.sample_within (all
+  // without it), each of the first options.first_steps counted options.first_steps_weight times.
   int64_t drawable_steps() const { return cumulative_steps_.empty() ? 0 : cumulative_steps_.back(); }
   // Steps of the dataset's episodes.
   int64_t total_steps() const { return data_.total_steps(); }
@@ -111,16 +117,21 @@ class Trainer {
   torch::Tensor EncodeDinoClips(const torch::Tensor& frames);
 
   struct EncodedEpisode {
-    torch::Tensor dino;             // [T, D, h, w] on the device (frozen DINO only).
-    torch::Tensor images;           // [T, 3, H, W] float16 composed frames (trained DINO only).
-    torch::Tensor vae_clips;        // [T, z, F, h, w]: the VAE latents of the clip starting at each step.
-    torch::Tensor actions;          // [T, A] normalised.
-    torch::Tensor states;           // [T, S] normalised.
-    int64_t text = 0;               // Index into text_contexts_.
-    std::vector<int64_t> drawable;  // With sample_within, the steps SampleBatch may draw; unused otherwise.
+    torch::Tensor dino;       // [T, D, h, w] on the device (frozen DINO only).
+    torch::Tensor images;     // [T, 3, H, W] float16 composed frames (trained DINO only).
+    torch::Tensor vae_clips;  // [T, z, F, h, w]: the VAE latents of the clip starting at each step.
+    torch::Tensor actions;    // [T, A] normalised.
+    torch::Tensor states;     // [T, S] normalised.
+    int64_t text = 0;         // Index into text_contexts_.
+    // With sample_within or first_steps_weight, the steps SampleBatch may draw (a step once per unit of
+    // weight); empty otherwise, when every step is drawn alike.
+    std::vector<int64_t> drawable;
   };
 
-  // Fills enc->drawable with the steps inside options_.sample_within (Prepare, when it is set).
+  // Whether Prepare fills EncodedEpisode::drawable.
+  bool DrawsSelectedSteps() const;
+  // Fills enc->drawable with the steps inside options_.sample_within (all without it), repeating
+  // each of the first options_.first_steps options_.first_steps_weight times.
   void SelectDrawableSteps(EncodedEpisode* enc) const;
 
   // What the cached encodings depend on besides the episode: encoder weights and config, clip settings.

@@ -281,6 +281,50 @@ TEST(Trainer, SampleWithinDrawsOnlyStepsInsideTheBound) {
   EXPECT_THROW(Trainer(with_clean_stats(), data, options), std::invalid_argument);
 }
 
+// first_steps_weight: each episode's first steps are drawn that many times as often as the rest.
+TEST(Trainer, FirstStepsWeightDrawsTheFirstStepsMoreOften) {
+  constexpr int64_t kSteps = 40, kFirst = 5, kWeight = 4, kSamples = 800;
+  const auto data = EpisodeDataset::Load(WriteDataset("episodes_first_steps", 2, kSteps, 64, 48));
+  const ModelConfig config = PresetConfig("tiny");
+  // The share of draws among the first kFirst steps, read off each sample's first action (unique per step).
+  auto first_share = [&](Trainer* t) {
+    std::vector<torch::Tensor> normalised;
+    for (const auto& ep : data.episodes()) normalised.push_back(t->model().normalizer().NormalizeAction(ep.actions));
+    int64_t first = 0;
+    for (int64_t i = 0; i < kSamples / 4; ++i) {
+      const auto rows = t->SampleBatch().actions.select(1, 0);
+      for (int64_t b = 0; b < rows.size(0); ++b) {
+        for (const auto& ep : normalised) {
+          const auto step = (ep - rows[b]).abs().amax(1).argmin().item<int64_t>();
+          if ((ep[step] - rows[b]).abs().max().item<double>() < 1e-6 && step < kFirst) ++first;
+        }
+      }
+    }
+    return static_cast<double>(first) / kSamples;
+  };
+  auto options = SmallRun(1);
+  options.first_steps = kFirst;
+  options.first_steps_weight = kWeight;
+  Trainer weighted(StwamModel::Random(config, 4), data, options);
+  weighted.Prepare(/*keep_stats=*/false, nullptr);
+  EXPECT_EQ(weighted.total_steps(), 2 * kSteps);
+  EXPECT_EQ(weighted.drawable_steps(), 2 * (kSteps + kFirst * (kWeight - 1)));
+  // Expected 40/110 = 0.36 of the draws (standard error 0.017 over 800), against 10/80 = 0.125 unweighted.
+  const double share = first_share(&weighted);
+  EXPECT_GT(share, 0.28);
+  EXPECT_LT(share, 0.45);
+  options.first_steps_weight = 1;
+  Trainer plain(StwamModel::Random(config, 4), data, options);
+  plain.Prepare(false, nullptr);
+  EXPECT_EQ(plain.drawable_steps(), 2 * kSteps);
+  EXPECT_LT(first_share(&plain), 0.2);
+  options.first_steps_weight = 0;
+  EXPECT_THROW(Trainer(StwamModel::Random(config, 4), data, options), std::invalid_argument);
+  options.first_steps_weight = 2;
+  options.first_steps = -1;
+  EXPECT_THROW(Trainer(StwamModel::Random(config, 4), data, options), std::invalid_argument);
+}
+
 // stwam-train encodes on every CPU and trains on --threads. The VAE latents (all that is encoded with
 // --train_dino, as for the bundled model) are bit for bit the same on any thread count, so such a run's result
 // does not depend on the machine; the frozen DINO's may differ in the last float bits (its GEMMs split the
