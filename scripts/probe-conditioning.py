@@ -5,7 +5,8 @@ For the first --episodes unshifted expert episodes of --task in --data (stwam-si
 control step t of --steps, every model gets the recorded frame and state at t (through stwam-act with
 the episode's instruction, the mean chunk over --seeds noise seeds) and three variants of the query:
 as recorded, with the images rotated by one episode (episode i's state, episode i+1's frame), and with
-the states rotated. Over the first --actions actions of the chunk, in the plane (x, y), it prints the
+the states rotated. Over the first --actions actions of the chunk, in the --dims action dimensions (by
+default the plane, x and y; 5 is the yaw rotation), it prints the
 mean distance from the prediction to the expert's own chunk and to the episodes' average chunk, the
 spread of the predictions against the expert chunks' spread, and for each swap the distance to the
 chunk of the episode whose frame and whose state the query got. A chunk that follows the state when
@@ -32,9 +33,12 @@ def chunk_at(actions, t, horizon):
     return actions[np.minimum(np.arange(t, t + horizon), len(actions) - 1)]
 
 
+DIMS = [0, 1]  # The action dimensions compared (--dims).
+
+
 def distance(a, b):
-    """Mean absolute difference in x and y over chunks [N, K, A] (b may broadcast)."""
-    return float(np.abs(a[..., :2] - b[..., :2]).mean())
+    """Mean absolute difference in the DIMS action dimensions over chunks [N, K, A] (b may broadcast)."""
+    return float(np.abs(a[..., DIMS] - b[..., DIMS]).mean())
 
 
 def probe_step(args, model_dir, episodes, t):
@@ -66,13 +70,15 @@ def main():
     p.add_argument("--steps", default="0,5,10,15", help="control steps, comma-separated")
     p.add_argument("--seeds", type=int, default=4, help="noise seeds averaged per query")
     p.add_argument("--actions", type=int, default=8, help="leading actions of the chunk compared")
+    p.add_argument("--dims", default="0,1", help="action dimensions compared, comma-separated (5: yaw)")
     p.add_argument("--build_dir", default="build/release")
     p.add_argument("models", nargs="+", help="NAME=MODEL_DIR")
     args = p.parse_args()
+    DIMS[:] = [int(d) for d in args.dims.split(",")]
     episodes = load_episodes(args.data, args.task, args.episodes)
     if len(episodes) < 2:
         sys.exit("need at least 2 episodes to swap inputs between")
-    print(f"{len(episodes)} {args.task} episodes, first {args.actions} actions, x/y mean |difference|, "
+    print(f"{len(episodes)} {args.task} episodes, first {args.actions} actions, dimensions {args.dims}: mean |difference|, "
           f"{args.seeds} noise seeds per query")
     for spec in args.models:
         name, _, model_dir = spec.partition("=")

@@ -57,6 +57,9 @@ endif()
 if(STWAM_PYTHON)
   add_test(NAME tools.gpu_check COMMAND ${STWAM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/tools/gpu_check_test.py)
   set_tests_properties(tools.gpu_check PROPERTIES LABELS "unit" ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+  # scripts/compare-rollouts.py (a policy's rollouts against the expert's) on synthetic recordings.
+  add_test(NAME tools.compare_rollouts COMMAND ${STWAM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/tools/compare_rollouts_test.py)
+  set_tests_properties(tools.compare_rollouts PROPERTIES LABELS "unit" ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
 endif()
 
 # Torch-free wrapper around the real libsentencepiece (it must never share a process with
