@@ -33,12 +33,9 @@ def chunk_at(actions, t, horizon):
     return actions[np.minimum(np.arange(t, t + horizon), len(actions) - 1)]
 
 
-DIMS = [0, 1]  # The action dimensions compared (--dims).
-
-
-def distance(a, b):
-    """Mean absolute difference in the DIMS action dimensions over chunks [N, K, A] (b may broadcast)."""
-    return float(np.abs(a[..., DIMS] - b[..., DIMS]).mean())
+def distance(a, b, dims):
+    """Mean absolute difference in the action dimensions `dims` over chunks [N, K, A] (b may broadcast)."""
+    return float(np.abs(a[..., dims] - b[..., dims]).mean())
 
 
 def probe_step(args, model_dir, episodes, t):
@@ -56,10 +53,10 @@ def probe_step(args, model_dir, episodes, t):
                   np.tile(np.arange(seeds), 3 * n), episodes[0]["instruction"])["actions"]
     pred, image_swap, state_swap = out.reshape(3, n, seeds, *out.shape[1:]).mean(2)[:, :, :args.actions]
     average = expert.mean(0, keepdims=True)
+    pairs = [(expert, average), (pred, pred.mean(0, keepdims=True)), (pred, expert), (pred, average),
+             (image_swap, expert[nxt]), (image_swap, expert), (state_swap, expert), (state_swap, expert[nxt])]
     print("%4d | %6.4f %6.4f | %6.4f %6.4f | %6.4f %6.4f | %6.4f %6.4f" % (
-        t, distance(expert, average), distance(pred, pred.mean(0, keepdims=True)), distance(pred, expert),
-        distance(pred, average), distance(image_swap, expert[nxt]), distance(image_swap, expert),
-        distance(state_swap, expert), distance(state_swap, expert[nxt])))
+        t, *(distance(a, b, args.dims) for a, b in pairs)))
 
 
 def main():
@@ -74,12 +71,12 @@ def main():
     p.add_argument("--build_dir", default="build/release")
     p.add_argument("models", nargs="+", help="NAME=MODEL_DIR")
     args = p.parse_args()
-    DIMS[:] = [int(d) for d in args.dims.split(",")]
+    args.dims = [int(d) for d in args.dims.split(",")]
     episodes = load_episodes(args.data, args.task, args.episodes)
     if len(episodes) < 2:
         sys.exit("need at least 2 episodes to swap inputs between")
-    print(f"{len(episodes)} {args.task} episodes, first {args.actions} actions, dimensions {args.dims}: mean |difference|, "
-          f"{args.seeds} noise seeds per query")
+    print(f"{len(episodes)} {args.task} episodes, first {args.actions} actions, mean |difference| in action "
+          f"dimensions {args.dims}, {args.seeds} noise seeds per query")
     for spec in args.models:
         name, _, model_dir = spec.partition("=")
         print(f"\n{name} ({model_dir})")
