@@ -76,6 +76,17 @@ for t in tasks + ["all"]:
         n, k = r["episodes"], r["successes"]
         cells.append(f"{100.0 * k / n:.0f}% ({k}/{n})" if n else "-")
     lines.append(f"| {t} | " + " | ".join(cells) + " |")
+# The milestones (client/sim/README.md): where the failures stop, per task and shift.
+lines += ["", "Episodes that reached each milestone:", "", "| task: milestone | " + " | ".join(shifts) + " |",
+          "|---|" + "---|" * len(shifts)]
+for t in tasks:
+    first = next(r["tasks"][t] for r in res.values() if t in r["tasks"])
+    for m in first.get("milestones", {}):
+        cells = []
+        for s in shifts:
+            r = res[s]["tasks"].get(t)
+            cells.append(f'{r["milestones"][m]}/{r["episodes"]}' if r and m in r.get("milestones", {}) else "-")
+        lines.append(f"| {t}: {m} | " + " | ".join(cells) + " |")
 open(os.path.join(out, "results.md"), "w").write("\n".join(lines) + "\n")
 print("\n".join(lines))
 PY

@@ -284,4 +284,6 @@ std::array<float, kStateDim> SimEnv::State() const {
 
 bool SimEnv::Success() const { return task_->Success(model_.get(), data_.get()); }
 
+std::vector<bool> SimEnv::Milestones() const { return task_->Milestones(model_.get(), data_.get()); }
+
 }  // namespace stwam::sim

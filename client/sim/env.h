@@ -102,6 +102,8 @@ class SimEnv {
   void Step(const std::vector<float>& action);
   std::array<float, kStateDim> State() const;
   bool Success() const;
+  // The task's milestones (Task::MilestoneNames) that hold now.
+  std::vector<bool> Milestones() const;
 
   const std::string& instruction() const { return instruction_; }
   const std::string& task_name() const { return task_name_; }

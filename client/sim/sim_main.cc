@@ -97,6 +97,8 @@ struct EpisodeResult {
   std::string task;
   uint64_t seed = 0;
   bool success = false;
+  std::vector<std::string> milestone_names;  // The task's (Task::MilestoneNames).
+  std::vector<bool> milestones;              // Whether each held at some step of the episode.
   int64_t takeover_step = -1;  // --expert_takeover: where the expert took over; -1: none (or not reached).
   int64_t steps = 0;
   int64_t queries = 0, chunks_executed = 0, frames_pushed = 0, late_prefetches = 0;
@@ -638,6 +640,8 @@ EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_ep
   const double physics0 = scene.env->physics_seconds(), render0 = scene.renderer ? scene.renderer->seconds() : 0;
   scene.env->Reset(r.seed);
   scene.shifter->Apply(r.seed, scene.env->mutable_model(), scene.env->mutable_data());
+  r.milestone_names = scene.env->task().MilestoneNames();
+  r.milestones.assign(r.milestone_names.size(), false);
   EpisodeDriver d;
   d.labeler = s.run.expert_labels ? scene.env->task().MakeExpert() : nullptr;
   d.noise_rng.seed(r.seed ^ 0x9e3779b97f4a7c15ULL);
@@ -667,6 +671,8 @@ EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_ep
     }
     const bool success = RunStep(s, scene, &d, global_episode, t, &images, &vw, &r);
     r.steps = t + 1;
+    const std::vector<bool> now = scene.env->Milestones();
+    for (size_t i = 0; i < now.size(); ++i) r.milestones[i] = r.milestones[i] || now[i];
     if (success) {
       r.success = true;
       break;
@@ -684,19 +690,25 @@ EpisodeResult RunEpisode(const Setup& s, TaskScene& scene, int ep, int global_ep
   if (s.run.takeover_first >= 0) {
     std::snprintf(takeover, sizeof(takeover), " takeover=%lld", static_cast<long long>(r.takeover_step));
   }
+  std::string reached;
+  for (size_t i = 0; i < r.milestones.size(); ++i) {
+    if (r.milestones[i]) reached += (reached.empty() ? "" : ",") + r.milestone_names[i];
+  }
   std::printf(
-      "[%s %d/%d] seed=%llu success=%d%s steps=%lld queries=%lld chunks=%lld frames_pushed=%lld wall=%.2fs "
-      "(physics %.2fs, render %.2fs, policy %.2fs)\n",
-      scene.name.c_str(), ep + 1, s.run.episodes, static_cast<unsigned long long>(r.seed), r.success ? 1 : 0, takeover,
-      static_cast<long long>(r.steps), static_cast<long long>(r.queries), static_cast<long long>(r.chunks_executed),
+      "[%s %d/%d] seed=%llu success=%d reached=%s%s steps=%lld queries=%lld chunks=%lld frames_pushed=%lld "
+      "wall=%.2fs (physics %.2fs, render %.2fs, policy %.2fs)\n",
+      scene.name.c_str(), ep + 1, s.run.episodes, static_cast<unsigned long long>(r.seed), r.success ? 1 : 0,
+      reached.empty() ? "-" : reached.c_str(), takeover, static_cast<long long>(r.steps),
+      static_cast<long long>(r.queries), static_cast<long long>(r.chunks_executed),
       static_cast<long long>(r.frames_pushed), r.wall_s, r.physics_s, r.render_s, r.policy_s);
   std::fflush(stdout);
   return r;
 }
 
-// Episodes and successes per task and over all.
+// Episodes and successes per task and over all, and per task the episodes that reached each milestone.
 struct SuccessTally {
-  std::map<std::string, std::pair<int, int>> per_task;  // Task -> (episodes, successes).
+  std::map<std::string, std::pair<int, int>> per_task;                         // Task -> (episodes, successes).
+  std::map<std::string, std::vector<std::pair<std::string, int>>> milestones;  // Task -> (name, episodes).
   int total = 0, ok = 0;
 };
 
@@ -705,6 +717,11 @@ SuccessTally CountSuccesses(const std::vector<EpisodeResult>& results) {
   for (const auto& r : results) {
     t.per_task[r.task].first++;
     t.per_task[r.task].second += r.success;
+    auto& counts = t.milestones[r.task];
+    if (counts.empty()) {
+      for (const auto& name : r.milestone_names) counts.emplace_back(name, 0);
+    }
+    for (size_t i = 0; i < r.milestones.size(); ++i) counts[i].second += r.milestones[i];
     t.total++;
     t.ok += r.success;
   }
@@ -720,6 +737,12 @@ void PrintSummary(const RunOptions& run, const SuccessTally& tally, const Execut
   }
   std::printf("%-14s %9d %9d %7.1f%%\n", "all", tally.total, tally.ok,
               tally.total ? 100.0 * tally.ok / tally.total : 0.0);
+  for (const auto& t : run.tasks) {
+    std::printf("%-14s reached:", t.c_str());
+    for (const auto& [name, n] : tally.milestones.at(t))
+      std::printf(" %s %d/%d", name.c_str(), n, tally.per_task.at(t).first);
+    std::printf("\n");
+  }
   std::printf("shift=%s strength=%.2f policy=%s\n", sim::ShiftName(run.shift.type).c_str(), run.shift.strength,
               run.policy.c_str());
   if (exec.jerk_steps > 0) {
@@ -732,10 +755,18 @@ void PrintSummary(const RunOptions& run, const SuccessTally& tally, const Execut
 // sum / n, 0 for n = 0 (a mean over no steps or no prefetches).
 double MeanOrZero(double sum, int64_t n) { return n > 0 ? sum / static_cast<double>(n) : 0.0; }
 
-nlohmann::json EpisodeJson(const EpisodeResult& r) {
+// {"lifted": true, ...}: whether the episode reached each of its task's milestones.
+nlohmann::ordered_json MilestoneJson(const std::vector<std::string>& names, const std::vector<bool>& reached) {
+  nlohmann::ordered_json j = nlohmann::ordered_json::object();
+  for (size_t i = 0; i < names.size(); ++i) j[names[i]] = static_cast<bool>(reached[i]);
+  return j;
+}
+
+nlohmann::ordered_json EpisodeJson(const EpisodeResult& r) {
   return {{"task", r.task},
           {"seed", r.seed},
           {"success", r.success},
+          {"milestones", MilestoneJson(r.milestone_names, r.milestones)},
           {"takeover_step", r.takeover_step},
           {"steps", r.steps},
           {"queries", r.queries},
@@ -755,7 +786,7 @@ nlohmann::json EpisodeJson(const EpisodeResult& r) {
 // --summary_json: the run's settings, every episode, the per-task counts and the totals.
 void WriteSummaryJson(const Setup& s, const std::vector<EpisodeResult>& results, const SuccessTally& tally,
                       const ExecutionTotals& exec, int sessions_reopened) {
-  nlohmann::json j;
+  nlohmann::ordered_json j;
   j["policy"] = s.run.policy;
   j["shift"] = sim::ShiftName(s.run.shift.type);
   j["shift_strength"] = s.run.shift.strength;
@@ -766,7 +797,7 @@ void WriteSummaryJson(const Setup& s, const std::vector<EpisodeResult>& results,
                    {"action_horizon", info->action_horizon()},
                    {"replan_steps", s.exec.xo.replan_steps > 0 ? s.exec.xo.replan_steps : info->replan_steps()}};
   }
-  nlohmann::json eps = nlohmann::json::array();
+  nlohmann::ordered_json eps = nlohmann::ordered_json::array();
   int64_t steps = 0, queries = 0, frames = 0, chunks = 0, late = 0, prefetches = 0, lead_sum = 0;
   for (const auto& r : results) {
     eps.push_back(EpisodeJson(r));
@@ -779,8 +810,12 @@ void WriteSummaryJson(const Setup& s, const std::vector<EpisodeResult>& results,
     chunks += r.chunks_executed;
   }
   j["episodes"] = eps;
-  nlohmann::json tj = nlohmann::json::object();
-  for (const auto& [t, ns] : tally.per_task) tj[t] = {{"episodes", ns.first}, {"successes", ns.second}};
+  nlohmann::ordered_json tj = nlohmann::ordered_json::object();
+  for (const auto& [t, ns] : tally.per_task) {
+    nlohmann::ordered_json reached = nlohmann::ordered_json::object();
+    for (const auto& [name, n] : tally.milestones.at(t)) reached[name] = n;
+    tj[t] = {{"episodes", ns.first}, {"successes", ns.second}, {"milestones", reached}};
+  }
   j["tasks"] = tj;
   j["totals"] = {{"episodes", tally.total},
                  {"successes", tally.ok},

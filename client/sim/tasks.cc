@@ -131,6 +131,12 @@ class PickPlaceTask : public Task {
     const double opening = d->qpos[left_] - d->qpos[right_];
     return Dist2(c, p) < 0.045 && c[2] - 0.02 < 0.01 + 0.015 && c[2] > 0.015 && opening > 0.05;
   }
+  std::vector<std::string> MilestoneNames() const override { return {"lifted", "over_plate"}; }
+  std::vector<bool> Milestones(const mjModel* m, const mjData* d) const override {
+    const auto c = BodyPos(d, cube_);
+    const bool lifted = c[2] > 0.02 + 0.025;
+    return {lifted, lifted && Dist2(c, BodyPos(d, plate_)) < 0.045};
+  }
   std::vector<int> ObjectGeoms(const mjModel* m) const override {
     return {Id(m, mjOBJ_GEOM, "cube"), Id(m, mjOBJ_GEOM, "plate")};
   }
@@ -256,10 +262,17 @@ class PushTask : public Task {
     SetFreePose(m, d, puck_joint_, px, py, 0.0201, 0);
     m->body_pos[3 * target_] = tx;
     m->body_pos[3 * target_ + 1] = ty;
+    start_ = {px, py, 0.0201};
+    start_distance_ = std::hypot(tx - px, ty - py);
     return "push the green puck onto the yellow target";
   }
   bool Success(const mjModel* m, const mjData* d) const override {
     return Dist2(BodyPos(d, puck_), BodyPos(d, target_)) < 0.03;
+  }
+  std::vector<std::string> MilestoneNames() const override { return {"moved", "halfway"}; }
+  std::vector<bool> Milestones(const mjModel* m, const mjData* d) const override {
+    const auto p = BodyPos(d, puck_);
+    return {Dist2(p, start_) > 0.01, Dist2(p, BodyPos(d, target_)) < 0.5 * start_distance_};
   }
   std::vector<int> ObjectGeoms(const mjModel* m) const override {
     return {Id(m, mjOBJ_GEOM, "puck"), Id(m, mjOBJ_GEOM, "target")};
@@ -267,6 +280,8 @@ class PushTask : public Task {
   std::unique_ptr<Expert> MakeExpert() const override;
 
   int puck_ = -1, target_ = -1, puck_joint_ = -1;
+  std::array<double, 3> start_{};  // The puck's starting position, for the milestones.
+  double start_distance_ = 0;
 };
 
 class PushExpert : public Expert {
@@ -378,9 +393,14 @@ class DrawerTask : public Task {
     m->body_pos[3 * cabinet_] = Uniform(rng, 0.50, 0.55);
     m->body_pos[3 * cabinet_ + 1] = Uniform(rng, -0.12, 0.12);
     d->qpos[slide_] = Uniform(rng, 0.0, 0.02);
+    start_ = d->qpos[slide_];
     return "open the drawer";
   }
   bool Success(const mjModel* m, const mjData* d) const override { return d->qpos[slide_] >= 0.10; }
+  std::vector<std::string> MilestoneNames() const override { return {"moved", "half_open"}; }
+  std::vector<bool> Milestones(const mjModel* m, const mjData* d) const override {
+    return {d->qpos[slide_] > start_ + 0.02, d->qpos[slide_] >= 0.05};
+  }
   std::vector<int> ObjectGeoms(const mjModel* m) const override {
     std::vector<int> g;
     for (const char* n : {"cab_bottom", "cab_top", "cab_left", "cab_right", "cab_back", "drawer_bottom", "drawer_front",
@@ -392,6 +412,7 @@ class DrawerTask : public Task {
   std::unique_ptr<Expert> MakeExpert() const override;
 
   int cabinet_ = -1, handle_ = -1, slide_ = -1;
+  double start_ = 0;  // The drawer's starting opening, for the milestones.
 };
 
 class DrawerExpert : public Expert {

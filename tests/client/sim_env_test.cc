@@ -157,6 +157,45 @@ TEST_P(SimExpert, SolvesAtLeast95PercentOf20Episodes) {
   EXPECT_GE(successes, 19) << GetParam();
 }
 
+// Every milestone holds at some step of an expert episode, each first reached no earlier than the one named
+// before it and before success; an arm that holds still reaches none.
+TEST_P(SimExpert, PassesEveryMilestoneInOrder) {
+  SimEnv env({GetParam(), ActionMode::kEefDelta, 64, 64});
+  const auto names = env.task().MilestoneNames();
+  ASSERT_EQ(names.size(), 2u);
+  for (uint64_t seed = 0; seed < 3; ++seed) {
+    env.Reset(seed);
+    EXPECT_EQ(env.Milestones(), std::vector<bool>(names.size(), false)) << GetParam() << " seed " << seed;
+    auto expert = env.task().MakeExpert();
+    std::vector<int> first(names.size(), -1);
+    int solved = -1;
+    for (int t = 0; t < 300 && solved < 0; ++t) {
+      const auto a = expert->Act(env);
+      env.Step(std::vector<float>(a.begin(), a.end()));
+      const auto now = env.Milestones();
+      ASSERT_EQ(now.size(), names.size());
+      for (size_t i = 0; i < now.size(); ++i) {
+        if (now[i] && first[i] < 0) first[i] = t;
+      }
+      if (env.Success()) solved = t;
+    }
+    ASSERT_GE(solved, 0) << GetParam() << " seed " << seed;
+    for (size_t i = 0; i < names.size(); ++i) {
+      EXPECT_GE(first[i], 0) << GetParam() << " seed " << seed << ": never " << names[i];
+      EXPECT_LE(first[i], solved) << names[i];
+      if (i > 0) {
+        EXPECT_LE(first[i - 1], first[i]) << names[i - 1] << " after " << names[i];
+      }
+    }
+    env.Reset(seed);
+    std::vector<float> still(kActionDim, 0.0f);
+    for (int t = 0; t < 40; ++t) {
+      env.Step(still);
+      EXPECT_EQ(env.Milestones(), std::vector<bool>(names.size(), false)) << GetParam() << " step " << t;
+    }
+  }
+}
+
 INSTANTIATE_TEST_SUITE_P(Tasks, SimExpert, ::testing::Values("pick_place", "push", "open_drawer"));
 
 TEST(SimEpisodeWriter, WritesTheEpisodeFormat) {
