@@ -22,6 +22,13 @@
 #   LR3        peak learning rate of the third stage (default 2e-4)
 #   SHIFT_COPIES  re-recordings of the demonstrations for the third stage (default 1): the same seeds and therefore
 #              the same trajectories, rendered under SHIFT at SHIFT_STRENGTH with --shift_seed=100+k for copy k
+#   EXTRA_DEMOS  push and pick_place expert episodes added for the restarts after stage 3 (default 360 each, seeds
+#              2000..2000+EXTRA_DEMOS-1, unshifted, appended after stage 3's episodes)
+#   STEPS4     steps of each warm restart after stage 3, one stage per number, each from the one before with
+#              --seed=0, 1, ... (default "3000 2500 2500 7000": stages 4 to 7; "" or STEPS3=0 skips them); they
+#              draw each episode's first FIRST_STEPS steps FIRST_STEPS_WEIGHT times as often as its others
+#              (defaults 4 and 150)
+#   LR4, THREADS4  their peak learning rate (default 2e-4) and stwam-train --threads (default 2)
 #   SHIFT_EVERY   each copy re-records every SHIFT_EVERY-th demonstration seed of every task and of the drawer
 #              detours (default 2: seeds 0, 2, .., and 1000, 1002, ..; 1 re-records all of them)
 #   SHIFT      visual shift of those copies (default compound: background, lighting, object colour, camera, noise)
@@ -47,6 +54,12 @@ STEPS2=${STEPS2:-750}
 LR2=${LR2:-2e-4}
 STEPS3=${STEPS3:-1500}
 LR3=${LR3:-2e-4}
+STEPS4=${STEPS4-3000 2500 2500 7000}
+EXTRA_DEMOS=${EXTRA_DEMOS:-360}
+FIRST_STEPS=${FIRST_STEPS:-4}
+FIRST_STEPS_WEIGHT=${FIRST_STEPS_WEIGHT:-150}
+LR4=${LR4:-2e-4}
+THREADS4=${THREADS4:-2}
 SHIFT_COPIES=${SHIFT_COPIES:-1}
 SHIFT_EVERY=${SHIFT_EVERY:-2}
 SHIFT=${SHIFT:-compound}
@@ -91,21 +104,25 @@ echo "[train-default] recorded in $(( $(date +%s) - start )) s"
 LAST=1
 [ "$STEPS2" -gt 0 ] && LAST=2
 [ "$STEPS3" -gt 0 ] && LAST=3
-rm -rf "$OUT.stage1" "$OUT.stage2" "$OUT.stage3"
-train() {  # train STAGE STEPS LR WARMUP THREADS [stwam-train flags...]
-  local stage=$1 steps=$2 lr=$3 warmup=$4 threads=$5
-  shift 5
+read -r -a STEPS4_LIST <<<"$STEPS4"
+[ "$STEPS3" -gt 0 ] || STEPS4_LIST=()  # the later stages continue from stage 3
+[ "${#STEPS4_LIST[@]}" -gt 0 ] && LAST=$((3 + ${#STEPS4_LIST[@]}))
+rm_stages() { for ((i = 1; i <= LAST; i++)); do rm -rf "$OUT.stage$i"; done; }
+rm_stages
+train() {  # train STAGE STEPS LR WARMUP THREADS SEED [stwam-train flags...]
+  local stage=$1 steps=$2 lr=$3 warmup=$4 threads=$5 seed=$6
+  shift 6
   "$BUILD_DIR/model/stwam-train" --data="$DATA" --out="$OUT.stage$stage" --steps="$steps" --batch_size="$BATCH" \
-    --lr="$lr" --warmup_steps="$warmup" --video_frames=5 --checkpoint_every=250 --seed=0 --threads="$threads" \
+    --lr="$lr" --warmup_steps="$warmup" --video_frames=5 --checkpoint_every=250 --seed="$seed" --threads="$threads" \
     --train_dino "$@"
   echo "[train-default] stage $stage done at $(( $(date +%s) - start )) s"
 }
-train 1 "$STEPS" "$LR" 100 "$THREADS" --preset=demo "${PATCH[@]}"
+train 1 "$STEPS" "$LR" 100 "$THREADS" 0 --preset=demo "${PATCH[@]}"
 PREV=1
 if [ "$STEPS2" -gt 0 ]; then
   # Second stage: a warm restart (a new warm-up and cosine) from the first stage's weights, same data and
   # therefore the same dataset statistics. It lifted the drawer from 74% to 83% (models/default/README.md, results).
-  train 2 "$STEPS2" "$LR2" 50 "$THREADS" --init="$OUT.stage$PREV"
+  train 2 "$STEPS2" "$LR2" 50 "$THREADS" 0 --init="$OUT.stage$PREV"
   PREV=2
 fi
 if [ "$STEPS3" -gt 0 ]; then
@@ -128,11 +145,26 @@ if [ "$STEPS3" -gt 0 ]; then
         --expert_detour="$DETOUR" "${flags[@]}" >/dev/null
     done
   done
-  train 3 "$STEPS3" "$LR3" 50 "$THREADS3" --init="$OUT.stage$PREV" --keep_stats
+  train 3 "$STEPS3" "$LR3" 50 "$THREADS3" 0 --init="$OUT.stage$PREV" --keep_stats
+  PREV=3
+fi
+if [ "$LAST" -gt 3 ]; then
+  # Stages 4 and on: more push and pick-and-place demonstrations, and every episode's first steps drawn more often.
+  # The first chunk decides where the gripper goes; drawn as often as the other steps, it stayed near the
+X
+  for task in push pick_place; do
+    "$BUILD_DIR/client/stwam-sim" --policy=expert --task="$task" --episodes="$EXTRA_DEMOS" --seed=2000 \
+      --camera_size="$CAMERA" --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^(pick|push)"
+  done
+  for ((i = 0; i < ${#STEPS4_LIST[@]}; i++)); do
+    train $((4 + i)) "${STEPS4_LIST[$i]}" "$LR4" 50 "$THREADS4" "$i" --init="$OUT.stage$PREV" --keep_stats \
+      --first_steps="$FIRST_STEPS" --first_steps_weight="$FIRST_STEPS_WEIGHT"
+    PREV=$((4 + i))
+  done
 fi
 # One losses.csv for every stage run, each renumbered after the one before, and its curve.
 offset=0
-for stage in 1 2 3; do
+for ((stage = 1; stage <= LAST; stage++)); do
   [ -d "$OUT.stage$stage" ] || continue
   if [ "$stage" = 1 ]; then cat "$OUT.stage1/losses.csv"; else tail -n +2 "$OUT.stage$stage/losses.csv" |
     awk -F, -v off="$offset" 'BEGIN{OFS=","}{$1=$1+off; print}'; fi
@@ -142,5 +174,6 @@ rm -rf "$OUT"
 mv "$OUT.stage$LAST" "$OUT"
 mv "$OUT.losses.csv" "$OUT/losses.csv"
 "$BUILD_DIR/model/stwam-train" --plot_only --out="$OUT"
-rm -rf "$OUT.stage1" "$OUT.stage2" "$OUT.stage3" "$OUT/optimizer.pt"  # optimizer.pt only resumes; not shipped.
+rm_stages
+rm -f "$OUT/optimizer.pt"  # optimizer.pt only resumes; not shipped.
 echo "[train-default] total $(( $(date +%s) - start )) s"
