@@ -6,7 +6,7 @@
 #   MODEL_DIR      model for the first four columns (default models/default)
 #   RTC_MODEL_DIR  model trained with stwam-train --rtc_max_delay for the training-time column
 #                  (default out/rtc-trained; the column is skipped when it has no config.json)
-#   TASK           simulator task (default open_drawer: the one the bundled model solves)
+#   TASK           simulator task (default open_drawer: the one the bundled model solved when docs/rtc.md was measured)
 #   EPISODES       episodes per cell (default 50), seeds SEED.. (default 100000, the test seeds)
 #   DELAYS         injected --latency_ms values (default "0 200 400")
 #   MODES          columns to run (default "sync latest average guided trained")

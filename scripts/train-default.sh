@@ -107,7 +107,7 @@ LAST=1
 read -r -a STEPS4_LIST <<<"$STEPS4"
 [ "$STEPS3" -gt 0 ] || STEPS4_LIST=()  # the later stages continue from stage 3
 [ "${#STEPS4_LIST[@]}" -gt 0 ] && LAST=$((3 + ${#STEPS4_LIST[@]}))
-rm_stages() { for ((i = 1; i <= LAST; i++)); do rm -rf "$OUT.stage$i"; done; }
+rm_stages() { rm -rf "$OUT".stage[0-9]*; }
 rm_stages
 train() {  # train STAGE STEPS LR WARMUP THREADS SEED [stwam-train flags...]
   local stage=$1 steps=$2 lr=$3 warmup=$4 threads=$5 seed=$6
@@ -151,11 +151,13 @@ fi
 if [ "$LAST" -gt 3 ]; then
   # Stages 4 and on: more push and pick-and-place demonstrations, and every episode's first steps drawn more often.
   # The first chunk decides where the gripper goes; drawn as often as the other steps, it stayed near the
-X
-  for task in push pick_place; do
-    "$BUILD_DIR/client/stwam-sim" --policy=expert --task="$task" --episodes="$EXTRA_DEMOS" --seed=2000 \
-      --camera_size="$CAMERA" --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^(pick|push)"
-  done
+  # demonstrations' average instead of reading the scene (models/default/README.md, honest reading).
+  if [ "$EXTRA_DEMOS" -gt 0 ]; then
+    for task in push pick_place; do
+      "$BUILD_DIR/client/stwam-sim" --policy=expert --task="$task" --episodes="$EXTRA_DEMOS" --seed=2000 \
+        --camera_size="$CAMERA" --expert_noise="$NOISE" --record="$DATA" | grep -E "^task|^(pick|push)"
+    done
+  fi
   for ((i = 0; i < ${#STEPS4_LIST[@]}; i++)); do
     train $((4 + i)) "${STEPS4_LIST[$i]}" "$LR4" 50 "$THREADS4" "$i" --init="$OUT.stage$PREV" --keep_stats \
       --first_steps="$FIRST_STEPS" --first_steps_weight="$FIRST_STEPS_WEIGHT"
